@@ -1,0 +1,298 @@
+"""Typed, frozen training configuration; TOML files and `key=value` overrides; validation.
+
+A config is built once, by `resolve`, in this order: the dataclass defaults (the paper's Table 1),
+the task's defaults (Table 1's environment-specific column), a TOML file, then `key=value`
+overrides. It is never mutated afterwards. Keys use brax PPO's names where brax has one, so a
+brax config carries over.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+
+class ConfigError(ValueError):
+    """A configuration problem, reported to the user as one line."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines one training run (apart from its seed)."""
+
+    env: str = "PendulumSwingup"
+    """MuJoCo Playground DM Control Suite task name, e.g. PendulumSwingup, FingerSpin, CheetahRun."""
+    method: str = "ppo"
+    """Training method: ppo, na, nr, atla, nhybrid, asa (see `asabench.methods`)."""
+    eta: float = 0.0
+    """Action-perturbation budget: the env receives clip(a + eta * a_bar_a, -1, 1)."""
+    kappa: float = 0.0
+    """Observation-perturbation budget: the protagonist sees s * (1 + kappa * a_bar_s)."""
+    num_timesteps: int = 200_000_000
+    """Environment steps to train for, counting every rollout of both players (after action repeat)."""
+    impl: str = "jax"
+    """MJX implementation passed to Playground: 'jax' (works everywhere) or 'warp' (GPU, needs warp-lang)."""
+    episode_length: int = 1000
+    """Episode length in environment steps; reaching it is a truncation, never a termination."""
+    action_repeat: int = 1
+    """Environment steps per agent step; rewards over the repeated steps are summed."""
+    num_envs: int = 2048
+    """Parallel environments in each rollout."""
+    batch_size: int = 1024
+    """Trajectories (of unroll_length steps) per minibatch."""
+    unroll_length: int = 25
+    """Agent steps per trajectory segment."""
+    num_minibatches: int = 32
+    """Minibatches per epoch; one iteration collects batch_size * num_minibatches trajectories."""
+    num_updates_per_batch: int = 4
+    """PPO epochs over the collected batch."""
+    discounting: float = 0.995
+    """Discount factor gamma."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    learning_rate: float = 1e-3
+    """Adam learning rate, for both players."""
+    entropy_cost: float = 1e-2
+    """Entropy bonus coefficient."""
+    vf_cost: float = 0.5
+    """Value-loss coefficient: loss += vf_cost * mean((V - target)^2)."""
+    clipping_epsilon: float = 0.3
+    """PPO ratio clip (brax's default)."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
+    normalize_observations: bool = True
+    """Normalise each player's observations by running mean and std."""
+    normalize_advantage: bool = True
+    """Normalise advantages per minibatch (brax's default)."""
+    reward_scaling: float = 1.0
+    """Multiplier on rewards for learning. The paper keeps rewards in [-1, 1], so 1.0."""
+    policy_hidden_layer_sizes: tuple[int, ...] = (256, 256)
+    """Protagonist policy MLP (tanh activations)."""
+    value_hidden_layer_sizes: tuple[int, ...] = (256, 256)
+    """Value MLPs of both players."""
+    adversary_hidden_layer_sizes: tuple[int, ...] = (256, 256)
+    """Adversary policy trunk."""
+    protagonist_phase: int = 1
+    """Alternating schedule: iterations in which only the protagonist learns..."""
+    adversary_phase: int = 1
+    """...followed by iterations in which only the adversary learns. Methods without a learned
+    adversary spend every iteration on the protagonist."""
+    num_evals: int = 10
+    """Clean evaluations during training (for the learning curves), evenly spaced, plus one at the start."""
+    num_eval_envs: int = 32
+    """Episodes per evaluation during training (full length, deterministic policy)."""
+    checkpoint_every: int = 20
+    """Save a checkpoint every this many iterations (and always at the end)."""
+    matmul_precision: str = "highest"
+    """jax_default_matmul_precision. 'highest' is full float32: TF32 breaks Playground training."""
+    frozen_protagonist: str = ""
+    """Run id of a frozen victim: set by `asabench attack`, where only the adversary learns."""
+
+    # -- derived quantities (not stored, recomputed) --
+    @property
+    def env_steps_per_iteration(self) -> int:
+        return self.batch_size * self.num_minibatches * self.unroll_length * self.action_repeat
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, -(-self.num_timesteps // self.env_steps_per_iteration))
+
+    @property
+    def num_unrolls(self) -> int:
+        return self.batch_size * self.num_minibatches // self.num_envs
+
+    @property
+    def episode_steps(self) -> int:
+        """Agent steps in one episode."""
+        return -(-self.episode_length // self.action_repeat)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    def hash(self) -> str:
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:12]
+
+
+FIELD_NAMES = tuple(f.name for f in fields(TrainConfig))
+_FIELDS = {f.name: f for f in fields(TrainConfig)}
+
+
+def _coerce(name: str, value: Any) -> Any:
+    """Parse a value (possibly a string from --set) into the field's type."""
+    default = _FIELDS[name].default
+    kind = type(default)
+    try:
+        if kind is bool:
+            if isinstance(value, str):
+                low = value.strip().lower()
+                if low in ("1", "true", "yes", "on"):
+                    return True
+                if low in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if kind is int:
+            f = float(value)
+            if f != int(f):
+                raise ValueError(value)
+            return int(f)
+        if kind is float:
+            return float(value)
+        if kind is tuple:
+            if isinstance(value, str):
+                value = [v for v in value.replace("(", "").replace(")", "").replace("[", "").replace("]", "").split(",") if v.strip()]
+            return tuple(int(v) for v in value)
+        return str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"config key '{name}' expects {kind.__name__}, got {value!r}") from None
+
+
+def unknown_key_error(key: str) -> ConfigError:
+    import difflib
+
+    near = difflib.get_close_matches(key, FIELD_NAMES, n=3)
+    hint = f" (did you mean {', '.join(near)}?)" if near else ""
+    return ConfigError(f"unknown config key '{key}'{hint}; valid keys: {', '.join(FIELD_NAMES)}")
+
+
+def parse_overrides(items: list[str] | None) -> dict[str, str]:
+    """`["a=1", "b=x"]` -> `{"a": "1", "b": "x"}`, rejecting malformed items and unknown keys."""
+    out: dict[str, str] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ConfigError(f"--set expects key=value, got '{item}'")
+        key, value = item.split("=", 1)
+        key = key.strip()
+        if key not in _FIELDS:
+            raise unknown_key_error(key)
+        out[key] = value.strip()
+    return out
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file '{p}' does not exist")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"config file '{p}' is not valid TOML: {e}") from None
+    # Allow either a flat table or a [train] section.
+    data = data.get("train", data)
+    for key in data:
+        if key not in _FIELDS:
+            raise unknown_key_error(key)
+    return data
+
+
+def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None = None) -> TrainConfig:
+    """Build a validated config: defaults < task defaults < file < overrides."""
+    from asabench import tasks
+
+    layered: dict[str, Any] = {}
+    if file is not None:
+        layered.update(load_toml(file))
+    for key, value in (overrides or {}).items():
+        if key not in _FIELDS:
+            raise unknown_key_error(key)
+        if value is not None:
+            layered[key] = value
+    env = str(layered.get("env", TrainConfig.env))
+    tasks.check_task(env)
+    values: dict[str, Any] = dict(tasks.task_defaults(env))
+    values.update(layered)
+    cfg = TrainConfig(**{k: _coerce(k, v) for k, v in values.items()})
+    validate(cfg)
+    return cfg
+
+
+def from_dict(d: Mapping[str, Any]) -> TrainConfig:
+    """Rebuild a stored config exactly (no task defaults re-applied)."""
+    for key in d:
+        if key not in _FIELDS:
+            raise unknown_key_error(key)
+    cfg = TrainConfig(**{k: _coerce(k, v) for k, v in d.items()})
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: TrainConfig) -> None:
+    from asabench import methods, tasks
+
+    tasks.check_task(cfg.env)
+    method = methods.get_method(cfg.method)
+    for name in ("eta", "kappa"):
+        v = getattr(cfg, name)
+        if not (0.0 <= v <= 1.0):
+            raise ConfigError(f"budget {name}={v} is out of range; budgets must lie in [0, 1]")
+    if cfg.eta > 0 and not method.perturbs_action:
+        raise ConfigError(f"method '{cfg.method}' does not perturb actions, so eta must be 0 (got {cfg.eta})")
+    if cfg.kappa > 0 and not method.perturbs_observation:
+        raise ConfigError(f"method '{cfg.method}' does not perturb observations, so kappa must be 0 (got {cfg.kappa})")
+    positive = ("num_timesteps", "episode_length", "action_repeat", "num_envs", "batch_size",
+                "unroll_length", "num_minibatches", "num_updates_per_batch", "num_eval_envs",
+                "checkpoint_every", "protagonist_phase")
+    for name in positive:
+        if getattr(cfg, name) <= 0:
+            raise ConfigError(f"config key '{name}' must be positive (got {getattr(cfg, name)})")
+    if cfg.adversary_phase < 0 or cfg.num_evals < 0:
+        raise ConfigError("adversary_phase and num_evals must be >= 0")
+    if (cfg.batch_size * cfg.num_minibatches) % cfg.num_envs:
+        raise ConfigError(
+            f"batch_size * num_minibatches ({cfg.batch_size * cfg.num_minibatches}) must be a multiple of num_envs ({cfg.num_envs})"
+        )
+    if not (0.0 < cfg.discounting <= 1.0) or not (0.0 <= cfg.gae_lambda <= 1.0):
+        raise ConfigError("discounting must be in (0, 1] and gae_lambda in [0, 1]")
+    if cfg.learning_rate <= 0:
+        raise ConfigError(f"learning_rate must be positive (got {cfg.learning_rate})")
+    if cfg.impl not in ("jax", "warp"):
+        raise ConfigError(f"impl must be 'jax' or 'warp' (got '{cfg.impl}')")
+    if cfg.matmul_precision not in ("highest", "high", "default", "float32", "tensorfloat32", "bfloat16"):
+        raise ConfigError(f"matmul_precision '{cfg.matmul_precision}' is not one of highest, high, default")
+    for name in ("policy_hidden_layer_sizes", "value_hidden_layer_sizes", "adversary_hidden_layer_sizes"):
+        if not getattr(cfg, name) or min(getattr(cfg, name)) <= 0:
+            raise ConfigError(f"config key '{name}' must be a non-empty list of positive sizes")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-4' -> [0..4]; '0,2,5' -> [0, 2, 5]; '3' -> [3]."""
+    seeds: list[int] = []
+    try:
+        for part in str(text).split(","):
+            part = part.strip()
+            if "-" in part:
+                lo, hi = part.split("-", 1)
+                lo_i, hi_i = int(lo), int(hi)
+                if hi_i < lo_i:
+                    raise ValueError
+                seeds.extend(range(lo_i, hi_i + 1))
+            elif part:
+                seeds.append(int(part))
+    except ValueError:
+        raise ConfigError(f"--seeds expects a range like 0-4 or a list like 0,2,5 (got '{text}')") from None
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise ConfigError(f"--seeds must name distinct non-negative seeds (got '{text}')")
+    return seeds
+
+
+def field_docs() -> dict[str, str]:
+    """The docstring of each config field (parsed from the source), for `asabench config`."""
+    import ast
+    import inspect
+
+    src = inspect.getsource(TrainConfig)
+    tree = ast.parse(src)
+    docs: dict[str, str] = {}
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            docs[node.target.id] = " ".join(str(nxt.value.value).split())  # type: ignore[attr-defined]
+    return docs
+

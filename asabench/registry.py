@@ -1,0 +1,821 @@
+"""The results registry: an SQLite index of runs, learning curves and evaluations.
+
+Layout of a results directory ``root``::
+
+    root/registry.sqlite        the index (WAL mode)
+    root/runs/<run_id>/         one folder per run (checkpoints live there; this
+                                module only names the folder, it never writes it)
+
+Several processes (local workers, Ray tasks on one host, a report reading while
+training writes) may use one registry at the same time.  Therefore:
+
+* every operation opens its own short-lived connection, so a ``Registry`` object
+  holds no SQLite handle and may be pickled or used in any thread;
+* every write is one ``BEGIN IMMEDIATE`` transaction: the write lock is taken up
+  front, so a read-then-write (claiming a run) can never interleave with another
+  writer, and a writer that waits does so inside SQLite's busy handler (30 s)
+  rather than failing at once;
+* the journal is in WAL mode, so readers never block writers and a process killed
+  mid-write leaves the database consistent (the half-written transaction is
+  simply not there).
+
+Nothing in this module deletes stored results.
+
+Errors are :class:`RegistryError` (or a subclass) with one-line messages; any
+SQLite failure (corrupt file, lock held for more than the busy timeout, disk
+full) is turned into a ``RegistryError`` that names the database file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import difflib
+import hashlib
+import json
+import math
+import os
+import re
+import socket
+import sqlite3
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Iterable, Iterator, Sequence
+
+if TYPE_CHECKING:  # pandas is only needed for the frame helpers; keep CLI start-up light.
+    import pandas as pd
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "DB_NAME",
+    "RUNS_DIR",
+    "EVAL_IDENTITY",
+    "RegistryError",
+    "RunNotFoundError",
+    "RunBusyError",
+    "Registry",
+    "default_root",
+    "canonical_json",
+    "config_hash",
+    "make_run_id",
+    "make_eval_id",
+    "eval_identity",
+]
+
+SCHEMA_VERSION = 1
+DB_NAME = "registry.sqlite"
+RUNS_DIR = "runs"
+BUSY_TIMEOUT_S = 30.0
+DEFAULT_STALE_AFTER_S = 600.0
+FLOAT_TOL = 1e-9
+
+RUN_KINDS = ("train", "attack")
+RUN_STATUSES = ("running", "completed", "failed")
+CURVE_KINDS = ("train", "eval")
+
+# The fields that make two evaluations "the same measurement".  make_eval_id,
+# put_evaluation and has_evaluation all derive the id from exactly these, so a
+# spec planned by the CLI and the row written after the rollout agree.
+EVAL_IDENTITY = (
+    "run_id",
+    "attack",
+    "eta",
+    "kappa",
+    "attacker",
+    "mass_scale",
+    "damping_scale",
+    "episodes",
+    "deterministic",
+    "backend",
+)
+_EVAL_REQUIRED = ("run_id", "attack", "episodes", "deterministic", "backend")
+# Absent or None means nominal: no attack budget, unperturbed dynamics.
+_EVAL_FLOAT_DEFAULTS = {"eta": 0.0, "kappa": 0.0, "mass_scale": 1.0, "damping_scale": 1.0}
+
+_RUN_COLUMNS = (
+    "run_id", "kind", "task", "method", "eta", "kappa", "seed", "status", "parent",
+    "config_json", "config_hash", "code_version", "packages_json", "device", "host",
+    "pid", "heartbeat", "created", "updated", "steps_done", "num_timesteps", "message",
+)
+_EVAL_COLUMNS = (
+    "eval_id", "run_id", "task", "method", "train_eta", "train_kappa", "seed",
+    "attack", "eta", "kappa", "attacker", "mass_scale", "damping_scale", "episodes",
+    "deterministic", "backend", "returns_json", "mean", "std", "created",
+    "code_version", "device",
+)
+_EVAL_FLOAT_COLUMNS = {"train_eta", "train_kappa", "eta", "kappa", "mass_scale", "damping_scale",
+                       "mean", "std", "created"}
+_RUN_FLOAT_COLUMNS = {"eta", "kappa", "heartbeat", "created", "updated"}
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS runs (
+    run_id        TEXT PRIMARY KEY,
+    kind          TEXT NOT NULL,
+    task          TEXT,
+    method        TEXT,
+    eta           REAL,
+    kappa         REAL,
+    seed          INTEGER,
+    status        TEXT NOT NULL,
+    parent        TEXT,
+    config_json   TEXT,
+    config_hash   TEXT,
+    code_version  TEXT,
+    packages_json TEXT,
+    device        TEXT,
+    host          TEXT,
+    pid           INTEGER,
+    heartbeat     REAL,
+    created       REAL,
+    updated       REAL,
+    steps_done    INTEGER,
+    num_timesteps INTEGER,
+    message       TEXT
+);
+CREATE INDEX IF NOT EXISTS runs_by_cell ON runs (task, method, kind);
+CREATE INDEX IF NOT EXISTS runs_by_parent ON runs (parent);
+CREATE TABLE IF NOT EXISTS curves (
+    run_id TEXT NOT NULL,
+    step   INTEGER NOT NULL,
+    kind   TEXT NOT NULL,
+    value  REAL,
+    PRIMARY KEY (run_id, step, kind)
+);
+CREATE TABLE IF NOT EXISTS evaluations (
+    eval_id       TEXT PRIMARY KEY,
+    run_id        TEXT NOT NULL,
+    task          TEXT,
+    method        TEXT,
+    train_eta     REAL,
+    train_kappa   REAL,
+    seed          INTEGER,
+    attack        TEXT,
+    eta           REAL,
+    kappa         REAL,
+    attacker      TEXT,
+    mass_scale    REAL,
+    damping_scale REAL,
+    episodes      INTEGER,
+    deterministic INTEGER,
+    backend       TEXT,
+    returns_json  TEXT,
+    mean          REAL,
+    std           REAL,
+    created       REAL,
+    code_version  TEXT,
+    device        TEXT
+);
+CREATE INDEX IF NOT EXISTS evaluations_by_run ON evaluations (run_id);
+CREATE INDEX IF NOT EXISTS evaluations_by_cell ON evaluations (task, method, attack);
+"""
+
+
+class RegistryError(Exception):
+    """Base class of every error this module raises on purpose (one-line messages)."""
+
+
+class RunNotFoundError(RegistryError):
+    """No run matches the given id (or the given prefix is ambiguous)."""
+
+
+class RunBusyError(RegistryError):
+    """Another live process holds the run (status 'running', fresh heartbeat)."""
+
+
+# --------------------------------------------------------------------------- ids
+
+
+def default_root() -> Path:
+    """The results directory: ``$ASABENCH_RESULTS`` if set and non-empty, else ``./results``.
+
+    Returned as an absolute path (relative to the current directory at call time)
+    so that messages and child processes see the same location.
+    """
+    env = os.environ.get("ASABENCH_RESULTS", "").strip()
+    return Path(env or "results").expanduser().resolve()
+
+
+def _json_default(obj: Any) -> Any:
+    # Resolved configs sometimes carry numpy scalars, Paths or dataclasses; they
+    # must hash like their plain-Python equivalents.
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj, key=lambda v: json.dumps(v, sort_keys=True, default=_json_default))
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    if hasattr(obj, "tolist"):  # numpy arrays and numpy scalars
+        return obj.tolist()
+    if hasattr(obj, "item"):
+        return obj.item()
+    raise TypeError(f"value of type {type(obj).__name__} is not JSON-serialisable: {obj!r}")
+
+
+def canonical_json(obj: Any) -> str:
+    """JSON with sorted keys and no whitespace: equal values give equal text (and hashes)."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)
+
+
+def _sha256(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _without_seed(resolved_config: dict) -> dict:
+    return {k: v for k, v in dict(resolved_config).items() if k != "seed"}
+
+
+def config_hash(resolved_config: dict) -> str:
+    """First 12 hex chars of sha256 over the canonical JSON of the config, top-level 'seed' dropped.
+
+    Runs that differ only by seed share a config hash (they are replicas of one cell).
+    """
+    return _sha256(canonical_json(_without_seed(resolved_config)))[:12]
+
+
+def _slug(value: Any, maxlen: int = 32) -> str:
+    text = re.sub(r"[^a-z0-9]+", "-", str(value).lower()).strip("-")
+    return text[:maxlen].strip("-")
+
+
+def _name_of(value: Any) -> Any:
+    if isinstance(value, dict):
+        for key in ("name", "task", "env", "id"):
+            if key in value:
+                return value[key]
+        return None
+    return value
+
+
+def make_run_id(kind: str, resolved_config: dict, seed: int) -> str:
+    """A stable run id ``<task>-<method>-<hash10>-s<seed>`` (lowercase, ``[a-z0-9-]`` only).
+
+    ``task`` comes from ``resolved_config['env']`` (a string, or a dict with a 'name'),
+    ``method`` from ``resolved_config['method']``; either falls back to ``kind``.
+    The hash covers ``kind``, the config without its top-level 'seed' key, and
+    ``seed`` (the argument wins over any 'seed' inside the config).  Pass plain
+    Python values: a numpy float32 hashes as its exact float value.
+    """
+    if kind not in RUN_KINDS:
+        raise ValueError(f"run kind must be one of {RUN_KINDS}, got {kind!r}")
+    seed = int(seed)
+    cfg = dict(resolved_config)
+    digest = _sha256(canonical_json({"kind": kind, "config": _without_seed(cfg), "seed": seed}))
+    task = _slug(_name_of(cfg.get("env")) or "") or kind
+    method = _slug(_name_of(cfg.get("method")) or "") or kind
+    return f"{task}-{method}-{digest[:10]}-s{seed}"
+
+
+def _norm_float(value: Any) -> float:
+    # 12 significant digits: 0.1+0.2 and 0.3 must name the same evaluation;
+    # "+ 0.0" folds -0.0 into 0.0.
+    x = float(value)
+    if not math.isfinite(x):
+        return x
+    return float(f"{x:.12g}") + 0.0
+
+
+def eval_identity(spec: dict) -> dict:
+    """The normalised identifying fields of an evaluation spec (see ``EVAL_IDENTITY``).
+
+    Required: run_id, attack, episodes, deterministic, backend.  eta and kappa
+    default to 0.0, mass_scale and damping_scale to 1.0, attacker to None.
+    Floats are rounded to 12 significant digits, episodes made int, deterministic bool.
+    """
+    missing = [k for k in _EVAL_REQUIRED if spec.get(k) is None]
+    if missing:
+        raise RegistryError(f"evaluation spec lacks {', '.join(missing)} (needed to identify it)")
+    ident: dict[str, Any] = {
+        "run_id": str(spec["run_id"]),
+        "attack": str(spec["attack"]),
+        "attacker": None if spec.get("attacker") is None else str(spec["attacker"]),
+        "episodes": int(spec["episodes"]),
+        "deterministic": bool(spec["deterministic"]),
+        "backend": str(spec["backend"]),
+    }
+    for key, default in _EVAL_FLOAT_DEFAULTS.items():
+        value = spec.get(key)
+        ident[key] = _norm_float(default if value is None else value)
+    return ident
+
+
+def make_eval_id(spec: dict) -> str:
+    """A stable evaluation id ``<attack>-<hash16>`` from the canonical JSON of ``eval_identity(spec)``.
+
+    Keys of ``spec`` outside ``EVAL_IDENTITY`` do not affect the id.
+    """
+    ident = eval_identity(spec)
+    return f"{_slug(ident['attack']) or 'eval'}-{_sha256(canonical_json(ident))[:16]}"
+
+
+# ---------------------------------------------------------------------- helpers
+
+
+def _pid_alive(pid: int | None) -> bool:
+    if pid is None or int(pid) <= 0:
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    except OSError:
+        return True  # cannot tell; assume alive rather than steal the run
+    return True
+
+
+def _one_line(text: Any) -> str:
+    return " ".join(str(text).split())
+
+
+def _float_eq_sql(column: str) -> str:
+    return f"abs({column} - ?) < {FLOAT_TOL!r}"
+
+
+def _loads(text: str | None) -> Any:
+    return None if text is None else json.loads(text)
+
+
+# --------------------------------------------------------------------- registry
+
+
+class Registry:
+    """The results registry of one results directory.
+
+    ``Registry(root)`` creates ``root``, ``root/runs`` and ``root/registry.sqlite``
+    as needed.  ``stale_after`` (seconds) is how old a heartbeat may be before a
+    'running' run counts as abandoned.  The object holds no open connection.
+    """
+
+    def __init__(self, root: str | Path | None = None, *, stale_after: float = DEFAULT_STALE_AFTER_S):
+        self.root = Path(root).expanduser() if root is not None else default_root()
+        self.db_path = self.root / DB_NAME
+        self.stale_after = float(stale_after)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            self.runs_root.mkdir(exist_ok=True)
+        except OSError as exc:
+            raise RegistryError(f"cannot create results directory {self.root}: {_one_line(exc)}") from None
+        self._init_db()
+
+    def __repr__(self) -> str:
+        return f"Registry({str(self.root)!r})"
+
+    @property
+    def runs_root(self) -> Path:
+        """``root/runs``: the parent of every run folder."""
+        return self.root / RUNS_DIR
+
+    def run_dir(self, run_id: str) -> Path:
+        """``root/runs/<run_id>`` (not created here)."""
+        if not run_id or "/" in run_id or "\\" in run_id or run_id in (".", ".."):
+            raise ValueError(f"not a valid run id for a folder name: {run_id!r}")
+        return self.runs_root / run_id
+
+    # -- connections -------------------------------------------------------
+
+    def _db_error(self, exc: BaseException) -> RegistryError:
+        msg = _one_line(exc)
+        if isinstance(exc, sqlite3.OperationalError) and "locked" in msg:
+            hint = f"still locked after {BUSY_TIMEOUT_S:.0f} s by another process"
+        elif isinstance(exc, sqlite3.DatabaseError) and not isinstance(exc, sqlite3.OperationalError):
+            hint = "corrupt or not an SQLite database; move it aside to start a fresh registry"
+        else:
+            hint = "SQLite error"
+        return RegistryError(f"registry {self.db_path}: {hint} ({msg})")
+
+    @contextlib.contextmanager
+    def _connect(self) -> Iterator[sqlite3.Connection]:
+        # One connection per operation: nothing survives a fork or crosses threads.
+        try:
+            conn = sqlite3.connect(str(self.db_path), timeout=BUSY_TIMEOUT_S, isolation_level=None)
+        except sqlite3.Error as exc:
+            raise self._db_error(exc) from None
+        try:
+            conn.row_factory = sqlite3.Row
+            conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
+            yield conn
+        except sqlite3.Error as exc:
+            raise self._db_error(exc) from None
+        finally:
+            conn.close()
+
+    @contextlib.contextmanager
+    def _write(self) -> Iterator[sqlite3.Connection]:
+        with self._connect() as conn:
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield conn
+            except BaseException:
+                conn.execute("ROLLBACK")
+                raise
+            conn.execute("COMMIT")
+
+    def _init_db(self) -> None:
+        with self._connect() as conn:
+            # Setting WAL needs an exclusive lock; skip it when already set so that
+            # opening a busy registry does not queue behind writers.
+            mode = conn.execute("PRAGMA journal_mode").fetchone()[0]
+            if str(mode).lower() != "wal":
+                conn.execute("PRAGMA journal_mode = WAL")
+            version = conn.execute("PRAGMA user_version").fetchone()[0]
+            if version == SCHEMA_VERSION:
+                return
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                # Re-read under the lock: a concurrent opener may have just created it.
+                version = conn.execute("PRAGMA user_version").fetchone()[0]
+                if version > SCHEMA_VERSION:
+                    raise RegistryError(
+                        f"registry {self.db_path} has schema version {version}, newer than this "
+                        f"asabench understands ({SCHEMA_VERSION}); upgrade asabench"
+                    )
+                if version < SCHEMA_VERSION:
+                    for statement in _SCHEMA.split(";"):
+                        if statement.strip():
+                            conn.execute(statement)
+                    conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            except BaseException:
+                conn.execute("ROLLBACK")
+                raise
+            conn.execute("COMMIT")
+
+    def integrity_check(self) -> str:
+        """SQLite's ``PRAGMA integrity_check``: 'ok' for a healthy file, else the problems found."""
+        with self._connect() as conn:
+            rows = conn.execute("PRAGMA integrity_check").fetchall()
+        return "; ".join(str(r[0]) for r in rows)
+
+    # -- runs --------------------------------------------------------------
+
+    def claim_run(
+        self,
+        run_id: str,
+        *,
+        kind: str,
+        task: str,
+        method: str,
+        eta: float | None,
+        kappa: float | None,
+        seed: int,
+        config: dict,
+        code_version: str | None,
+        packages: Any,
+        device: str | None,
+        num_timesteps: int | None,
+        parent: str | None = None,
+        force: bool = False,
+    ) -> str:
+        """Mark ``run_id`` as being run by this process; say how to proceed.
+
+        Returns
+
+        * ``'new'``: no row existed; one was created with status 'running' and
+          steps_done 0.  Also returned for ``force=True`` on any run not held by a
+          live process (completed, failed or stale): the row is reset to running
+          with steps_done 0 and the given config, and the caller must train from
+          scratch.  Nothing on disk is deleted; clearing old checkpoints is the
+          caller's decision.
+        * ``'resume'``: the row was 'failed' or a stale 'running'; it is now
+          'running' under this process (steps_done kept) and the caller should
+          continue from its latest checkpoint.
+        * ``'completed'``: already completed and ``force`` is False; nothing changed,
+          the caller should skip the run.
+
+        Raises :class:`RunBusyError` if the run is 'running' under a live process
+        (even with ``force``), and :class:`RegistryError` if the stored config
+        hash differs from ``config``'s (the same id must mean the same config)
+        unless ``force``.
+
+        A 'running' row is stale when it was claimed on this host by a pid that no
+        longer exists, or its heartbeat is older than ``self.stale_after`` seconds.
+        The whole check-and-set is one IMMEDIATE transaction, so of two processes
+        claiming at once exactly one wins.
+        """
+        if kind not in RUN_KINDS:
+            raise ValueError(f"run kind must be one of {RUN_KINDS}, got {kind!r}")
+        now = time.time()
+        host = socket.gethostname()
+        pid = os.getpid()
+        chash = config_hash(config)
+        fields = {
+            "kind": kind,
+            "task": task,
+            "method": method,
+            "eta": None if eta is None else float(eta),
+            "kappa": None if kappa is None else float(kappa),
+            "seed": int(seed),
+            "parent": parent,
+            "config_json": canonical_json(config),
+            "config_hash": chash,
+            "code_version": code_version,
+            "packages_json": canonical_json(packages),
+            "device": device,
+            "host": host,
+            "pid": pid,
+            "heartbeat": now,
+            "updated": now,
+            "num_timesteps": None if num_timesteps is None else int(num_timesteps),
+            "status": "running",
+            "message": None,
+        }
+        with self._write() as conn:
+            row = conn.execute("SELECT * FROM runs WHERE run_id = ?", (run_id,)).fetchone()
+            if row is None:
+                fields.update(run_id=run_id, created=now, steps_done=0)
+                cols = ", ".join(fields)
+                conn.execute(f"INSERT INTO runs ({cols}) VALUES ({', '.join('?' * len(fields))})",
+                             tuple(fields.values()))
+                return "new"
+
+            status = row["status"]
+            if status == "running" and not self._is_stale(row, now, host):
+                age = now - (row["heartbeat"] or 0.0)
+                raise RunBusyError(
+                    f"run '{run_id}' is running under pid {row['pid']} on host {row['host']} "
+                    f"(last heartbeat {age:.0f} s ago; stale after {self.stale_after:.0f} s)"
+                )
+            if not force and row["config_hash"] not in (None, chash):
+                raise RegistryError(
+                    f"run '{run_id}' was registered with config hash {row['config_hash']}, "
+                    f"but this config hashes to {chash}; same id must mean same config (use force to reset)"
+                )
+            if status == "completed" and not force:
+                return "completed"
+
+            if force:
+                fields["steps_done"] = 0
+                outcome = "new"
+            else:
+                outcome = "resume"
+            sets = ", ".join(f"{k} = ?" for k in fields)
+            conn.execute(f"UPDATE runs SET {sets} WHERE run_id = ?", (*fields.values(), run_id))
+            return outcome
+
+    def _is_stale(self, row: sqlite3.Row, now: float, host: str) -> bool:
+        if row["host"] == host and not _pid_alive(row["pid"]):
+            return True
+        heartbeat = row["heartbeat"]
+        return heartbeat is None or now - float(heartbeat) > self.stale_after
+
+    def _update_run(self, run_id: str, sets: dict) -> None:
+        with self._write() as conn:
+            cur = conn.execute(
+                f"UPDATE runs SET {', '.join(f'{k} = ?' for k in sets)} WHERE run_id = ?",
+                (*sets.values(), run_id),
+            )
+            if cur.rowcount == 0:
+                raise self._not_found(conn, run_id)
+
+    def heartbeat(self, run_id: str, steps_done: int) -> None:
+        """Record progress and prove liveness (call well within ``stale_after``).
+
+        Does not check ownership, so a child process of the claimer may call it.
+        """
+        now = time.time()
+        self._update_run(run_id, {"heartbeat": now, "updated": now, "steps_done": int(steps_done)})
+
+    def complete_run(self, run_id: str, steps_done: int) -> None:
+        """Mark the run completed (clears any earlier failure message)."""
+        now = time.time()
+        self._update_run(run_id, {"status": "completed", "heartbeat": now, "updated": now,
+                                  "steps_done": int(steps_done), "message": None})
+
+    def fail_run(self, run_id: str, message: str) -> None:
+        """Mark the run failed with a message (e.g. the exception's one-line summary).
+
+        A failed run is resumed by the next ``claim_run``.
+        """
+        now = time.time()
+        self._update_run(run_id, {"status": "failed", "updated": now, "message": str(message)})
+
+    @staticmethod
+    def _run_dict(row: sqlite3.Row) -> dict:
+        out = dict(row)
+        out["config"] = _loads(out.pop("config_json"))
+        out["packages"] = _loads(out.pop("packages_json"))
+        return out
+
+    def _not_found(self, conn: sqlite3.Connection, run_id: str, matches: Sequence[str] = ()) -> RunNotFoundError:
+        known = [r[0] for r in conn.execute("SELECT run_id FROM runs ORDER BY run_id").fetchall()]
+        shown = ", ".join(known[:10]) if known else "none"
+        if len(known) > 10:
+            shown += f" (and {len(known) - 10} more)"
+        msg = f"no run '{_one_line(run_id)}' in registry {self.root}; known runs: {shown}"
+        suggestions = list(matches) or difflib.get_close_matches(run_id, known, n=3, cutoff=0.6)
+        if matches:
+            msg += f"; the prefix is ambiguous, did you mean {', '.join(suggestions[:10])}"
+        elif suggestions:
+            msg += f"; did you mean {', '.join(suggestions)}"
+        return RunNotFoundError(msg)
+
+    def get_run(self, run_id: str) -> dict:
+        """The run's row as a dict, with 'config' and 'packages' parsed from JSON.
+
+        ``run_id`` may be a unique prefix of a stored id (matched case-insensitively
+        if no exact match).  Raises :class:`RunNotFoundError` otherwise.
+        """
+        with self._connect() as conn:
+            row = conn.execute("SELECT * FROM runs WHERE run_id = ?", (run_id,)).fetchone()
+            if row is not None:
+                return self._run_dict(row)
+            prefix = run_id.lower()
+            escaped = prefix.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
+            rows = conn.execute(
+                "SELECT * FROM runs WHERE lower(run_id) LIKE ? ESCAPE '\\' ORDER BY run_id",
+                (escaped + "%",),
+            ).fetchall()
+            if len(rows) == 1 and prefix:
+                return self._run_dict(rows[0])
+            raise self._not_found(conn, run_id, [r["run_id"] for r in rows] if prefix else ())
+
+    def find_runs(
+        self,
+        kind: str | None = None,
+        task: str | None = None,
+        method: str | None = None,
+        eta: float | None = None,
+        kappa: float | None = None,
+        seed: int | None = None,
+        status: str | None = None,
+        parent: str | None = None,
+    ) -> list[dict]:
+        """Runs matching every filter given (None means any), oldest first.
+
+        eta and kappa match within 1e-9.  Rows come as in :meth:`get_run`.
+        """
+        filters = dict(kind=kind, task=task, method=method, eta=eta, kappa=kappa,
+                       seed=seed, status=status, parent=parent)
+        where, params = self._where(filters, _RUN_FLOAT_COLUMNS)
+        with self._connect() as conn:
+            rows = conn.execute(f"SELECT * FROM runs{where} ORDER BY created, run_id", params).fetchall()
+        return [self._run_dict(r) for r in rows]
+
+    @staticmethod
+    def _where(filters: dict, float_columns: Iterable[str]) -> tuple[str, list]:
+        clauses, params = [], []
+        for key, value in filters.items():
+            if value is None:
+                continue
+            if key in float_columns:
+                clauses.append(_float_eq_sql(key))
+                params.append(float(value))
+            else:
+                clauses.append(f"{key} = ?")
+                params.append(int(value) if isinstance(value, bool) else value)
+        return (" WHERE " + " AND ".join(clauses) if clauses else ""), params
+
+    # -- curves ------------------------------------------------------------
+
+    def add_curve(self, run_id: str, kind: str, points: Iterable[tuple[int, float]]) -> None:
+        """Store (step, value) points of the run's 'train' or 'eval' curve.
+
+        Points already stored at the same step are replaced, so re-writing them
+        after a resume is harmless.  All points go in one transaction.
+        """
+        if kind not in CURVE_KINDS:
+            raise ValueError(f"curve kind must be one of {CURVE_KINDS}, got {kind!r}")
+        rows = [(run_id, int(step), kind, float(value)) for step, value in points]
+        if not rows:
+            return
+        with self._write() as conn:
+            conn.executemany(
+                "INSERT OR REPLACE INTO curves (run_id, step, kind, value) VALUES (?, ?, ?, ?)", rows
+            )
+
+    def get_curve(self, run_id: str, kind: str) -> list[tuple[int, float]]:
+        """The run's stored curve of the given kind as (step, value) pairs, by step."""
+        with self._connect() as conn:
+            rows = conn.execute(
+                "SELECT step, value FROM curves WHERE run_id = ? AND kind = ? ORDER BY step", (run_id, kind)
+            ).fetchall()
+        return [(int(r[0]), r[1]) for r in rows]
+
+    # -- evaluations -------------------------------------------------------
+
+    def put_evaluation(self, row: dict) -> str:
+        """Store one evaluation (replacing one with the same id); return its eval_id.
+
+        ``row`` holds the identity fields (see :func:`eval_identity`), ``returns``
+        (every per-episode return; or ``returns_json``), and optionally eval_id,
+        code_version, device, created.  task, method, train_eta, train_kappa and
+        seed are copied from the protagonist run when not given (the run must then
+        exist).  ``mean`` and ``std`` are always computed from the returns
+        (population std, ddof=0) so a stored row is never inconsistent; passed
+        values are ignored.  Identity fields are stored normalised, as hashed.
+        """
+        ident = eval_identity(row)
+        eval_id = row.get("eval_id") or make_eval_id(row)
+        if "returns" in row and row["returns"] is not None:
+            returns = [float(x) for x in row["returns"]]
+        elif row.get("returns_json") is not None:
+            returns = [float(x) for x in json.loads(row["returns_json"])]
+        else:
+            raise RegistryError(f"evaluation {eval_id} has no 'returns' (per-episode returns are required)")
+        if returns:
+            mean = math.fsum(returns) / len(returns)
+            std = math.sqrt(math.fsum((x - mean) ** 2 for x in returns) / len(returns))
+        else:
+            mean = std = float("nan")
+
+        record: dict[str, Any] = dict(ident)
+        record.update(
+            eval_id=eval_id,
+            deterministic=int(ident["deterministic"]),
+            returns_json=json.dumps(returns),
+            mean=mean,
+            std=std,
+            created=float(row.get("created") or time.time()),
+            code_version=row.get("code_version"),
+            device=row.get("device"),
+        )
+        copied = ("task", "method", "train_eta", "train_kappa", "seed")
+        for key in copied:
+            record[key] = row.get(key)
+        with self._write() as conn:
+            if any(record[k] is None for k in copied):
+                run = conn.execute(
+                    "SELECT task, method, eta, kappa, seed FROM runs WHERE run_id = ?", (ident["run_id"],)
+                ).fetchone()
+                if run is None:
+                    raise self._not_found(conn, ident["run_id"])
+                for key, src in zip(copied, ("task", "method", "eta", "kappa", "seed")):
+                    if record[key] is None:
+                        record[key] = run[src]
+            values = [record[c] for c in _EVAL_COLUMNS]
+            conn.execute(
+                f"INSERT OR REPLACE INTO evaluations ({', '.join(_EVAL_COLUMNS)}) "
+                f"VALUES ({', '.join('?' * len(_EVAL_COLUMNS))})",
+                values,
+            )
+        return eval_id
+
+    @staticmethod
+    def _eval_dict(row: sqlite3.Row) -> dict:
+        out = dict(row)
+        out["returns"] = _loads(out.pop("returns_json"))
+        out["deterministic"] = None if out["deterministic"] is None else bool(out["deterministic"])
+        return out
+
+    def get_evaluation(self, eval_id: str) -> dict | None:
+        """The stored evaluation (with 'returns' parsed into a list), or None."""
+        with self._connect() as conn:
+            row = conn.execute("SELECT * FROM evaluations WHERE eval_id = ?", (eval_id,)).fetchone()
+        return None if row is None else self._eval_dict(row)
+
+    def has_evaluation(self, spec: dict) -> bool:
+        """Whether an evaluation with the same identity as ``spec`` is stored."""
+        eval_id = spec.get("eval_id") or make_eval_id(spec)
+        with self._connect() as conn:
+            row = conn.execute("SELECT 1 FROM evaluations WHERE eval_id = ?", (eval_id,)).fetchone()
+        return row is not None
+
+    def find_evaluations(self, **filters: Any) -> list[dict]:
+        """Evaluations matching every ``column=value`` filter (None means any), oldest first.
+
+        Any column of the evaluations table except returns_json may be used; REAL
+        columns match within 1e-9.  Unknown columns raise TypeError.
+        """
+        unknown = sorted(set(filters) - set(_EVAL_COLUMNS) | ({"returns_json"} & set(filters)))
+        if unknown:
+            raise TypeError(f"find_evaluations got unknown filter(s): {', '.join(unknown)}")
+        where, params = self._where(filters, _EVAL_FLOAT_COLUMNS)
+        with self._connect() as conn:
+            rows = conn.execute(
+                f"SELECT * FROM evaluations{where} ORDER BY created, eval_id", params
+            ).fetchall()
+        return [self._eval_dict(r) for r in rows]
+
+    # -- frames ------------------------------------------------------------
+
+    def _frame(self, sql: str) -> "pd.DataFrame":
+        import pandas as pd
+
+        with self._connect() as conn:
+            return pd.read_sql_query(sql, conn)
+
+    def runs_frame(self) -> "pd.DataFrame":
+        """All runs, one row each, with the table's columns (config_json left as text)."""
+        return self._frame(f"SELECT {', '.join(_RUN_COLUMNS)} FROM runs ORDER BY created, run_id")
+
+    def curves_frame(self) -> "pd.DataFrame":
+        """Every curve point: run_id, step, kind, value, plus task, method, eta, kappa, seed, parent of its run.
+
+        Points of runs missing from the runs table keep NaN/None in the run columns.
+        """
+        return self._frame(
+            "SELECT c.run_id, c.step, c.kind, c.value, r.task, r.method, r.eta, r.kappa, r.seed, r.parent "
+            "FROM curves c LEFT JOIN runs r ON r.run_id = c.run_id ORDER BY c.run_id, c.kind, c.step"
+        )
+
+    def evaluations_frame(self) -> "pd.DataFrame":
+        """All evaluations; 'returns' is a list column (returns_json dropped), deterministic is bool."""
+        df = self._frame(f"SELECT {', '.join(_EVAL_COLUMNS)} FROM evaluations ORDER BY created, eval_id")
+        import pandas as pd
+
+        returns = pd.Series([json.loads(t) if t is not None else None for t in df["returns_json"]],
+                            index=df.index, dtype=object)
+        df.insert(df.columns.get_loc("returns_json"), "returns", returns)
+        df = df.drop(columns=["returns_json"])
+        df["deterministic"] = df["deterministic"].astype(bool)
+        return df

@@ -1,0 +1,77 @@
+"""One joint rollout of protagonist and adversary (a `lax.scan` over agent steps).
+
+Each step: the adversary observes the true state s and samples a_bar; the protagonist sees
+s_tilde = s (1 + kappa a_bar_s) and samples a; the environment receives
+clip(a + eta a_bar_a). The same transitions train both players (the adversary's reward is -r),
+so no second rollout is needed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from asabench.envs import EnvState, TaskEnv, select
+from asabench.networks import Adversary, Protagonist
+from asabench.normalizer import normalize
+from asabench.perturbation import perturb_action, perturb_observation
+
+
+@dataclass(frozen=True)
+class Game:
+    """The two players and the budgets: everything a rollout or an evaluation needs."""
+
+    env: TaskEnv
+    protagonist: Protagonist
+    adversary: Adversary
+    eta: float
+    kappa: float
+    normalize_observations: bool = True
+
+    def perturbation(self, adv, obs, key, deterministic=False):
+        """-> (a_bar_s, a_bar_a, raw, log_prob) for a batch of true observations."""
+        obs_a = normalize(adv.stats, obs, self.normalize_observations)
+        if deterministic:
+            a_s, a_a = self.adversary.mode(adv.params, obs_a, key)
+            return a_s, a_a, None, None
+        return self.adversary.sample(adv.params, obs_a, key)
+
+    def protagonist_input(self, prot, obs_p):
+        return normalize(prot.stats, obs_p, self.normalize_observations)
+
+    def act(self, prot, adv, obs, key):
+        """One sampled joint action. -> (transition fields, perturbed action for the env)."""
+        k_a, k_p = jax.random.split(key)
+        a_s, a_a, raw_a, logp_a = self.perturbation(adv, obs, k_a)
+        obs_p = perturb_observation(obs, a_s, self.kappa)
+        action, raw_p, logp_p = self.protagonist.sample(prot.params, self.protagonist_input(prot, obs_p), k_p)
+        fields = {"obs_p": obs_p, "raw_p": raw_p, "log_prob_p": logp_p,
+                  "raw_a": raw_a, "log_prob_a": logp_a}
+        return fields, perturb_action(action, a_a, self.eta)
+
+
+def unroll(game: Game, prot, adv, env_state: EnvState, first_state: EnvState, key, length: int):
+    """`length` agent steps of every environment, auto-resetting finished ones to `first_state`.
+
+    Returns the new env state, time-major transitions [T, E, ...], and the protagonist's
+    perturbed view of the state reached at the end (for the bootstrap value).
+    """
+    v_step = jax.vmap(game.env.step)
+
+    def step(state, k):
+        obs = state.obs
+        fields, env_action = game.act(prot, adv, obs, k)
+        nxt, reward, term, trunc = v_step(state, env_action)
+        done = jnp.maximum(term, trunc)
+        fields.update(obs_a=obs, reward=reward, termination=term, done=done,
+                      final_obs=nxt.obs, ep_return=nxt.ep_return * done,
+                      finite=jnp.all(jnp.isfinite(nxt.obs), axis=-1))
+        return select(done, first_state, nxt), fields
+
+    keys = jax.random.split(key, length + 1)
+    env_state, traj = jax.lax.scan(step, env_state, keys[:-1])
+    a_s, _, _, _ = game.perturbation(adv, env_state.obs, keys[-1])
+    boot_obs_p = perturb_observation(env_state.obs, a_s, game.kappa)
+    return env_state, traj, boot_obs_p

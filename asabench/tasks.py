@@ -1,0 +1,61 @@
+"""Task registry: Playground DM Control Suite names -> environments, with the paper's per-task defaults.
+
+Playground's own `dm_control_suite_params` checks the name `PendulumSwingUp` while the registry
+spells it `PendulumSwingup`, so its Pendulum overrides silently never apply. Ours are keyed by
+the registry's exact spelling and a test checks that every key is a real task.
+"""
+
+from __future__ import annotations
+
+import difflib
+import functools
+from typing import Any
+
+from asabench.config import ConfigError
+
+# Table 1 of the paper, environment-specific column.
+TASK_DEFAULTS: dict[str, dict[str, Any]] = {
+    "PendulumSwingup": {"action_repeat": 4, "num_updates_per_batch": 8},
+    "FingerSpin": {"discounting": 0.95, "num_timesteps": 100_000_000},
+    "CheetahRun": {},
+}
+
+PAPER_TASKS = tuple(TASK_DEFAULTS)
+
+
+@functools.cache
+def available_tasks() -> tuple[str, ...]:
+    from mujoco_playground._src import dm_control_suite
+
+    return tuple(sorted(dm_control_suite.ALL_ENVS))
+
+
+def check_task(name: str) -> None:
+    valid = available_tasks()
+    if name not in valid:
+        near = difflib.get_close_matches(name, valid, n=1)
+        hint = f" (did you mean {near[0]}?)" if near else ""
+        raise ConfigError(f"unknown task '{name}'{hint}; valid tasks: {', '.join(valid)}")
+
+
+def task_defaults(name: str) -> dict[str, Any]:
+    check_task(name)
+    return dict(TASK_DEFAULTS.get(name, {}))
+
+
+@functools.cache
+def load_env(name: str, impl: str = "jax"):
+    """The raw Playground environment (cached: building the MJX model costs seconds)."""
+    from mujoco_playground._src import dm_control_suite
+
+    check_task(name)
+    return dm_control_suite.load(name, config_overrides={"impl": impl})
+
+
+def dims(name: str, impl: str = "jax") -> tuple[int, int]:
+    """(observation size, action size) of a task."""
+    env = load_env(name, impl)
+    obs = env.observation_size
+    if not isinstance(obs, int):
+        raise ConfigError(f"task '{name}' has a structured observation {obs}; only flat observations are supported")
+    return int(obs), int(env.action_size)

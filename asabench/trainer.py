@@ -1,0 +1,177 @@
+"""make_train(cfg) -> Trainer: the whole training iteration as one jit-compiled program.
+
+One iteration = fresh reset states for auto-reset, `num_unrolls` joint rollouts, advantages, and
+all epochs and minibatches for whichever player learns in this iteration. Seeds are a vmap
+axis: the program takes a TrainState whose every leaf has a leading seed dimension.
+
+Alternating optimisation (paper Section 4.2, as RARL): in a protagonist phase the adversary's
+parameters are fixed, and the other way round. The phase is an argument of the compiled program
+(not a Python branch), so both phases share one compilation.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from asabench import evaluation, ppo, tasks
+from asabench.config import TrainConfig
+from asabench.envs import EnvState, TaskEnv
+from asabench.methods import get_method
+from asabench.networks import Adversary, Protagonist
+from asabench.normalizer import init_stats, normalize, update_stats
+from asabench.ppo import PlayerState
+from asabench.rollout import Game, unroll
+
+PROTAGONIST, ADVERSARY = 0, 1
+
+
+@struct.dataclass
+class TrainState:
+    protagonist: PlayerState
+    adversary: PlayerState
+    env_state: EnvState
+    key: jax.Array
+    iteration: jnp.ndarray
+    last_return: jnp.ndarray
+    """Mean return of the latest training episodes to finish (NaN before any has)."""
+
+
+def _tmap(f, tree):
+    return jax.tree_util.tree_map(f, tree)
+
+
+class Trainer:
+    """Holds the compiled programs for one config; build with `make_train`."""
+
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg
+        self.method = get_method(cfg.method)
+        self.env = TaskEnv(tasks.load_env(cfg.env, cfg.impl), cfg.action_repeat, cfg.episode_length)
+        d_s, d_a = self.env.obs_size, self.env.action_size
+        self.protagonist = Protagonist(d_s, d_a, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
+        self.adversary = Adversary(self.method.adversary, d_s, d_a, cfg.adversary_hidden_layer_sizes,
+                                   cfg.value_hidden_layer_sizes)
+        self.game = Game(self.env, self.protagonist, self.adversary, cfg.eta, cfg.kappa, cfg.normalize_observations)
+        self.clean_game = Game(self.env, self.protagonist, Adversary("none", d_s, d_a), 0.0, 0.0,
+                               cfg.normalize_observations)
+        self.optimizer = ppo.make_optimizer(cfg.learning_rate, cfg.max_grad_norm)
+        self.protagonist_learns = not cfg.frozen_protagonist
+        self.adversary_learns = self.adversary.learned
+        self.iterate = jax.jit(jax.vmap(self._iteration, in_axes=(0, None)), donate_argnums=0)
+        self.evaluate = jax.jit(jax.vmap(self._evaluate))
+        self.init_seeds = jax.jit(jax.vmap(self.init))
+
+    # -- schedule ----------------------------------------------------------------------------
+    def phase(self, iteration: int) -> int:
+        """Which player learns at a given iteration."""
+        if not self.adversary_learns:
+            return PROTAGONIST
+        if not self.protagonist_learns:
+            return ADVERSARY
+        cycle = self.cfg.protagonist_phase + self.cfg.adversary_phase
+        return PROTAGONIST if iteration % cycle < self.cfg.protagonist_phase else ADVERSARY
+
+    # -- state -------------------------------------------------------------------------------
+    def _player(self, params) -> PlayerState:
+        return PlayerState(params=params, opt_state=self.optimizer.init(params),
+                           stats=init_stats(self.env.obs_size))
+
+    def init(self, key) -> TrainState:
+        k_p, k_a, k_env, key = jax.random.split(key, 4)
+        env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.cfg.num_envs))
+        return TrainState(protagonist=self._player(self.protagonist.init(k_p)),
+                          adversary=self._player(self.adversary.init(k_a)),
+                          env_state=env_state, key=key, iteration=jnp.zeros((), jnp.int32),
+                          last_return=jnp.full((), jnp.nan, jnp.float32))
+
+    # -- one iteration -----------------------------------------------------------------------
+    def _advantages(self, player: PlayerState, value_fn, obs, final_obs, boot_obs, traj, sign):
+        cfg = self.cfg
+        norm = lambda x: normalize(player.stats, x, cfg.normalize_observations)  # noqa: E731
+        v = value_fn(player.params, norm(obs))
+        v_final = value_fn(player.params, norm(final_obs))
+        if boot_obs is None:
+            # The adversary sees the true state, so V(final_obs) is exact at every step.
+            next_v = v_final
+        else:
+            v_seen = jnp.concatenate([v[1:], value_fn(player.params, norm(boot_obs))[None]], 0)
+            # At an episode end the next observation seen is a reset one; bootstrap from the true
+            # final state instead (the time-limit bootstrap; terminations drop it in GAE).
+            next_v = jnp.where(traj["done"] > 0, v_final, v_seen)
+        rewards = sign * cfg.reward_scaling * traj["reward"]
+        return ppo.compute_gae(rewards, v, next_v, traj["termination"], traj["done"],
+                               cfg.discounting, cfg.gae_lambda)
+
+    def _update(self, player: PlayerState, net, obs_key, raw_key, logp_key, traj, boot_obs, key, sign):
+        cfg = self.cfg
+        if cfg.normalize_observations:
+            player = player.replace(stats=update_stats(player.stats, traj[obs_key]))
+        adv, targets = self._advantages(player, net.value, traj[obs_key], traj["final_obs"], boot_obs, traj, sign)
+        data = {"obs": normalize(player.stats, traj[obs_key], cfg.normalize_observations),
+                "raw": traj[raw_key], "log_prob": traj[logp_key], "advantages": adv, "targets": targets}
+        data = _tmap(lambda x: jnp.swapaxes(x, 0, 1), data)  # [N, T, ...] trajectories
+        loss_fn = lambda p, b: ppo.ppo_loss(  # noqa: E731
+            p, b, log_prob_entropy=net.log_prob_entropy, value=net.value,
+            clipping_epsilon=cfg.clipping_epsilon, vf_cost=cfg.vf_cost, entropy_cost=cfg.entropy_cost,
+            normalize_advantage=cfg.normalize_advantage)
+        return ppo.update(player, data, key, optimizer=self.optimizer, loss_fn=loss_fn,
+                          num_epochs=cfg.num_updates_per_batch, num_minibatches=cfg.num_minibatches)
+
+    def _maybe(self, pred, fn, player):
+        out_shape = jax.eval_shape(fn, player)
+        skip = lambda p: (p, _tmap(lambda s: jnp.zeros(s.shape, s.dtype), out_shape[1]))  # noqa: E731
+        return jax.lax.cond(pred, fn, skip, player)
+
+    def _iteration(self, state: TrainState, phase):
+        cfg = self.cfg
+        key, k_reset, k_roll, k_p, k_a = jax.random.split(state.key, 5)
+        first_state = jax.vmap(self.env.reset)(jax.random.split(k_reset, cfg.num_envs))
+        prot, adv = state.protagonist, state.adversary
+
+        def one(env_state, k):
+            env_state, traj, boot = unroll(self.game, prot, adv, env_state, first_state, k, cfg.unroll_length)
+            return env_state, (traj, boot)
+
+        env_state, (traj, boot) = jax.lax.scan(one, state.env_state, jax.random.split(k_roll, cfg.num_unrolls))
+        u, t, e = traj["reward"].shape
+        traj = _tmap(lambda x: jnp.swapaxes(x, 0, 1).reshape((t, u * e) + x.shape[3:]), traj)
+        boot = boot.reshape((u * e,) + boot.shape[2:])
+
+        metrics = {}
+        if self.protagonist_learns:
+            fn = lambda p: self._update(p, self.protagonist, "obs_p", "raw_p", "log_prob_p", traj, boot, k_p, 1.0)  # noqa: E731
+            prot, m = self._maybe(phase == PROTAGONIST, fn, prot) if self.adversary_learns else fn(prot)
+            metrics.update({f"protagonist/{k}": v for k, v in m.items()})
+        if self.adversary_learns:
+            fn = lambda p: self._update(p, self.adversary, "obs_a", "raw_a", "log_prob_a", traj, None, k_a, -1.0)  # noqa: E731
+            adv, m = self._maybe(phase == ADVERSARY, fn, adv) if self.protagonist_learns else fn(adv)
+            metrics.update({f"adversary/{k}": v for k, v in m.items()})
+
+        episodes = traj["done"].sum()
+        mean_return = traj["ep_return"].sum() / jnp.maximum(episodes, 1.0)
+        last_return = jnp.where(episodes > 0, mean_return, state.last_return)
+        finite = jnp.all(traj["finite"])
+        for tree in (prot.params, adv.params, metrics):
+            for leaf in jax.tree_util.tree_leaves(tree):
+                finite = finite & jnp.all(jnp.isfinite(leaf))
+        metrics.update(train_return=last_return, episodes=episodes, finite=finite)
+        new = TrainState(protagonist=prot, adversary=adv, env_state=env_state, key=key,
+                         iteration=state.iteration + 1, last_return=last_return)
+        return new, metrics
+
+    def _evaluate(self, state: TrainState, key):
+        """Clean (unperturbed) deterministic returns of the protagonist."""
+        return evaluation.episode_returns(self.clean_game, state.protagonist, state.adversary, key,
+                                          self.cfg.num_eval_envs)
+
+
+def make_train(cfg: TrainConfig) -> Trainer:
+    return Trainer(cfg)
+
+
+def seed_keys(seeds):
+    return jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+
+

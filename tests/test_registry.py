@@ -1,0 +1,373 @@
+"""Tests of the results registry: ids, run claiming, idempotence, concurrency, crash safety."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from asabench import registry as reg
+from asabench.registry import (
+    Registry,
+    RegistryError,
+    RunBusyError,
+    RunNotFoundError,
+    config_hash,
+    make_eval_id,
+    make_run_id,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+CFG = {"env": "CheetahRun", "method": "asa_ppo", "eta": 0.1, "kappa": 0.5, "lr": 3e-4, "seed": 0}
+
+
+def _claim(r: Registry, run_id: str, **over):
+    kw = dict(kind="train", task="CheetahRun", method="asa_ppo", eta=0.1, kappa=0.5, seed=0,
+              config=CFG, code_version="abc123", packages={"jax": "0.10.2"}, device="cpu",
+              num_timesteps=1000)
+    kw.update(over)
+    return r.claim_run(run_id, **kw)
+
+
+def _spec(run_id: str, i: int = 0, **over) -> dict:
+    spec = dict(run_id=run_id, attack="action", eta=0.1 * i, kappa=0.5, attacker=None,
+                mass_scale=1.0, damping_scale=1.0, episodes=4, deterministic=True, backend="mjx")
+    spec.update(over)
+    return spec
+
+
+def _set_row(root: Path, run_id: str, **cols) -> None:
+    conn = sqlite3.connect(str(root / "registry.sqlite"))
+    with conn:
+        sets = ", ".join(f"{k} = ?" for k in cols)
+        conn.execute(f"UPDATE runs SET {sets} WHERE run_id = ?", (*cols.values(), run_id))
+    conn.close()
+
+
+def _dead_pid() -> int:
+    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    pid = int(proc.stdout)
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
+    return pid
+
+
+def _child_env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+# ----------------------------------------------------------------------- ids
+
+
+def test_run_id_deterministic_and_distinct():
+    a = make_run_id("train", CFG, 0)
+    assert a == make_run_id("train", dict(reversed(list(CFG.items()))), 0)  # key order irrelevant
+    assert a.startswith("cheetahrun-asa-ppo-") and a.endswith("-s0")
+    assert all(c.isdigit() or c == "-" or "a" <= c <= "z" for c in a)
+    assert make_run_id("train", CFG, 1) != a
+    assert make_run_id("train", {**CFG, "lr": 1e-3}, 0) != a
+    assert make_run_id("attack", CFG, 0) != a
+    # seed inside the config is ignored in favour of the argument
+    assert make_run_id("train", {**CFG, "seed": 7}, 0) == a
+    # no env/method: falls back to kind
+    assert make_run_id("attack", {"x": 1}, 3).startswith("attack-attack-")
+
+
+def test_config_hash_ignores_seed():
+    h = config_hash(CFG)
+    assert len(h) == 12 and int(h, 16) >= 0
+    assert config_hash({**CFG, "seed": 99}) == h
+    assert config_hash({**CFG, "lr": 1.0}) != h
+
+
+def test_eval_id_deterministic_and_distinct():
+    s = _spec("run-a", 1)
+    e = make_eval_id(s)
+    assert e == make_eval_id(dict(s))
+    assert e == make_eval_id({**s, "note": "not part of identity"})
+    assert e == make_eval_id({**s, "eta": 0.30000000000000004 - 0.2})  # float noise tolerated
+    assert make_eval_id({**s, "kappa": 0}) == make_eval_id({**s, "kappa": 0.0})
+    for key, value in [("run_id", "run-b"), ("attack", "obs"), ("eta", 0.2), ("episodes", 8),
+                       ("deterministic", False), ("attacker", "att-1"), ("mass_scale", 1.5)]:
+        assert make_eval_id({**s, key: value}) != e, key
+    with pytest.raises(RegistryError):
+        make_eval_id({"run_id": "x"})
+
+
+def test_default_root(monkeypatch, tmp_path):
+    monkeypatch.setenv("ASABENCH_RESULTS", str(tmp_path / "elsewhere"))
+    assert reg.default_root() == (tmp_path / "elsewhere").resolve()
+    monkeypatch.delenv("ASABENCH_RESULTS")
+    monkeypatch.chdir(tmp_path)
+    assert reg.default_root() == (tmp_path / "results").resolve()
+
+
+# ---------------------------------------------------------------------- runs
+
+
+def test_layout_and_schema(tmp_path):
+    r = Registry(tmp_path / "res")
+    assert (tmp_path / "res" / "registry.sqlite").is_file()
+    assert r.runs_root == tmp_path / "res" / "runs"
+    assert r.run_dir("abc") == tmp_path / "res" / "runs" / "abc"
+    assert not r.run_dir("abc").exists()
+    conn = sqlite3.connect(str(r.db_path))
+    assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == reg.SCHEMA_VERSION
+    tables = {t for (t,) in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    assert {"runs", "curves", "evaluations"} <= tables
+    conn.close()
+    Registry(tmp_path / "res")  # reopening is harmless
+
+
+def test_claim_lifecycle(tmp_path):
+    r = Registry(tmp_path)
+    rid = make_run_id("train", CFG, 0)
+    assert _claim(r, rid) == "new"
+    run = r.get_run(rid)
+    assert run["status"] == "running" and run["pid"] == os.getpid()
+    assert run["host"] == socket.gethostname() and run["steps_done"] == 0
+    assert run["config"] == CFG and run["packages"] == {"jax": "0.10.2"}
+    assert run["config_hash"] == config_hash(CFG)
+
+    # Held by this very (live) process with a fresh heartbeat: busy.
+    with pytest.raises(RunBusyError, match=rid):
+        _claim(r, rid)
+
+    r.heartbeat(rid, 500)
+    assert r.get_run(rid)["steps_done"] == 500
+    r.complete_run(rid, 1000)
+    assert r.get_run(rid)["status"] == "completed"
+    assert _claim(r, rid) == "completed"
+    assert r.get_run(rid)["steps_done"] == 1000  # untouched by a skipped claim
+
+    # force: reset to a fresh start, reported as 'new'.
+    assert _claim(r, rid, force=True) == "new"
+    run = r.get_run(rid)
+    assert run["status"] == "running" and run["steps_done"] == 0
+
+    # failed -> resume, steps kept
+    r.heartbeat(rid, 300)
+    r.fail_run(rid, "boom")
+    assert r.get_run(rid)["message"] == "boom"
+    assert _claim(r, rid) == "resume"
+    run = r.get_run(rid)
+    assert run["status"] == "running" and run["steps_done"] == 300 and run["message"] is None
+
+
+def test_claim_config_mismatch(tmp_path):
+    r = Registry(tmp_path)
+    _claim(r, "x-run")
+    r.fail_run("x-run", "stop")
+    with pytest.raises(RegistryError, match="config hash"):
+        _claim(r, "x-run", config={**CFG, "lr": 1.0})
+    assert _claim(r, "x-run", config={**CFG, "lr": 1.0}, force=True) == "new"
+
+
+def test_stale_dead_pid_and_old_heartbeat(tmp_path):
+    r = Registry(tmp_path, stale_after=600)
+    _claim(r, "run-dead")
+    _set_row(tmp_path, "run-dead", pid=_dead_pid())
+    assert _claim(r, "run-dead") == "resume"
+    assert r.get_run("run-dead")["pid"] == os.getpid()
+
+    _claim(r, "run-old")
+    # live pid on another host, fresh heartbeat: cannot tell it is dead -> busy
+    _set_row(tmp_path, "run-old", host="some-other-host", pid=1)
+    with pytest.raises(RunBusyError):
+        _claim(r, "run-old")
+    _set_row(tmp_path, "run-old", heartbeat=time.time() - 601)
+    assert _claim(r, "run-old") == "resume"
+    assert r.get_run("run-old")["host"] == socket.gethostname()
+
+
+def test_find_runs_and_prefix_lookup(tmp_path):
+    r = Registry(tmp_path)
+    ids = []
+    for seed in range(3):
+        rid = make_run_id("train", CFG, seed)
+        ids.append(rid)
+        _claim(r, rid, seed=seed)
+    _claim(r, "attack-x-s0", kind="attack", method="action", parent=ids[0], eta=0.2, config={"a": 1})
+    assert [x["run_id"] for x in r.find_runs(kind="train")] == ids
+    assert len(r.find_runs(eta=0.1 + 1e-12)) == 3  # float tolerance
+    assert r.find_runs(eta=0.1 + 1e-6) == []
+    assert [x["run_id"] for x in r.find_runs(seed=2)] == [ids[2]]
+    assert [x["run_id"] for x in r.find_runs(parent=ids[0])] == ["attack-x-s0"]
+    r.complete_run(ids[1], 10)
+    assert [x["run_id"] for x in r.find_runs(status="completed")] == [ids[1]]
+
+    assert r.get_run("attack-x")["run_id"] == "attack-x-s0"  # unique prefix
+    with pytest.raises(RunNotFoundError) as err:
+        r.get_run("cheetahrun")  # ambiguous prefix
+    msg = str(err.value)
+    assert "\n" not in msg and "did you mean" in msg and ids[0] in msg
+
+    with pytest.raises(RunNotFoundError) as err:
+        r.get_run("nope-\nnothing")
+    msg = str(err.value)
+    assert "\n" not in msg and "nope-" in msg and "known runs:" in msg and str(tmp_path) in msg
+
+    empty = Registry(tmp_path / "empty")
+    with pytest.raises(RunNotFoundError, match="known runs: none"):
+        empty.get_run("abc")
+    with pytest.raises(RunNotFoundError):
+        empty.heartbeat("abc", 1)
+
+
+# --------------------------------------------------------------- evaluations
+
+
+def test_put_evaluation_idempotent(tmp_path):
+    r = Registry(tmp_path)
+    _claim(r, "run-a")
+    spec = _spec("run-a", 1)
+    assert not r.has_evaluation(spec)
+    e1 = r.put_evaluation({**spec, "returns": [1.0, 2.0, 3.0, 6.0], "code_version": "v1"})
+    e2 = r.put_evaluation({**spec, "returns": [1.0, 2.0, 3.0, 6.0], "code_version": "v1"})
+    assert e1 == e2 == make_eval_id(spec)
+    assert len(r.find_evaluations()) == 1
+    assert r.has_evaluation(spec)
+    assert r.has_evaluation({**spec, "eta": 0.1000000000001})
+    assert not r.has_evaluation({**spec, "episodes": 5})
+    row = r.get_evaluation(e1)
+    assert row["returns"] == [1.0, 2.0, 3.0, 6.0]
+    assert row["mean"] == pytest.approx(3.0)
+    assert row["std"] == pytest.approx(math.sqrt(3.5))
+    # copied from the run
+    assert (row["task"], row["method"], row["train_eta"], row["train_kappa"], row["seed"]) == \
+        ("CheetahRun", "asa_ppo", 0.1, 0.5, 0)
+    assert row["deterministic"] is True
+    assert r.get_evaluation("missing") is None
+    assert len(r.find_evaluations(run_id="run-a", eta=0.1)) == 1
+    assert r.find_evaluations(attack="obs") == []
+    with pytest.raises(TypeError):
+        r.find_evaluations(bogus=1)
+    with pytest.raises(RunNotFoundError):
+        r.put_evaluation({**_spec("no-such-run"), "returns": [1.0]})
+
+
+def test_frames(tmp_path):
+    r = Registry(tmp_path)
+    assert list(r.curves_frame().columns) == ["run_id", "step", "kind", "value", "task", "method",
+                                              "eta", "kappa", "seed", "parent"]
+    assert len(r.evaluations_frame()) == 0 and "returns" in r.evaluations_frame().columns
+    _claim(r, "run-a")
+    r.add_curve("run-a", "train", [(0, 1.0), (10, 2.0)])
+    r.add_curve("run-a", "train", [(10, 2.0), (20, 3.0)])  # re-written point replaced
+    r.add_curve("run-a", "eval", [(10, 5.0)])
+    assert r.get_curve("run-a", "train") == [(0, 1.0), (10, 2.0), (20, 3.0)]
+    cf = r.curves_frame()
+    assert len(cf) == 4 and set(cf["task"]) == {"CheetahRun"} and set(cf["seed"]) == {0}
+    r.put_evaluation({**_spec("run-a"), "returns": [1.0, 3.0]})
+    ef = r.evaluations_frame()
+    assert "returns_json" not in ef.columns and ef["returns"].iloc[0] == [1.0, 3.0]
+    assert ef["mean"].iloc[0] == pytest.approx(2.0)
+    rf = r.runs_frame()
+    assert list(rf["run_id"]) == ["run-a"] and rf["status"].iloc[0] == "running"
+
+
+# ------------------------------------------------------- concurrency, crashes
+
+_WRITER = textwrap.dedent(
+    """
+    import sys, time
+    from asabench.registry import Registry
+    root, tag, n, start = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+    while time.time() < start:
+        time.sleep(0.005)
+    r = Registry(root)  # concurrent first open: schema creation races too
+    for i in range(n):
+        r.put_evaluation(dict(run_id="run-" + tag, attack="action", eta=i * 1e-3, kappa=0.5,
+                              episodes=3, deterministic=True, backend="mjx", task="T",
+                              method="m", train_eta=0.0, train_kappa=0.0, seed=0,
+                              returns=[i, i + 1.0, i + 2.0]))
+        r.add_curve("run-" + tag, "train", [(i, float(i)), (i + n, -float(i))])
+    """
+)
+
+
+def test_two_concurrent_writers(tmp_path):
+    root = tmp_path / "shared"
+    start = time.time() + 1.0
+    procs = [subprocess.Popen([sys.executable, "-c", _WRITER, str(root), tag, "200", str(start)],
+                              env=_child_env(), stderr=subprocess.PIPE, text=True)
+             for tag in ("a", "b")]
+    for p in procs:
+        _, err = p.communicate(timeout=60)
+        assert p.returncode == 0, err
+    r = Registry(root)
+    assert r.integrity_check() == "ok"
+    rows = r.find_evaluations()
+    assert len(rows) == 400
+    assert len(r.find_evaluations(run_id="run-a")) == 200
+    assert len(r.curves_frame()) == 800
+    for row in rows:
+        assert row["mean"] == pytest.approx(sum(row["returns"]) / 3)
+    # the two writers really overlapped in time (otherwise this tests nothing)
+    span = {t: [x["created"] for x in rows if x["run_id"] == "run-" + t] for t in "ab"}
+    assert min(span["a"]) < max(span["b"]) and min(span["b"]) < max(span["a"])
+
+
+_LOOPER = textwrap.dedent(
+    """
+    import sys
+    from asabench.registry import Registry
+    r = Registry(sys.argv[1])
+    i = 0
+    while True:
+        r.put_evaluation(dict(run_id="victim", attack="action", eta=i * 1e-3, kappa=0.0,
+                              episodes=64, deterministic=False, backend="mjx", task="T",
+                              method="m", train_eta=0.0, train_kappa=0.0, seed=0,
+                              returns=[float(i + k) for k in range(64)]))
+        r.add_curve("victim", "eval", [(j, float(i)) for j in range(50)])
+        i += 1
+    """
+)
+
+
+def test_sigkill_mid_write(tmp_path):
+    r = Registry(tmp_path)
+    proc = subprocess.Popen([sys.executable, "-c", _LOOPER, str(tmp_path)], env=_child_env(),
+                            stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 20
+        while len(r.find_evaluations()) < 30:
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.time() < deadline, "writer made no progress"
+            time.sleep(0.02)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        proc.stderr.close()
+    r2 = Registry(tmp_path)
+    assert r2.integrity_check() == "ok"
+    rows = r2.find_evaluations()
+    assert len(rows) >= 30
+    for row in rows:
+        assert len(row["returns"]) == 64
+        assert row["mean"] == pytest.approx(sum(row["returns"]) / 64)
+    # still writable
+    r2.put_evaluation({**_spec("victim"), "returns": [1.0], "task": "T", "method": "m",
+                       "train_eta": 0.0, "train_kappa": 0.0, "seed": 0})
+
+
+def test_corrupt_registry_file(tmp_path):
+    (tmp_path / "registry.sqlite").write_bytes(b"this is not sqlite\x00\xff" * 200)
+    with pytest.raises(RegistryError) as err:
+        Registry(tmp_path)
+    msg = str(err.value)
+    assert "\n" not in msg and str(tmp_path / "registry.sqlite") in msg
