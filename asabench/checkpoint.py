@@ -1,0 +1,122 @@
+"""Checkpoints: orbax save/restore of one seed's whole training state, plus a JSON description.
+
+Layout of a run folder (see registry.py for the rest):
+
+    runs/<run_id>/checkpoints/<iteration:08d>/state/        every leaf of the TrainState (resume)
+    runs/<run_id>/checkpoints/<iteration:08d>/policy/       both players' parameters and normalisers
+    runs/<run_id>/checkpoints/<iteration:08d>/description.json
+
+`description.json` is written last (atomically), so a checkpoint folder without it is an
+incomplete write and is ignored. Leaves are stored by their tree path; zero-size arrays (MJX has
+some) are skipped, since orbax refuses them, and rebuilt from the template on restore.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+DESCRIPTION = "description.json"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing or unreadable; the message is one line."""
+
+
+def _checkpointer():
+    import orbax.checkpoint as ocp
+
+    return ocp.StandardCheckpointer()
+
+
+def _named_leaves(tree) -> dict[str, Any]:
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    out = {}
+    for i, (path, leaf) in enumerate(flat):
+        name = f"{i:04d}" + "".join(c if c.isalnum() else "_" for c in jax.tree_util.keystr(path))
+        out[name] = np.asarray(leaf)
+    return out
+
+
+def _save_tree(path: Path, tree) -> None:
+    leaves = {k: v for k, v in _named_leaves(tree).items() if v.size > 0}
+    ckptr = _checkpointer()
+    ckptr.save(path.absolute(), leaves)
+    ckptr.wait_until_finished()
+
+
+def _restore_tree(path: Path, template):
+    """Restore into the structure of `template` (arrays or ShapeDtypeStructs)."""
+    flat, treedef = jax.tree_util.tree_flatten(template)
+    names = list(_named_leaves(jax.tree_util.tree_map(lambda x: np.zeros((0,)), template)).keys())
+    wanted = {n: jax.ShapeDtypeStruct(np.shape(x), x.dtype) for n, x in zip(names, flat) if np.prod(np.shape(x)) > 0}
+    try:
+        got = _checkpointer().restore(path.absolute(), wanted)
+    except Exception as e:  # orbax raises many types; the user needs the path and the reason
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"checkpoint {path} is unreadable or does not match this config: {reason[:200]}") from None
+    leaves = [np.asarray(got[n]) if n in got else np.zeros(np.shape(x), x.dtype) for n, x in zip(names, flat)]
+    for leaf, x in zip(leaves, flat):
+        if leaf.shape != tuple(np.shape(x)):
+            raise CheckpointError(f"checkpoint {path} has a leaf of shape {leaf.shape}, expected {np.shape(x)}")
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def policy_of(state) -> dict:
+    """The part of a TrainState that a policy needs: params and normalisers of both players."""
+    return {"protagonist": {"params": state.protagonist.params, "stats": state.protagonist.stats},
+            "adversary": {"params": state.adversary.params, "stats": state.adversary.stats}}
+
+
+def save(run_dir: Path, iteration: int, state, description: dict, keep: int = 2) -> Path:
+    """Write one seed's state. Older complete checkpoints beyond `keep` are removed."""
+    root = Path(run_dir) / "checkpoints"
+    path = root / f"{iteration:08d}"
+    if path.exists():
+        shutil.rmtree(path)
+    path.mkdir(parents=True)
+    state = jax.device_get(state)
+    _save_tree(path / "state", state)
+    _save_tree(path / "policy", policy_of(state))
+    tmp = path / (DESCRIPTION + ".tmp")
+    tmp.write_text(json.dumps(description, indent=2, sort_keys=True))
+    os.replace(tmp, path / DESCRIPTION)
+    for old in complete_checkpoints(run_dir)[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    return path
+
+
+def complete_checkpoints(run_dir: Path) -> list[Path]:
+    root = Path(run_dir) / "checkpoints"
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if p.is_dir() and (p / DESCRIPTION).is_file())
+
+
+def latest(run_dir: Path) -> Path | None:
+    found = complete_checkpoints(run_dir)
+    return found[-1] if found else None
+
+
+def read_description(path: Path) -> dict:
+    f = Path(path) / DESCRIPTION
+    try:
+        return json.loads(f.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"no checkpoint description at {f}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise CheckpointError(f"checkpoint description {f} is corrupt (not JSON)") from None
+
+
+def restore_state(path: Path, template):
+    return _restore_tree(Path(path) / "state", template)
+
+
+def restore_policy(path: Path, template: dict):
+    return _restore_tree(Path(path) / "policy", template)

@@ -1,0 +1,276 @@
+"""Drives a Trainer for a group of seeds: registry rows, checkpoints, resume, curves, NaN guard.
+
+The compiled iteration runs all seeds at once; this loop only fetches each iteration's metrics
+(a handful of scalars per seed) to drive the progress bar and the divergence check.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asabench import checkpoint, provenance
+from asabench.config import TrainConfig
+from asabench.registry import Registry, make_run_id
+from asabench.trainer import Trainer, make_train
+
+
+class TrainingDiverged(RuntimeError):
+    """NaN/inf in losses, parameters or observations; the message names the iteration."""
+
+
+class RunStoppedError(RuntimeError):
+    """A run was stopped earlier and needs --resume or --force."""
+
+
+@dataclass
+class SeedRun:
+    seed: int
+    run_id: str
+    claim: str
+
+
+def run_kind(cfg: TrainConfig) -> str:
+    return "attack" if cfg.frozen_protagonist else "train"
+
+
+def run_ids(cfg: TrainConfig, seeds) -> list[str]:
+    return [make_run_id(run_kind(cfg), cfg.to_dict(), int(s)) for s in seeds]
+
+
+def description(cfg: TrainConfig, trainer: Trainer, seed: int, run_id: str, iteration: int) -> dict:
+    return {
+        "run_id": run_id, "kind": run_kind(cfg), "seed": int(seed), "iteration": int(iteration),
+        "env_steps": int(iteration) * cfg.env_steps_per_iteration,
+        "task": cfg.env, "method": cfg.method, "eta": cfg.eta, "kappa": cfg.kappa,
+        "adversary": trainer.adversary.kind, "obs_size": trainer.env.obs_size,
+        "action_size": trainer.env.action_size, "config": cfg.to_dict(), "config_hash": cfg.hash(),
+        "code_version": provenance.code_version(), "parent": cfg.frozen_protagonist or None,
+    }
+
+
+def eval_iterations(cfg: TrainConfig) -> set[int]:
+    if cfg.num_evals <= 0:
+        return set()
+    return {int(round(x)) for x in np.linspace(0, cfg.num_iterations, cfg.num_evals + 1)}
+
+
+def _stack(states):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *states)
+
+
+def _seed_slice(state, i):
+    return jax.tree_util.tree_map(lambda x: x[i], state)
+
+
+def _eval_keys(seeds, iteration):
+    return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(10_000 + int(s)), iteration) for s in seeds])
+
+
+class Progress:
+    """The rich progress bar: steps, steps/s (excluding the compiling first iteration), return."""
+
+    def __init__(self, label: str, total_steps: int, start_steps: int, enabled: bool = True):
+        self.enabled = enabled
+        self.total = total_steps
+        self._rate_start: tuple[float, int] | None = None
+        if not enabled:
+            return
+        from rich.progress import BarColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
+
+        self.bar = RichProgress(
+            TextColumn("[bold]{task.description}"), BarColumn(),
+            TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
+            TextColumn("{task.fields[rate]}"), TextColumn("return {task.fields[ret]}"),
+            TimeElapsedColumn(), transient=False)
+        self.bar.start()
+        self.task = self.bar.add_task(label, total=total_steps, completed=start_steps, rate="compiling", ret="-")
+
+    def update(self, steps: int, ret: float, eval_ret: float | None = None):
+        if not self.enabled:
+            return
+        now = time.time()
+        if self._rate_start is None:
+            self._rate_start = (now, steps)
+            rate = "…"
+        else:
+            t0, s0 = self._rate_start
+            rate = f"{(steps - s0) / max(now - t0, 1e-9):,.0f} steps/s"
+        text = "-" if not np.isfinite(ret) else f"{ret:.1f}"
+        if eval_ret is not None:
+            text += f" (eval {eval_ret:.1f})"
+        self.bar.update(self.task, completed=steps, rate=rate, ret=text)
+
+    def close(self):
+        if self.enabled:
+            self.bar.stop()
+
+
+def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, force: bool) -> list[SeedRun]:
+    runs = []
+    for seed, run_id in zip(seeds, run_ids(cfg, seeds)):
+        claim = registry.claim_run(
+            run_id, kind=run_kind(cfg), task=cfg.env, method=cfg.method, eta=cfg.eta, kappa=cfg.kappa,
+            seed=int(seed), config=cfg.to_dict(), code_version=provenance.code_version(),
+            packages=provenance.package_versions(), device=provenance.device_description(),
+            num_timesteps=cfg.num_iterations * cfg.env_steps_per_iteration,
+            parent=cfg.frozen_protagonist or None, force=force)
+        run_dir = registry.run_dir(run_id)
+        if claim == "new" and force and (run_dir / "checkpoints").exists():
+            shutil.rmtree(run_dir / "checkpoints")
+        if claim == "resume" and not resume and checkpoint.latest(run_dir) is not None:
+            registry.fail_run(run_id, "stopped; waiting for --resume")
+            for r in runs:
+                registry.fail_run(r.run_id, "not started: another seed of the group needs --resume")
+            raise RunStoppedError(f"run {run_id} was stopped part-way; pass --resume to continue it or --force to restart it")
+        runs.append(SeedRun(int(seed), run_id, claim))
+    return runs
+
+
+def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, force: bool = False,
+          progress: bool = True, victim_policy: Callable | None = None, log=print) -> list[str]:
+    """Train (or continue) one run per seed, all seeds in one vmapped program. Returns run ids.
+
+    `victim_policy(template) -> policy` supplies a frozen protagonist (attacker training).
+    """
+    runs = claim_seeds(registry, cfg, seeds, resume=resume, force=force)
+    todo = [r for r in runs if r.claim != "completed"]
+    for r in runs:
+        if r.claim == "completed":
+            log(f"{r.run_id}: already completed, reusing (pass --force to retrain)")
+    if not todo:
+        return [r.run_id for r in runs]
+    try:
+        _train_group(cfg, todo, registry, progress=progress, victim_policy=victim_policy, log=log)
+    except BaseException as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        for r in todo:
+            try:
+                if registry.get_run(r.run_id)["status"] == "running":
+                    registry.fail_run(r.run_id, msg[:500])
+            except Exception:  # the registry itself may be what failed
+                pass
+        raise
+    return [r.run_id for r in runs]
+
+
+def _initial_state(trainer: Trainer, todo: list[SeedRun], registry: Registry, victim_policy):
+    """Fresh or restored per-seed states, stacked; all seeds restart from a common iteration."""
+    key0 = jax.random.PRNGKey(0)
+    template = jax.eval_shape(trainer.init, key0)
+    latest = {r.run_id: checkpoint.complete_checkpoints(registry.run_dir(r.run_id)) for r in todo}
+    common = None
+    if all(latest[r.run_id] for r in todo):
+        sets = [{int(p.name) for p in latest[r.run_id]} for r in todo]
+        shared = set.intersection(*sets)
+        common = max(shared) if shared else None
+    if common is not None:
+        states = [checkpoint.restore_state(registry.run_dir(r.run_id) / "checkpoints" / f"{common:08d}", template)
+                  for r in todo]
+        return _stack(states), common
+    state = trainer.init_seeds(jnp.stack([jax.random.PRNGKey(r.seed) for r in todo]))
+    if victim_policy is not None:
+        policy = victim_policy(checkpoint.policy_of(template))
+        prot = state.protagonist
+        n = len(todo)
+        tile = lambda x: jnp.broadcast_to(jnp.asarray(x), (n,) + np.shape(x))  # noqa: E731
+        state = state.replace(protagonist=prot.replace(
+            params=jax.tree_util.tree_map(tile, policy["protagonist"]["params"]),
+            stats=jax.tree_util.tree_map(tile, policy["protagonist"]["stats"])))
+    return state, 0
+
+
+def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, progress: bool, victim_policy, log):
+    jax.config.update("jax_default_matmul_precision", cfg.matmul_precision)
+    trainer = make_train(cfg)
+    seeds = [r.seed for r in todo]
+    state, start = _initial_state(trainer, todo, registry, victim_policy)
+    per_iter = cfg.env_steps_per_iteration
+    evals = eval_iterations(cfg)
+    label = f"{cfg.env} {cfg.method}" + (f" eta={cfg.eta:g} kappa={cfg.kappa:g}" if cfg.eta or cfg.kappa else "")
+    label += f" seeds {','.join(map(str, seeds))}"
+    if start:
+        log(f"resuming {len(todo)} run(s) from iteration {start}/{cfg.num_iterations}")
+    bar = Progress(label, cfg.num_iterations * per_iter, start * per_iter, enabled=progress)
+    pending: dict[str, list[tuple[int, float]]] = {r.run_id: [] for r in todo}
+    last_eval = None
+    try:
+        for it in range(start, cfg.num_iterations):
+            if it in evals:
+                last_eval = _evaluate(trainer, state, todo, registry, seeds, it, per_iter)
+            state, metrics = trainer.iterate(state, trainer.phase(it))
+            m = jax.device_get(metrics)
+            if not np.all(m["finite"]):
+                bad = [todo[i].run_id for i in np.flatnonzero(~np.asarray(m["finite"]))]
+                raise TrainingDiverged(
+                    f"non-finite loss, parameter or observation at iteration {it + 1} in {', '.join(bad)}; "
+                    "the last good checkpoint is kept")
+            steps = (it + 1) * per_iter
+            for i, r in enumerate(todo):
+                ret = float(m["train_return"][i])
+                if np.isfinite(ret):
+                    pending[r.run_id].append((steps, ret))
+            bar.update(steps, float(np.nanmean(m["train_return"])) if np.any(np.isfinite(m["train_return"])) else float("nan"),
+                       last_eval)
+            done = it + 1 == cfg.num_iterations
+            if done or (it + 1) % cfg.checkpoint_every == 0:
+                if done and cfg.num_iterations in evals:
+                    last_eval = _evaluate(trainer, state, todo, registry, seeds, it + 1, per_iter)
+                _checkpoint(cfg, trainer, state, todo, registry, it + 1, pending)
+    finally:
+        bar.close()
+    for r in todo:
+        registry.complete_run(r.run_id, cfg.num_iterations * per_iter)
+    log(f"completed {len(todo)} run(s): {', '.join(r.run_id for r in todo)}"
+        + (f"; final clean eval return {last_eval:.1f} (mean over seeds)" if last_eval is not None else ""))
+
+
+def _evaluate(trainer, state, todo, registry, seeds, it, per_iter) -> float:
+    returns = np.asarray(jax.device_get(trainer.evaluate(state, _eval_keys(seeds, it))))
+    for i, r in enumerate(todo):
+        registry.add_curve(r.run_id, "eval", [(it * per_iter, float(returns[i].mean()))])
+    return float(returns.mean())
+
+
+def _checkpoint(cfg, trainer, state, todo, registry, iteration, pending):
+    host = jax.device_get(state)
+    for i, r in enumerate(todo):
+        checkpoint.save(registry.run_dir(r.run_id), iteration, _seed_slice(host, i),
+                        description(cfg, trainer, r.seed, r.run_id, iteration))
+        if pending[r.run_id]:
+            registry.add_curve(r.run_id, "train", pending[r.run_id])
+            pending[r.run_id] = []
+        registry.heartbeat(r.run_id, iteration * cfg.env_steps_per_iteration)
+
+
+def load_policy(registry: Registry, run_id: str):
+    """(config, trainer-free policy dict, description) of a run's latest checkpoint."""
+    from asabench import config as config_mod
+    from asabench.networks import Adversary, Protagonist
+    from asabench.normalizer import init_stats
+    from asabench.methods import get_method
+
+    run = registry.get_run(run_id)
+    path = checkpoint.latest(registry.run_dir(run["run_id"]))
+    if path is None:
+        raise checkpoint.CheckpointError(f"run {run['run_id']} has no complete checkpoint in {registry.run_dir(run['run_id'])}")
+    desc = checkpoint.read_description(path)
+    cfg = config_mod.from_dict(desc["config"])
+    d_s, d_a = desc["obs_size"], desc["action_size"]
+    prot = Protagonist(d_s, d_a, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
+    adv = Adversary(get_method(cfg.method).adversary, d_s, d_a, cfg.adversary_hidden_layer_sizes,
+                    cfg.value_hidden_layer_sizes)
+    key = jax.random.PRNGKey(0)
+    template = {
+        "protagonist": {"params": jax.eval_shape(prot.init, key), "stats": jax.eval_shape(lambda: init_stats(d_s))},
+        "adversary": {"params": jax.eval_shape(adv.init, key), "stats": jax.eval_shape(lambda: init_stats(d_s))},
+    }
+    policy = checkpoint.restore_policy(path, template)
+    return cfg, policy, desc
+
