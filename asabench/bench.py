@@ -73,7 +73,7 @@ EFFORT: dict[str, dict[str, Any]] = {
 }
 
 COLUMNS = ["task", "row", "part", "method", "seeds", "num_envs", "env_steps_per_s", "compile_s",
-           "lower_s", "first_call_s", "measured_s", "iterations", "env_steps", "peak_mem_mib",
+           "first_call_s", "measured_s", "iterations", "env_steps", "peak_mem_mib",
            "program_mem_mib", "cache", "vs_brax", "vs_ppo", "vs_floor", "vs_1seed", "notes", "error"]
 
 
@@ -137,16 +137,67 @@ def _program_mib(compiled) -> float:
         return float("nan")
 
 
-def _cache_entries(cache_dir: Path | None) -> int:
-    if cache_dir is None or not cache_dir.is_dir():
-        return -1
-    return sum(1 for e in os.scandir(cache_dir) if e.is_file())
+class CompileMonitor:
+    """Collects JAX's compile events (jax.monitoring) while active.
 
+    backend_s: XLA compile seconds (summed over programs; not nested, unlike trace events);
+    hits / requests: persistent-cache hits and lookups. `cache` is 'hit' when every lookup hit,
+    'miss' when none did, 'mixed' otherwise, '' when the persistent cache was not consulted.
+    """
 
-def _cache_state(before: int, after: int) -> str:
-    if before < 0 or after < 0:
-        return ""
-    return "miss" if after > before else "hit"
+    BACKEND = "/jax/core/compile/backend_compile_duration"
+
+    def __init__(self):
+        self.backend_s = 0.0
+        self.programs = 0
+        self.hits = 0
+        self.requests = 0
+        self.saved_s = 0.0
+
+    def _duration(self, event, duration, **kw):
+        if event == self.BACKEND:
+            self.backend_s += duration
+            self.programs += 1
+        elif event == "/jax/compilation_cache/compile_time_saved_sec":
+            self.saved_s += duration
+
+    def _event(self, event, **kw):
+        if event == "/jax/compilation_cache/cache_hits":
+            self.hits += 1
+        elif event == "/jax/compilation_cache/compile_requests_use_cache":
+            self.requests += 1
+
+    def __enter__(self):
+        import jax.monitoring as mon
+
+        mon.register_event_duration_secs_listener(self._duration)
+        mon.register_event_listener(self._event)
+        return self
+
+    def __exit__(self, *exc):
+        import jax.monitoring as mon
+
+        with contextlib.suppress(Exception):
+            mon.unregister_event_duration_listener(self._duration)
+        with contextlib.suppress(Exception):
+            mon.unregister_event_listener(self._event)
+        return False
+
+    @property
+    def cache(self) -> str:
+        if self.requests == 0:
+            return ""
+        if self.hits == self.requests:
+            return "hit"
+        return "miss" if self.hits == 0 else f"mixed {self.hits}/{self.requests}"
+
+    def describe(self) -> str:
+        out = f"XLA compile {self.backend_s:.1f}s over {self.programs} program(s)"
+        if self.requests:
+            out += f"; persistent cache {self.hits}/{self.requests} hits"
+            if self.saved_s:
+                out += f" (saved {self.saved_s:.1f}s)"
+        return out
 
 
 def enable_compilation_cache(cache_dir: str | Path | None) -> Path | None:
@@ -246,12 +297,13 @@ def measure_floor(task: str, cfg, effort: dict[str, Any]) -> dict[str, Any]:
 
     reset = jax.jit(jax.vmap(env.reset))
     keys = jax.random.split(jax.random.PRNGKey(0), n)
-    t0 = time.perf_counter()
-    reset_c = reset.lower(keys).compile()
-    state = _block(reset_c(keys))
-    t1 = time.perf_counter()
-    roll_c = jax.jit(rollout, donate_argnums=0).lower(state, jax.random.PRNGKey(1)).compile()
-    t2 = time.perf_counter()
+    with CompileMonitor() as mon:
+        t0 = time.perf_counter()
+        reset_c = reset.lower(keys).compile()
+        state = _block(reset_c(keys))
+        t1 = time.perf_counter()
+        roll_c = jax.jit(rollout, donate_argnums=0).lower(state, jax.random.PRNGKey(1)).compile()
+        t2 = time.perf_counter()
     t = time.perf_counter()
     state = _block(roll_c(state, jax.random.PRNGKey(2)))
     first = time.perf_counter() - t
@@ -260,8 +312,8 @@ def measure_floor(task: str, cfg, effort: dict[str, Any]) -> dict[str, Any]:
     steps = n * length * len(times)
     return {"env_steps_per_s": steps / sum(times), "compile_s": t2 - t0, "lower_s": float("nan"),
             "first_call_s": first, "measured_s": sum(times), "iterations": len(times), "env_steps": steps,
-            "peak_mem_mib": _peak_mib(), "program_mem_mib": _program_mib(roll_c),
-            "notes": f"scan {length} steps; reset+scan compile (reset {t1 - t0:.1f}s)"}
+            "peak_mem_mib": _peak_mib(), "program_mem_mib": _program_mib(roll_c), "cache": mon.cache,
+            "notes": f"scan of {length} steps; compile = reset ({t1 - t0:.1f}s) + scan; {mon.describe()}"}
 
 
 def measure_brax(task: str, cfg, effort: dict[str, Any]) -> dict[str, Any]:
@@ -291,7 +343,7 @@ def measure_brax(task: str, cfg, effort: dict[str, Any]) -> dict[str, Any]:
         value_hidden_layer_sizes=tuple(cfg.value_hidden_layer_sizes),
         activation=nn.tanh)
     t0 = time.perf_counter()
-    with brax_jax_shim():
+    with brax_jax_shim(), CompileMonitor() as mon:
         ppo_train.train(
             environment=env, num_timesteps=num_timesteps, wrap_env_fn=wrapper.wrap_for_brax_training,
             num_envs=cfg.num_envs, episode_length=cfg.episode_length, action_repeat=cfg.action_repeat,
@@ -309,11 +361,13 @@ def measure_brax(task: str, cfg, effort: dict[str, Any]) -> dict[str, Any]:
     steady = (t_last - t_first) / (len(calls) - 1)
     compile_est = (t_first - t0) - steady
     return {"env_steps_per_s": (s_last - s_first) / (t_last - t_first),
-            "compile_s": compile_est, "lower_s": float("nan"), "first_call_s": t_first - t0,
+            "compile_s": compile_est, "first_call_s": t_first - t0,
             "measured_s": t_last - t_first, "iterations": (len(calls) - 1) * per_epoch,
             "env_steps": s_last - s_first, "peak_mem_mib": _peak_mib(), "program_mem_mib": float("nan"),
-            "notes": (f"brax training/sps last epoch {sps_last:,.0f}; compile = time to first epoch "
-                      f"minus one steady epoch; {per_epoch} training step(s)/epoch, total {total:.1f}s")}
+            "cache": mon.cache,
+            "notes": (f"brax's own training/sps of the last epoch {sps_last:,.0f}; compile = time to the "
+                      f"first progress call minus one steady epoch; {mon.describe()}; "
+                      f"{per_epoch} training step(s)/epoch, {epochs} epochs, total {total:.1f}s")}
 
 
 class _Programs:
@@ -331,38 +385,36 @@ class _Programs:
         return self.trainers[key]
 
 
-def measure_ours(programs: _Programs, cfg, seeds: int, effort: dict[str, Any],
-                 cache_dir: Path | None) -> dict[str, Any]:
-    """Compile time, steady env steps/s and memory of `Trainer.iterate` for `seeds` vmapped seeds."""
+def measure_ours(programs: _Programs, cfg, seeds: int, effort: dict[str, Any]) -> dict[str, Any]:
+    """Compile time, steady env steps/s and memory of `Trainer.iterate` for `seeds` vmapped seeds.
+
+    compile_s is the first call's wall time (trace, lower, XLA compile or cache load, and one
+    execution) minus the median steady iteration: the cost a training run pays once.
+    """
     from asabench.trainer import seed_keys
 
     trainer = programs.trainer(cfg)
     state = _block(trainer.init_seeds(seed_keys(range(seeds))))
-    before = _cache_entries(cache_dir)
-    t0 = time.perf_counter()
-    lowered = trainer.iterate.lower(state, trainer.phase(0))
-    t1 = time.perf_counter()
-    compiled = lowered.compile()
-    t2 = time.perf_counter()
-    cache = _cache_state(before, _cache_entries(cache_dir))
-    t = time.perf_counter()
-    state, _ = _block(compiled(state, trainer.phase(0)))
-    first = time.perf_counter() - t
+    with CompileMonitor() as mon:
+        t = time.perf_counter()
+        state, _ = _block(trainer.iterate(state, trainer.phase(0)))
+        first = time.perf_counter() - t
 
     def step(s, i):
-        return compiled(s, trainer.phase(i))[0]
+        return trainer.iterate(s, trainer.phase(i))[0]
 
     state, times = _timed_loop(step, state, effort["min_iters"], effort["min_seconds"], effort["max_iters"], start=1)
     steps = cfg.env_steps_per_iteration * seeds * len(times)
     del state
-    return {"env_steps_per_s": steps / sum(times), "compile_s": t2 - t0, "lower_s": t1 - t0,
+    per_iter = float(np.median(times))
+    return {"env_steps_per_s": steps / sum(times), "compile_s": first - per_iter, "lower_s": float("nan"),
             "first_call_s": first, "measured_s": sum(times), "iterations": len(times), "env_steps": steps,
-            "peak_mem_mib": _peak_mib(), "program_mem_mib": _program_mib(compiled), "cache": cache,
-            "notes": f"eta={cfg.eta} kappa={cfg.kappa}; {cfg.env_steps_per_iteration:,} env steps/iteration/seed"}
+            "peak_mem_mib": _peak_mib(), "program_mem_mib": float("nan"), "cache": mon.cache,
+            "notes": (f"eta={cfg.eta} kappa={cfg.kappa}; {cfg.env_steps_per_iteration:,} env steps/iteration/seed; "
+                      f"{per_iter:.3f}s/iteration; {mon.describe()}")}
 
 
-def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, seeds: int,
-                      cache_dir: Path | None) -> dict[str, Any]:
+def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, seeds: int) -> dict[str, Any]:
     """Figure-4-like grid: grid_size^2 (eta, kappa) cells x seeds x episodes in one program."""
     import jax
     import jax.numpy as jnp
@@ -382,10 +434,10 @@ def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, s
 
     over_seeds = jax.vmap(cell, in_axes=(0, 0, None, None))
     grid = jax.jit(jax.vmap(over_seeds, in_axes=(None, None, 0, 0)))
-    before = _cache_entries(cache_dir)
-    t0 = time.perf_counter()
-    compiled = grid.lower(states, keys, etas, kappas).compile()
-    t1 = time.perf_counter()
+    with CompileMonitor() as mon:
+        t0 = time.perf_counter()
+        compiled = grid.lower(states, keys, etas, kappas).compile()
+        t1 = time.perf_counter()
     out = np.asarray(_block(compiled(states, keys, etas, kappas)))
     t2 = time.perf_counter()
     _block(compiled(states, jax.random.split(jax.random.PRNGKey(8), seeds), etas, kappas))
@@ -396,17 +448,17 @@ def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, s
     return {"env_steps_per_s": steps / (t3 - t2), "compile_s": t1 - t0, "lower_s": float("nan"),
             "first_call_s": t2 - t0, "measured_s": t3 - t2, "iterations": 1, "env_steps": steps,
             "peak_mem_mib": _peak_mib(), "program_mem_mib": _program_mib(compiled),
-            "cache": _cache_state(before, _cache_entries(cache_dir)),
+            "cache": mon.cache,
             "notes": (f"{grid_size}x{grid_size} budgets x {seeds} seeds x {episodes} episodes x "
                       f"{trainer.env.episode_steps} agent steps; wall incl. compile {t2 - t0:.1f}s, "
                       f"excl. compile {t3 - t2:.1f}s")}
 
 
 def probe_compile(task: str, method: str, scale: str, seeds: int, cache_dir: str | None,
-                  overrides: dict[str, Any] | None = None) -> dict[str, float]:
+                  overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Build one `iterate` program from nothing (the body of the `probe` subprocess)."""
     t_start = time.perf_counter()
-    cache = enable_compilation_cache(cache_dir)
+    enable_compilation_cache(cache_dir)
     from asabench.trainer import make_train, seed_keys
 
     cfg = bench_config(task, method, scale, overrides)
@@ -414,14 +466,14 @@ def probe_compile(task: str, method: str, scale: str, seeds: int, cache_dir: str
     trainer = make_train(cfg)
     state = _block(trainer.init_seeds(seed_keys(range(seeds))))
     t_ready = time.perf_counter()
-    before = _cache_entries(cache)
-    t0 = time.perf_counter()
-    lowered = trainer.iterate.lower(state, trainer.phase(0))
-    t1 = time.perf_counter()
-    lowered.compile()
+    with CompileMonitor() as mon:
+        t0 = time.perf_counter()
+        state, _ = _block(trainer.iterate(state, trainer.phase(0)))
+        t1 = time.perf_counter()
+    state, _ = _block(trainer.iterate(state, trainer.phase(1)))
     t2 = time.perf_counter()
-    return {"lower_s": t1 - t0, "compile_s": t2 - t0, "xla_compile_s": t2 - t1,
-            "setup_s": t_ready - t_start, "cache": _cache_state(before, _cache_entries(cache))}
+    return {"compile_s": (t1 - t0) - (t2 - t1), "first_call_s": t1 - t0, "xla_compile_s": mon.backend_s,
+            "setup_s": t_ready - t_start, "cache": mon.cache, "describe": mon.describe()}
 
 
 def measure_cache_probe(task: str, method: str, scale: str, cache_dir: Path | None,
@@ -445,10 +497,10 @@ def measure_cache_probe(task: str, method: str, scale: str, cache_dir: Path | No
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
         raise RuntimeError(f"probe exited {proc.returncode}: {' | '.join(tail)}")
     r = json.loads(lines[-1][len("PROBE "):])
-    return {"compile_s": r["compile_s"], "lower_s": r["lower_s"], "first_call_s": float("nan"),
+    return {"compile_s": r["compile_s"], "first_call_s": r["first_call_s"],
             "measured_s": wall, "cache": r["cache"],
-            "notes": (f"fresh process, same cache dir: trace+lower {r['lower_s']:.1f}s, XLA "
-                      f"{r['xla_compile_s']:.1f}s; process wall {wall:.1f}s")}
+            "notes": (f"fresh process, same cache dir; {r['describe']}; process wall {wall:.1f}s "
+                      f"(setup {r['setup_s']:.1f}s)")}
 
 
 # -- the harness ---------------------------------------------------------------------------------
@@ -734,7 +786,7 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
             try:
                 base_cfg = bench_config(task, "ppo", scale, overrides)
             except Exception as e:  # noqa: BLE001
-                record(task, "config", "config", "", 1, np.nan, lambda e=e: (_ for _ in ()).throw(e))
+                record(task, "config", "config", "", 1, np.nan, lambda e=e: _raise(e))
                 continue
             _set_precision(base_cfg)
             n = base_cfg.num_envs
@@ -752,7 +804,7 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
             for i, m in enumerate(order):
                 if "ours" in wanted:
                     record(task, f"ours {m}", "ours", m, 1, n,
-                           lambda m=m: measure_ours(programs, cfg_of(m), 1, eff, cache_path))
+                           lambda m=m: measure_ours(programs, cfg_of(m), 1, eff))
                 if i == 0 and "brax" in wanted:
                     record(task, "brax ppo", "brax", "ppo", 1, n, lambda: measure_brax(task, base_cfg, eff))
             if "seeds" in wanted:
@@ -761,13 +813,13 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
                         if k == 1 and "ours" in wanted and m in methods:
                             continue  # the `ours` row is the same program
                         record(task, f"{m} x{k} seeds", "seeds", m, k, n,
-                               lambda m=m, k=k: measure_ours(programs, cfg_of(m), k, eff, cache_path))
+                               lambda m=m, k=k: measure_ours(programs, cfg_of(m), k, eff))
             if "eval" in wanted:
                 em = "asa" if "asa" in methods or not methods else methods[0]
                 record(task, f"eval grid {grid_size}x{grid_size} ({em})", "eval", em, grid_seeds,
                        grid_size**2 * grid_seeds * grid_episodes,
                        lambda em=em: measure_eval_grid(programs, cfg_of(em), grid_size, grid_episodes,
-                                                       grid_seeds, cache_path))
+                                                       grid_seeds))
             if "cache" in wanted:
                 record(task, f"cache hit: {cache_method} iterate", "cache", cache_method, 1, n,
                        lambda: measure_cache_probe(task, cache_method, scale, cache_path, overrides))
@@ -777,9 +829,14 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
 
     df = snapshot()
     _write(df, header, md_path, csv_path)
+    df.attrs["md_path"], df.attrs["csv_path"] = str(md_path), str(csv_path)
     log(markdown_table(df))
     log(f"wrote {md_path} and {csv_path}")
     return df
+
+
+def _raise(e: BaseException):
+    raise e
 
 
 def _split(text: str | Sequence[str] | None) -> list[str]:
@@ -812,17 +869,13 @@ def bench_command(tasks: str | Sequence[str] = ",".join(PAPER_TASKS),
 
     if cache_dir is not None and str(cache_dir).strip().lower() in ("", "none", "off"):
         cache_dir = None
-    run_bench(_split(tasks), _split(methods), scale, Path(out_dir),
+    df = run_bench(_split(tasks), _split(methods), scale, Path(out_dir),
               seeds_list=[int(s) for s in _split(seeds if isinstance(seeds, str) else [str(s) for s in seeds])],
               log=log, parts=_split(parts), seeds_methods=_split(seeds_methods), cache_dir=cache_dir,
               grid_size=grid_size, grid_episodes=grid_episodes, grid_seeds=grid_seeds,
               overrides=parse_overrides(list(overrides or [])), tag=tag, deadline_s=deadline_s,
               command_line=command_line)
-    import jax
-
-    card, _ = _device()
-    name = f"{_dt.date.today().isoformat()}-{_slug(card)}" + (f"-{_slug(tag)}" if tag else "")
-    return Path(out_dir) / f"{name}.md"
+    return Path(df.attrs["md_path"])
 
 
 def main(argv: Sequence[str] | None = None) -> int:

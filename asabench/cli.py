@@ -96,6 +96,7 @@ def train(
     resume: bool = typer.Option(False, help="Continue a stopped run from its last checkpoint."),
     force: bool = typer.Option(False, help="Retrain even if the run is already completed."),
     progress: bool = typer.Option(True, help="Show the progress bar."),
+    time_limit: Optional[float] = typer.Option(None, help="Pause cleanly at a checkpoint after this many minutes; continue later with --resume."),
 ):
     """Train a protagonist (and its adversary) for one method, task and budget, per seed."""
     from asabench import config as config_mod
@@ -113,7 +114,10 @@ def train(
     setup_jax()
     console.print(f"training {cfg.env} / {cfg.method} for {cfg.num_iterations} iterations "
                   f"({cfg.num_iterations * cfg.env_steps_per_iteration:,} env steps), seeds {seed_list}, registry {reg.root}")
-    ids = runner.train(cfg, seed_list, reg, resume=resume, force=force, progress=progress, log=console.print)
+    if time_limit is not None and time_limit <= 0:
+        raise config_mod.ConfigError(f"--time-limit must be positive minutes (got {time_limit:g})")
+    ids = runner.train(cfg, seed_list, reg, resume=resume, force=force, progress=progress, log=console.print,
+                       time_limit_s=None if time_limit is None else 60 * time_limit)
     for run_id in ids:
         console.print(f"  {run_id}  ->  {reg.run_dir(run_id)}")
 

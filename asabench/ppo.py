@@ -84,7 +84,7 @@ def update(player: PlayerState, data: dict, key, *, optimizer, loss_fn: Callable
         grads, metrics = grad_fn(params, flat)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
-        metrics["grad_norm"] = optax.global_norm(grads)
+        metrics["grad_norm"] = optax.tree.norm(grads)
         return (params, opt_state), metrics
 
     def epoch(carry, k):

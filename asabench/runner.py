@@ -29,6 +29,9 @@ class RunStoppedError(RuntimeError):
     """A run was stopped earlier and needs --resume or --force."""
 
 
+PAUSED = "paused at a checkpoint; continue with --resume"
+
+
 @dataclass
 class SeedRun:
     seed: int
@@ -134,10 +137,13 @@ def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, fo
 
 
 def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, force: bool = False,
-          progress: bool = True, victim_policy: Callable | None = None, log=print) -> list[str]:
+          progress: bool = True, victim_policy: Callable | None = None, time_limit_s: float | None = None,
+          max_iterations: int | None = None, log=print) -> list[str]:
     """Train (or continue) one run per seed, all seeds in one vmapped program. Returns run ids.
 
     `victim_policy(template) -> policy` supplies a frozen protagonist (attacker training).
+    `time_limit_s` / `max_iterations` pause the runs cleanly at a checkpoint (status 'failed' with
+    a 'paused' message, resumable), so a long run can span several short sessions.
     """
     runs = claim_seeds(registry, cfg, seeds, resume=resume, force=force)
     todo = [r for r in runs if r.claim != "completed"]
@@ -147,7 +153,9 @@ def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, 
     if not todo:
         return [r.run_id for r in runs]
     try:
-        _train_group(cfg, todo, registry, progress=progress, victim_policy=victim_policy, log=log)
+        _train_group(cfg, todo, registry, progress=progress, victim_policy=victim_policy, log=log,
+                     deadline=None if time_limit_s is None else time.time() + time_limit_s,
+                     max_iterations=max_iterations)
     except BaseException as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         for r in todo:
@@ -186,7 +194,8 @@ def _initial_state(trainer: Trainer, todo: list[SeedRun], registry: Registry, vi
     return state, 0
 
 
-def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, progress: bool, victim_policy, log):
+def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, progress: bool, victim_policy, log,
+                 deadline: float | None = None, max_iterations: int | None = None):
     jax.config.update("jax_default_matmul_precision", cfg.matmul_precision)
     trainer = make_train(cfg)
     seeds = [r.seed for r in todo]
@@ -200,8 +209,15 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
     bar = Progress(label, cfg.num_iterations * per_iter, start * per_iter, enabled=progress)
     pending: dict[str, list[tuple[int, float]]] = {r.run_id: [] for r in todo}
     last_eval = None
+    paused_at = None
     try:
         for it in range(start, cfg.num_iterations):
+            if it > start and ((deadline is not None and time.time() > deadline)
+                               or (max_iterations is not None and it - start >= max_iterations)):
+                if (it % cfg.checkpoint_every) != 0:
+                    _checkpoint(cfg, trainer, state, todo, registry, it, pending)
+                paused_at = it
+                break
             if it in evals:
                 last_eval = _evaluate(trainer, state, todo, registry, seeds, it, per_iter)
             state, metrics = trainer.iterate(state, trainer.phase(it))
@@ -225,6 +241,11 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
                 _checkpoint(cfg, trainer, state, todo, registry, it + 1, pending)
     finally:
         bar.close()
+    if paused_at is not None:
+        for r in todo:
+            registry.fail_run(r.run_id, PAUSED)
+        log(f"paused {len(todo)} run(s) at iteration {paused_at}/{cfg.num_iterations}; continue with --resume")
+        return
     for r in todo:
         registry.complete_run(r.run_id, cfg.num_iterations * per_iter)
     log(f"completed {len(todo)} run(s): {', '.join(r.run_id for r in todo)}"

@@ -11,6 +11,10 @@ parameters are fixed, and the other way round. The phase is an argument of the c
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import warnings
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -25,6 +29,9 @@ from asabench.ppo import PlayerState
 from asabench.rollout import Game, unroll
 
 PROTAGONIST, ADVERSARY = 0, 1
+
+# CPU backends cannot donate buffers; the donation still pays on GPU, so only silence the notice.
+warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
 
 
 @struct.dataclass
@@ -59,9 +66,18 @@ class Trainer:
         self.optimizer = ppo.make_optimizer(cfg.learning_rate, cfg.max_grad_norm)
         self.protagonist_learns = not cfg.frozen_protagonist
         self.adversary_learns = self.adversary.learned
-        self.iterate = jax.jit(jax.vmap(self._iteration, in_axes=(0, None)), donate_argnums=0)
+        # Budgets are inputs, not constants, so every budget of a method shares one program.
+        self._iterate = jax.jit(jax.vmap(self._iteration, in_axes=(0, None, None, None)), donate_argnums=0)
         self.evaluate = jax.jit(jax.vmap(self._evaluate))
         self.init_seeds = jax.jit(jax.vmap(self.init))
+
+    def iterate(self, state: TrainState, phase: int):
+        """One training iteration for every seed: -> (state, metrics). Donates `state`."""
+        return self._iterate(state, jnp.int32(phase), jnp.float32(self.cfg.eta), jnp.float32(self.cfg.kappa))
+
+    def compiled_programs(self) -> int:
+        """How many iteration programs have been compiled (1 after any number of iterations)."""
+        return self._iterate._cache_size()
 
     # -- schedule ----------------------------------------------------------------------------
     def phase(self, iteration: int) -> int:
@@ -124,14 +140,15 @@ class Trainer:
         skip = lambda p: (p, _tmap(lambda s: jnp.zeros(s.shape, s.dtype), out_shape[1]))  # noqa: E731
         return jax.lax.cond(pred, fn, skip, player)
 
-    def _iteration(self, state: TrainState, phase):
+    def _iteration(self, state: TrainState, phase, eta, kappa):
         cfg = self.cfg
+        game = dataclasses.replace(self.game, eta=eta, kappa=kappa)
         key, k_reset, k_roll, k_p, k_a = jax.random.split(state.key, 5)
         first_state = jax.vmap(self.env.reset)(jax.random.split(k_reset, cfg.num_envs))
         prot, adv = state.protagonist, state.adversary
 
         def one(env_state, k):
-            env_state, traj, boot = unroll(self.game, prot, adv, env_state, first_state, k, cfg.unroll_length)
+            env_state, traj, boot = unroll(game, prot, adv, env_state, first_state, k, cfg.unroll_length)
             return env_state, (traj, boot)
 
         env_state, (traj, boot) = jax.lax.scan(one, state.env_state, jax.random.split(k_roll, cfg.num_unrolls))
@@ -167,8 +184,28 @@ class Trainer:
                                           self.cfg.num_eval_envs)
 
 
+# Fields that do not change the compiled programs: runs differing only in these share a Trainer.
+_RUNTIME_FIELDS = {"eta": 0.0, "kappa": 0.0, "num_timesteps": 1, "num_evals": 0, "checkpoint_every": 1}
+
+
 def make_train(cfg: TrainConfig) -> Trainer:
-    return Trainer(cfg)
+    """A Trainer for `cfg`, reusing the compiled programs of any earlier config of the same shape."""
+    shape = dataclasses.replace(cfg, frozen_protagonist="frozen" if cfg.frozen_protagonist else "",
+                                **_RUNTIME_FIELDS)
+    return _bind(_trainer_for_shape(shape), cfg)
+
+
+@functools.lru_cache(maxsize=32)
+def _trainer_for_shape(shape: TrainConfig) -> Trainer:
+    return Trainer(shape)
+
+
+def _bind(base: Trainer, cfg: TrainConfig) -> Trainer:
+    """A shallow copy of `base` that sees `cfg` (its budgets and schedule) but shares the programs."""
+    bound = object.__new__(Trainer)
+    bound.__dict__.update(base.__dict__)
+    bound.cfg = cfg
+    return bound
 
 
 def seed_keys(seeds):

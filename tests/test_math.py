@@ -460,13 +460,13 @@ def test_protagonist_vs_numpy_forward():
 def two_head():
     adv = Adversary("two_head", OBS, ACT, HID, HID)
     params = randomize_biases(adv.init(jax.random.PRNGKey(20)), 21)
-    obs = jnp.asarray(np.random.default_rng(13).normal(size=(5, OBS)), jnp.float32)
+    obs = jnp.asarray(np.random.default_rng(13).normal(size=(6, OBS)), jnp.float32)
     return adv, params, obs
 
 
 def test_two_head_module_matches_numpy(two_head):
     adv, params, obs = two_head
-    a_s = jnp.tanh(jnp.asarray(np.random.default_rng(14).normal(size=(5, OBS)), jnp.float32))
+    a_s = jnp.tanh(jnp.asarray(np.random.default_rng(14).normal(size=(6, OBS)), jnp.float32))
     f, logits_s = adv._two.apply(params["policy"], obs, method=TwoHeadPolicy.state_head)
     logits_a = adv._two.apply(params["policy"], f, a_s, method=TwoHeadPolicy.action_head)
     rf, rls, rla = ref_two_head(params, obs, a_s)
@@ -478,9 +478,9 @@ def test_two_head_module_matches_numpy(two_head):
 def test_two_head_action_head_depends_on_state_perturbation(two_head):
     adv, params, obs = two_head
     rng = np.random.default_rng(15)
-    raw_s1 = jnp.asarray(rng.normal(size=(5, OBS)), jnp.float32)
+    raw_s1 = jnp.asarray(rng.normal(size=(6, OBS)), jnp.float32)
     raw_s2 = raw_s1 + 0.7
-    raw_a = jnp.asarray(rng.normal(size=(5, ACT)), jnp.float32)
+    raw_a = jnp.asarray(rng.normal(size=(6, ACT)), jnp.float32)
     f, logits_s = adv._two.apply(params["policy"], obs, method=TwoHeadPolicy.state_head)
     la1 = adv._two.apply(params["policy"], f, jnp.tanh(raw_s1), method=TwoHeadPolicy.action_head)
     la2 = adv._two.apply(params["policy"], f, jnp.tanh(raw_s2), method=TwoHeadPolicy.action_head)
@@ -506,7 +506,7 @@ def test_two_head_action_head_depends_on_state_perturbation(two_head):
 def test_two_head_log_prob_entropy_is_mean_of_heads(two_head):
     adv, params, obs = two_head
     rng = np.random.default_rng(16)
-    raw = rng.normal(size=(5, OBS + ACT)) * 1.5
+    raw = rng.normal(size=(6, OBS + ACT)) * 1.5
     raw_s, raw_a = raw[:, :OBS], raw[:, OBS:]
     # independent numpy forward, the action head conditioned on tanh(raw_s)
     _, ls, la = ref_two_head(params, np_(obs), np.tanh(raw_s))
@@ -522,7 +522,7 @@ def test_two_head_log_prob_entropy_is_mean_of_heads(two_head):
 
 def test_two_head_sample_consistent_and_bounded(two_head):
     adv, params, obs = two_head
-    obs_many = jnp.asarray(np.random.default_rng(17).normal(size=(256, OBS)) * 3.0, jnp.float32)
+    obs_many = jnp.asarray(np.random.default_rng(17).normal(size=(64, OBS)) * 3.0, jnp.float32)
     for o in (obs, obs_many):
         a_s, a_a, raw, logp = adv.sample(params, o, jax.random.PRNGKey(5))
         assert a_s.shape == o.shape[:-1] + (OBS,) and a_a.shape == o.shape[:-1] + (ACT,)
@@ -535,7 +535,7 @@ def test_two_head_sample_consistent_and_bounded(two_head):
             assert np.all(np.abs(np.asarray(x)) <= 1.0)
     # the mode is the tanh of the means, the action mean conditioned on the state mode
     a_s, a_a = adv.mode(params, obs)
-    _, ls, _ = ref_two_head(params, np_(obs), np.zeros((5, OBS)))
+    _, ls, _ = ref_two_head(params, np_(obs), np.zeros((6, OBS)))
     ms = np.tanh(ls[:, :OBS])
     _, _, la = ref_two_head(params, np_(obs), ms)
     np.testing.assert_allclose(np_(a_s), ms, atol=1e-5)
@@ -547,11 +547,11 @@ def test_two_head_sample_consistent_and_bounded(two_head):
 def test_single_head_kinds_split(kind):
     adv = Adversary(kind, OBS, ACT, HID, HID)
     params = randomize_biases(adv.init(jax.random.PRNGKey(30)), 31)
-    obs = jnp.asarray(np.random.default_rng(18).normal(size=(7, OBS)), jnp.float32)
+    obs = jnp.asarray(np.random.default_rng(18).normal(size=(6, OBS)), jnp.float32)
     a_s, a_a, raw, logp = adv.sample(params, obs, jax.random.PRNGKey(6))
     size = {"action": ACT, "obs": OBS, "naive": OBS + ACT}[kind]
-    assert adv.raw_size == size and raw.shape == (7, size)
-    assert a_s.shape == (7, OBS) and a_a.shape == (7, ACT)
+    assert adv.raw_size == size and raw.shape == (6, size)
+    assert a_s.shape == (6, OBS) and a_a.shape == (6, ACT)
     sq = np.tanh(np_(raw))
     if kind == "action":
         assert np.all(np.asarray(a_s) == 0.0)

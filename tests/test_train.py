@@ -1,0 +1,144 @@
+"""Engine tests on a tiny Pendulum configuration: determinism, vmapped seeds, resume, checkpoints."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from asabench import checkpoint, runner, trainer
+from conftest import tiny_config
+
+
+def _params(state):
+    return jax.tree_util.tree_leaves(jax.device_get((state.protagonist.params, state.adversary.params)))
+
+
+def _run(cfg, seeds, n):
+    tr = trainer.make_train(cfg)
+    state = tr.init_seeds(trainer.seed_keys(seeds))
+    out = []
+    for i in range(n):
+        state, m = tr.iterate(state, tr.phase(i))
+        out.append(jax.device_get(m))
+    return tr, state, out
+
+
+def test_same_seed_same_result_and_seeds_differ():
+    cfg = tiny_config(method="asa", eta=0.05, kappa=0.05)
+    _, s1, _ = _run(cfg, [0, 1], 2)
+    _, s2, _ = _run(cfg, [0, 1], 2)
+    for a, b in zip(_params(s1), _params(s2)):
+        np.testing.assert_array_equal(a, b)
+    differ = any(not np.array_equal(a[0], a[1]) for a in _params(s1))
+    assert differ, "two seeds produced identical parameters"
+
+
+def test_vmapped_seed_equals_seed_alone():
+    cfg = tiny_config(method="asa", eta=0.05, kappa=0.05)
+    _, both, _ = _run(cfg, [0, 1], 2)
+    _, alone, _ = _run(cfg, [1], 2)
+    for a, b in zip(_params(both), _params(alone)):
+        np.testing.assert_allclose(a[1], b[0], rtol=2e-5, atol=2e-6)
+
+
+def test_no_recompilation_across_iterations_and_budgets():
+    cfg = tiny_config(method="asa", eta=0.05, kappa=0.05)
+    tr, state, _ = _run(cfg, [0, 1], 1)
+    compiled = tr.compiled_programs()
+    for i in range(1, 4):  # both phases of the alternating schedule
+        state, _ = tr.iterate(state, tr.phase(i))
+    other = trainer.make_train(tiny_config(method="asa", eta=0.2, kappa=0.1, num_timesteps=10_000))
+    state, _ = other.iterate(state, 0)
+    jax.block_until_ready(state)
+    assert tr.compiled_programs() == compiled
+    assert other.compiled_programs() == compiled
+
+
+def test_alternating_schedule_freezes_the_other_player():
+    cfg = tiny_config(method="asa", eta=0.05, kappa=0.05)
+    tr = trainer.make_train(cfg)
+    state = tr.init_seeds(trainer.seed_keys([0]))
+    before = jax.device_get(state)
+    assert tr.phase(0) == trainer.PROTAGONIST and tr.phase(1) == trainer.ADVERSARY
+    state, _ = tr.iterate(state, trainer.PROTAGONIST)
+    after = jax.device_get(state)
+    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))  # noqa: E731
+    assert same(before.adversary.params, after.adversary.params)
+    assert not same(before.protagonist.params, after.protagonist.params)
+    state, _ = tr.iterate(state, trainer.ADVERSARY)
+    again = jax.device_get(state)
+    assert same(after.protagonist.params, again.protagonist.params)
+    assert not same(after.adversary.params, again.adversary.params)
+
+
+def test_resume_equals_unbroken_run(tmp_path):
+    from asabench.registry import Registry
+
+    cfg = tiny_config(method="asa", eta=0.05, kappa=0.05)
+    whole = Registry(tmp_path / "a")
+    ids = runner.train(cfg, [0], whole, progress=False, log=lambda *_: None)
+    split = Registry(tmp_path / "b")
+    runner.train(cfg, [0], split, progress=False, max_iterations=2, log=lambda *_: None)
+    assert split.get_run(ids[0])["status"] == "failed"  # paused, resumable
+    with pytest.raises(runner.RunStoppedError):
+        runner.train(cfg, [0], split, progress=False, log=lambda *_: None)
+    runner.train(cfg, [0], split, progress=False, resume=True, log=lambda *_: None)
+    assert split.get_run(ids[0])["status"] == "completed"
+    tmpl = jax.eval_shape(trainer.make_train(cfg).init, jax.random.PRNGKey(0))
+    a = checkpoint.restore_state(checkpoint.latest(whole.run_dir(ids[0])), tmpl)
+    b = checkpoint.restore_state(checkpoint.latest(split.run_dir(ids[0])), tmpl)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    assert whole.get_curve(ids[0], "eval") == split.get_curve(ids[0], "eval")
+    assert whole.get_curve(ids[0], "train") == split.get_curve(ids[0], "train")
+    # Asking again reuses the completed run.
+    assert runner.train(cfg, [0], whole, progress=False, log=lambda *_: None) == ids
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    from asabench.registry import Registry
+
+    cfg = tiny_config(method="nhybrid", eta=0.05, kappa=0.05)
+    reg = Registry(tmp_path)
+    tr = trainer.make_train(cfg)
+    (run_id,) = runner.train(cfg, [3], reg, progress=False, log=lambda *_: None)
+    loaded_cfg, policy, desc = runner.load_policy(reg, run_id)
+    assert loaded_cfg == cfg and desc["seed"] == 3 and desc["method"] == "nhybrid"
+    tmpl = jax.eval_shape(tr.init, jax.random.PRNGKey(0))
+    state = checkpoint.restore_state(checkpoint.latest(reg.run_dir(run_id)), tmpl)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (16, tr.env.obs_size))
+    from asabench.normalizer import normalize
+    a1 = tr.protagonist.mode(policy["protagonist"]["params"], normalize(policy["protagonist"]["stats"], obs))
+    a2 = tr.protagonist.mode(state.protagonist.params, normalize(state.protagonist.stats, obs))
+    np.testing.assert_array_equal(np.asarray(a1), np.asarray(a2))
+    p1 = tr.adversary.mode(policy["adversary"]["params"], normalize(policy["adversary"]["stats"], obs))
+    p2 = tr.adversary.mode(state.adversary.params, normalize(state.adversary.stats, obs))
+    for x, y in zip(p1, p2):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert np.abs(np.asarray(p1[0])).max() > 0  # a real (non-zero) perturbation was restored
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    from asabench.registry import Registry
+
+    cfg = tiny_config(method="ppo")
+    reg = Registry(tmp_path)
+    (run_id,) = runner.train(cfg, [0], reg, progress=False, log=lambda *_: None)
+    path = checkpoint.latest(reg.run_dir(run_id))
+    for f in (path / "policy").rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and "manifest" not in f.name:
+            f.write_bytes(b"garbage" * 10)
+    with pytest.raises(checkpoint.CheckpointError) as e:
+        runner.load_policy(reg, run_id)
+    assert run_id in str(e.value) and "\n" not in str(e.value)
+
+
+def test_divergence_stops_with_iteration_named(tmp_path, monkeypatch):
+    from asabench.registry import Registry
+
+    cfg = tiny_config(method="ppo", learning_rate=1e30)
+    reg = Registry(tmp_path)
+    with pytest.raises(runner.TrainingDiverged, match="iteration"):
+        runner.train(cfg, [0], reg, progress=False, log=lambda *_: None)
+    (run,) = reg.find_runs()
+    assert run["status"] == "failed"
