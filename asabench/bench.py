@@ -6,8 +6,10 @@
   ``lax.scan`` of 100 steps, ``num_envs`` environments. Env steps/s after compilation.
 - ``brax``: ``brax.training.agents.ppo.train`` with the same hyperparameters, on the Playground env
   wrapped by ``mujoco_playground.wrapper.wrap_for_brax_training``. Evaluations are switched off
-  (``run_evals=False``); steps/s comes from the ``progress_fn`` timestamps after the first epoch
-  (which holds the compilation). brax's own ``training/sps`` of the last epoch goes in the notes.
+  (``run_evals=False``), so ``progress_fn`` is called after every training epoch with brax's own
+  ``training/sps`` (the blocked wall time of that epoch's compiled program). Steps/s is taken
+  over epochs 2..N (the first holds the compilation); the rate from the progress_fn timestamps,
+  which also counts brax's host work between epochs, goes in the notes.
 - ``ours``: for each method, the compile time of ``Trainer.iterate`` (trace + lower + XLA compile,
   ahead of time), then steady-state env steps/s over several iterations, and device memory.
 - ``seeds``: the same program vmapped over K seeds: aggregate env steps/s.
@@ -185,7 +187,7 @@ class CompileMonitor:
 
     @property
     def cache(self) -> str:
-        if self.requests == 0:
+        if self.requests == 0 or current_cache_dir() is None:
             return ""
         if self.hits == self.requests:
             return "hit"
@@ -195,33 +197,65 @@ class CompileMonitor:
         out = f"XLA compile {self.backend_s:.1f}s over {self.programs} program(s)"
         if self.requests:
             out += f"; persistent cache {self.hits}/{self.requests} hits"
-            if self.saved_s:
+            if self.saved_s > 0.05:
                 out += f" (saved {self.saved_s:.1f}s)"
         return out
 
 
-def enable_compilation_cache(cache_dir: str | Path | None) -> Path | None:
-    """Point JAX's persistent compilation cache at `cache_dir` (None: leave JAX's settings alone).
+_CACHE_KEYS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+               "jax_persistent_cache_min_entry_size_bytes")
 
-    Every program is cached (no minimum compile time), and the cache is re-initialised so that the
-    directory applies even when something was compiled earlier in this process.
+
+def _reset_persistent_cache() -> None:
+    try:
+        from jax._src import compilation_cache as _cc
+
+        _cc.reset_cache()
+    except Exception:  # noqa: BLE001 - private API; without it the first directory used wins
+        pass
+
+
+def current_cache_dir() -> Path | None:
+    import jax
+
+    d = jax.config.jax_compilation_cache_dir
+    return Path(d) if d else None
+
+
+def enable_compilation_cache(cache_dir: str | Path | None) -> Path | None:
+    """Point JAX's persistent compilation cache at `cache_dir`, caching every program.
+
+    None leaves JAX's settings as they are (and returns the directory already configured, if
+    any). The cache is re-initialised so the directory applies even when something was compiled
+    earlier in this process.
     """
     import jax
 
     if cache_dir is None:
-        return None
+        return current_cache_dir()
     path = Path(cache_dir).expanduser().resolve()
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    try:
-        from jax._src import compilation_cache as _cc
-
-        _cc.reset_cache()
-    except Exception:  # noqa: BLE001 - private API; without it the first setting wins
-        pass
+    _reset_persistent_cache()
     return path
+
+
+@contextlib.contextmanager
+def compilation_cache(cache_dir: str | Path | None):
+    """`enable_compilation_cache` for the duration of a block; JAX's previous settings come back."""
+    import jax
+
+    old = {k: getattr(jax.config, k) for k in _CACHE_KEYS}
+    path = enable_compilation_cache(cache_dir)
+    try:
+        yield path
+    finally:
+        if cache_dir is not None:
+            for k, v in old.items():
+                jax.config.update(k, v)
+            _reset_persistent_cache()
 
 
 def _timed_loop(step: Callable[[Any, int], Any], state, min_iters: int, min_seconds: float,
@@ -239,7 +273,7 @@ def _timed_loop(step: Callable[[Any, int], Any], state, min_iters: int, min_seco
 
 
 @contextlib.contextmanager
-def brax_jax_shim():
+def brax_jax_shim(axis_name: str = "i"):
     """Make brax 0.14.2's PPO run on jax >= 0.10, where `jax.device_put_replicated` is gone.
 
     brax calls ``jax.device_put_replicated(training_state, jax.local_devices()[:n])`` once and then
@@ -255,7 +289,10 @@ def brax_jax_shim():
 
     def device_put_replicated(x, devices):
         devices = list(devices)
-        sharding = NamedSharding(Mesh(np.array(devices), ("d",)), PartitionSpec("d"))
+        # The mesh axis must be brax's pmap axis name (`_PMAP_AXIS_NAME`, 'i'): pmap returns arrays
+        # sharded over a mesh axis of that name, so with any other name the second epoch sees a new
+        # input sharding and recompiles the whole training epoch.
+        sharding = NamedSharding(Mesh(np.array(devices), (axis_name,)), PartitionSpec(axis_name))
 
         def rep(a):
             a = jnp.asarray(a)
@@ -343,7 +380,7 @@ def measure_brax(task: str, cfg, effort: dict[str, Any]) -> dict[str, Any]:
         value_hidden_layer_sizes=tuple(cfg.value_hidden_layer_sizes),
         activation=nn.tanh)
     t0 = time.perf_counter()
-    with brax_jax_shim(), CompileMonitor() as mon:
+    with brax_jax_shim(getattr(ppo_train, "_PMAP_AXIS_NAME", "i")), CompileMonitor() as mon:
         ppo_train.train(
             environment=env, num_timesteps=num_timesteps, wrap_env_fn=wrapper.wrap_for_brax_training,
             num_envs=cfg.num_envs, episode_length=cfg.episode_length, action_repeat=cfg.action_repeat,
@@ -357,17 +394,23 @@ def measure_brax(task: str, cfg, effort: dict[str, Any]) -> dict[str, Any]:
     total = time.perf_counter() - t0
     if len(calls) < 2:
         raise RuntimeError(f"brax called progress_fn {len(calls)} times; need 2 or more")
-    (t_first, s_first, _), (t_last, s_last, sps_last) = calls[0], calls[-1]
-    steady = (t_last - t_first) / (len(calls) - 1)
-    compile_est = (t_first - t0) - steady
-    return {"env_steps_per_s": (s_last - s_first) / (t_last - t_first),
-            "compile_s": compile_est, "first_call_s": t_first - t0,
-            "measured_s": t_last - t_first, "iterations": (len(calls) - 1) * per_epoch,
-            "env_steps": s_last - s_first, "peak_mem_mib": _peak_mib(), "program_mem_mib": float("nan"),
-            "cache": mon.cache,
-            "notes": (f"brax's own training/sps of the last epoch {sps_last:,.0f}; compile = time to the "
-                      f"first progress call minus one steady epoch; {mon.describe()}; "
-                      f"{per_epoch} training step(s)/epoch, {epochs} epochs, total {total:.1f}s")}
+    steps_per_epoch = per_epoch * steps_per_training_step
+    if not all(math.isfinite(sps) and sps > 0 for _, _, sps in calls):
+        raise RuntimeError("brax's metrics lack training/sps; cannot time its epochs")
+    epoch_s = [steps_per_epoch / sps for _, _, sps in calls]  # brax's own timing of each epoch
+    steady = epoch_s[1:]
+    (t_first, s_first, _), (t_last, s_last, _) = calls[0], calls[-1]
+    stamp_sps = (s_last - s_first) / (t_last - t_first)
+    return {"env_steps_per_s": steps_per_epoch * len(steady) / sum(steady),
+            "compile_s": epoch_s[0] - float(np.median(steady)), "first_call_s": calls[0][0] - t0,
+            "measured_s": sum(steady), "iterations": len(steady) * per_epoch,
+            "env_steps": steps_per_epoch * len(steady), "peak_mem_mib": _peak_mib(),
+            "program_mem_mib": float("nan"), "cache": mon.cache,
+            "notes": (f"steps/s from brax's training/sps of epochs 2..{len(calls)} "
+                      f"({', '.join(f'{steps_per_epoch / e:,.0f}' for e in epoch_s)} per epoch); "
+                      f"progress_fn timestamps give {stamp_sps:,.0f} (adds brax's per-epoch host work); "
+                      f"compile = first epoch minus a steady one; {mon.describe()}; "
+                      f"{per_epoch} training step(s)/epoch, total {total:.1f}s")}
 
 
 class _Programs:
@@ -458,7 +501,8 @@ def probe_compile(task: str, method: str, scale: str, seeds: int, cache_dir: str
                   overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Build one `iterate` program from nothing (the body of the `probe` subprocess)."""
     t_start = time.perf_counter()
-    enable_compilation_cache(cache_dir)
+    if cache_dir:
+        enable_compilation_cache(cache_dir)
     from asabench.trainer import make_train, seed_keys
 
     cfg = bench_config(task, method, scale, overrides)
@@ -672,8 +716,9 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
     log: called with one progress line (timestamped) per event.
     parts: subset of floor, brax, ours, seeds, eval, cache (None: all of them).
     seeds_methods: methods measured with each K of seeds_list.
-    cache_dir: JAX persistent compilation cache directory (None: leave JAX's settings alone and
-        skip the `cache` row).
+    cache_dir: JAX persistent compilation cache directory, used for this run only (JAX's previous
+        settings come back afterwards). None: keep JAX's current settings; the `cache` row then uses
+        the directory already configured, or fails if there is none.
     cache_method: method of the `cache` row (default: asa if measured, else the first method).
     grid_size / grid_episodes / grid_seeds: the evaluation grid (grid_size^2 budget cells in
         0.05..0.25, episodes per cell and seed, seeds).
@@ -683,9 +728,6 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
     command_line: recorded in the header (default: sys.argv).
     effort: overrides of EFFORT[scale] (min_iters, min_seconds, max_iters, brax_epochs, ...).
     """
-    import jax
-    import pandas as pd
-
     t_start = time.monotonic()
     wanted = list(ALL_PARTS if parts is None else parts)
     bad = [p for p in wanted if p not in ALL_PARTS]
@@ -700,7 +742,18 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
     eff = dict(EFFORT[scale], **(effort or {}))
     seeds_list = [int(k) for k in seeds_list]
     methods = list(methods)
-    cache_path = enable_compilation_cache(cache_dir)
+    with compilation_cache(cache_dir) as cache_path:
+        return _run_bench(tasks, methods, scale, Path(out_dir), seeds_list, wanted, log, seeds_methods,
+                          cache_path, cache_method, grid_size, grid_episodes, grid_seeds, overrides, tag,
+                          deadline_s, command_line, eff, t_start)
+
+
+def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_methods, cache_path,
+               cache_method, grid_size, grid_episodes, grid_seeds, overrides, tag, deadline_s,
+               command_line, eff, t_start):
+    import jax
+    import pandas as pd
+
     if cache_method is None:
         cache_method = "asa" if "asa" in methods else (methods[0] if methods else "ppo")
 

@@ -1,0 +1,58 @@
+# asabench: set-up, tests, suites and report. `make help` lists the targets.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+RESULTS ?= results
+SUITE ?= suites/smoke.toml
+
+.PHONY: help install test test-fast smoke quick paper report wheelhouse bench-cpu clean
+
+help:
+	@echo "make install     create $(VENV) and install asabench with its pinned dependencies"
+	@echo "make test        run the test suite (CPU, tiny configurations)"
+	@echo "make smoke       sweep + report on suites/smoke.toml (CPU, a few minutes)"
+	@echo "make quick       sweep + report on suites/quick.toml (one GPU, ~30 min)"
+	@echo "make paper       sweep + report on suites/paper.toml (the paper's full protocol)"
+	@echo "make report      regenerate the report from the registry in RESULTS=$(RESULTS)"
+	@echo "make wheelhouse  wheels for an offline GPU machine, into ./wheelhouse"
+	@echo "make bench-cpu   the speed harness at CPU scale"
+	@echo "make clean       remove caches and build outputs (never the registry)"
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+install: $(BIN)/python
+	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/asabench --help > /dev/null && echo "installed: $(BIN)/asabench"
+
+test:
+	$(BIN)/python -m pytest -q -ra
+
+test-fast:
+	$(BIN)/python -m pytest -q -ra -m "not slow"
+
+smoke:
+	$(BIN)/asabench sweep suites/smoke.toml --results $(RESULTS)/smoke
+	$(BIN)/asabench report --results $(RESULTS)/smoke --suite suites/smoke.toml --out $(RESULTS)/smoke/report
+
+quick:
+	$(BIN)/asabench sweep suites/quick.toml --results $(RESULTS)/quick
+	$(BIN)/asabench report --results $(RESULTS)/quick --suite suites/quick.toml --out $(RESULTS)/quick/report
+
+paper:
+	$(BIN)/asabench sweep suites/paper.toml --results $(RESULTS)/paper
+	$(BIN)/asabench report --results $(RESULTS)/paper --suite suites/paper.toml --out $(RESULTS)/paper/report
+
+report:
+	$(BIN)/asabench report --results $(RESULTS) --out $(RESULTS)/report
+
+wheelhouse:
+	bash tools/wheelhouse.sh
+
+bench-cpu:
+	$(BIN)/asabench bench --scale cpu --tasks PendulumSwingup
+
+clean:
+	rm -rf build dist *.egg-info .pytest_cache
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +
