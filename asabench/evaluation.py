@@ -38,3 +38,197 @@ def episode_returns(game: Game, prot, adv, key, num_episodes: int, deterministic
     init = (state, jnp.zeros(num_episodes), jnp.ones(num_episodes))
     (_, total, _), _ = jax.lax.scan(step, init, jax.random.split(keys[0], game.env.episode_steps))
     return total
+
+
+# -- grids of evaluation cells ------------------------------------------------------------------
+
+import contextlib  # noqa: E402
+import functools  # noqa: E402
+import hashlib  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass, replace  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from asabench import provenance, tasks  # noqa: E402
+from asabench.attacks import AttackError, check_budgets, get_attack  # noqa: E402
+from asabench.attacks.whitebox import WhiteBoxAdversary  # noqa: E402
+from asabench.envs import TaskEnv  # noqa: E402
+from asabench.methods import get_method  # noqa: E402
+from asabench.networks import Adversary, Protagonist  # noqa: E402
+from asabench.normalizer import init_stats  # noqa: E402
+from asabench.ppo import PlayerState  # noqa: E402
+
+MASS_RANGE = (0.25, 2.0)
+
+
+@dataclass(frozen=True)
+class EvalCell:
+    """One evaluation: a protagonist run under one attack, budget and model change."""
+
+    run_id: str
+    attack: str = "none"
+    eta: float = 0.0
+    kappa: float = 0.0
+    attacker: str | None = None
+    """Attacker run id (learned attacks)."""
+    mass_scale: float = 1.0
+    damping_scale: float = 1.0
+    episodes: int = 20
+    deterministic: bool = True
+    backend: str = "mjx"
+
+    def spec(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@contextlib.contextmanager
+def scaled_model(env: TaskEnv, mass_scale, damping_scale):
+    """Trace the environment with body masses (and inertias) and joint damping scaled.
+
+    Playground steps `self._mjx_model`; swapping it while tracing makes the scales program
+    inputs (Playground's own domain-randomisation wrapper does the same).
+    """
+    raw = env.env.unwrapped
+    base = raw._mjx_model
+    raw._mjx_model = base.replace(body_mass=base.body_mass * mass_scale,
+                                  body_inertia=base.body_inertia * mass_scale,
+                                  dof_damping=base.dof_damping * damping_scale)
+    try:
+        yield
+    finally:
+        raw._mjx_model = base
+
+
+def _identity_stats(d):
+    return init_stats(d)
+
+
+@functools.lru_cache(maxsize=64)
+def _grid_program(task: str, impl: str, action_repeat: int, episode_length: int, protagonist: Protagonist,
+                  adversary, num_episodes: int, deterministic: bool):
+    """jit(vmap over cells) of episode_returns; cached so a grid compiles once per shape."""
+    env = TaskEnv(tasks.load_env(task, impl), action_repeat, episode_length)
+    whitebox = isinstance(adversary, WhiteBoxAdversary)
+
+    def cell(prot, adv, eta, kappa, mass, damping, key):
+        if whitebox:
+            adv = PlayerState(params={"victim": {"params": prot.params, "stats": prot.stats}, "kappa": kappa},
+                              opt_state=None, stats=_identity_stats(env.obs_size))
+        game = Game(env, protagonist, adversary, eta, kappa)
+        with scaled_model(env, mass, damping):
+            return episode_returns(game, prot, adv, key, num_episodes, deterministic)
+
+    return jax.jit(jax.vmap(cell))
+
+
+def _key_for(run_id: str, episodes: int):
+    """Common random numbers: every attack on a run starts from the same initial states."""
+    digest = hashlib.sha256(f"{run_id}:{episodes}".encode()).digest()
+    return jax.random.PRNGKey(int.from_bytes(digest[:4], "little"))
+
+
+class PolicyCache:
+    """Loads each run's policy once per process."""
+
+    def __init__(self, registry):
+        self.registry = registry
+        self._cache: dict[str, tuple] = {}
+
+    def get(self, run_id: str):
+        from asabench.runner import load_policy
+
+        run_id = self.registry.get_run(run_id)["run_id"]
+        if run_id not in self._cache:
+            self._cache[run_id] = load_policy(self.registry, run_id)
+        return self._cache[run_id]
+
+
+def _adversary_for(cell: EvalCell, cfg, policies: PolicyCache, d_s: int, d_a: int, protagonist: Protagonist):
+    """-> (adversary network, its PlayerState) for one cell."""
+    kind = get_attack(cell.attack)
+    check_budgets(kind, cell.eta, cell.kappa)
+    none_stats = _identity_stats(d_s)
+    if kind.family == "none":
+        return Adversary("none", d_s, d_a), PlayerState({}, None, none_stats)
+    if kind.family == "random":
+        return Adversary("random", d_s, d_a, target=kind.target), PlayerState({}, None, none_stats)
+    if kind.family == "whitebox":
+        net = WhiteBoxAdversary(kind.name.split("-")[0], protagonist, d_s, d_a, random_action=kind.target == "hybrid")
+        return net, None
+    if kind.family == "co-trained":
+        owner_cfg, policy, _ = policies.get(cell.run_id)
+        method = get_method(owner_cfg.method)
+        if not method.learned:
+            raise AttackError(f"run {cell.run_id} ({owner_cfg.method}) has no learned adversary to use as an attacker")
+        net = Adversary(method.adversary, d_s, d_a, owner_cfg.adversary_hidden_layer_sizes, owner_cfg.value_hidden_layer_sizes)
+        return net, PlayerState(policy["adversary"]["params"], None, policy["adversary"]["stats"])
+    if not cell.attacker:
+        raise AttackError(f"attack '{cell.attack}' is learned: name the attacker run (asabench attack trains one)")
+    a_cfg, a_policy, a_desc = policies.get(cell.attacker)
+    if a_desc.get("parent") and a_desc["parent"] != cell.run_id:
+        pass  # transfer attacks (an attacker trained against another victim) are allowed
+    if get_method(a_cfg.method).adversary != get_method(kind.method).adversary:
+        raise AttackError(f"attacker run {cell.attacker} is a '{a_cfg.method}' adversary, not a '{cell.attack}' attacker")
+    net = Adversary(get_method(a_cfg.method).adversary, d_s, d_a, a_cfg.adversary_hidden_layer_sizes,
+                    a_cfg.value_hidden_layer_sizes)
+    return net, PlayerState(a_policy["adversary"]["params"], None, a_policy["adversary"]["stats"])
+
+
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+
+def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chunk: int = 64,
+                   log=print) -> list[str]:
+    """Fill the cells missing from the registry, batching cells that share a program."""
+    from asabench.registry import make_eval_id
+
+    policies = PolicyCache(registry)
+    todo, ids = [], []
+    for cell in cells:
+        cell = replace(cell, run_id=registry.get_run(cell.run_id)["run_id"])
+        if cell.backend != "mjx":
+            raise AttackError(f"backend '{cell.backend}' is served by evaluate_dmc, not the MJX grid")
+        if not (MASS_RANGE[0] - 1e-9 <= cell.mass_scale <= 4.0 and 0.0 < cell.damping_scale <= 4.0):
+            raise AttackError("mass and damping scales must be positive (the paper's range is 0.25-2.0)")
+        if cell.episodes <= 0:
+            raise AttackError(f"--episodes must be positive (got {cell.episodes})")
+        ids.append(make_eval_id(cell.spec()))
+        if force or not registry.has_evaluation(cell.spec()):
+            todo.append(cell)
+    if not todo:
+        return ids
+    groups: dict[tuple, list] = {}
+    for cell in todo:
+        cfg, policy, desc = policies.get(cell.run_id)
+        d_s, d_a = desc["obs_size"], desc["action_size"]
+        protagonist = Protagonist(d_s, d_a, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
+        adv_net, adv_state = _adversary_for(cell, cfg, policies, d_s, d_a, protagonist)
+        key = (cfg.env, cfg.impl, cfg.action_repeat, cfg.episode_length, protagonist, adv_net, cell.episodes,
+               cell.deterministic)
+        prot_state = PlayerState(policy["protagonist"]["params"], None, policy["protagonist"]["stats"])
+        if adv_state is None:  # white-box: filled inside the program from the victim
+            adv_state = PlayerState({}, None, _identity_stats(d_s))
+        groups.setdefault(key, []).append((cell, prot_state, adv_state, cfg))
+    for key, members in groups.items():
+        program = _grid_program(*key)
+        for start in range(0, len(members), chunk):
+            part = members[start:start + chunk]
+            size = min(chunk, len(members))
+            padded = part + [part[-1]] * (size - len(part))  # one shape per group: no recompiles
+            t0 = time.time()
+            returns = program(
+                _stack([m[1] for m in padded]), _stack([m[2] for m in padded]),
+                jnp.asarray([m[0].eta for m in padded], jnp.float32),
+                jnp.asarray([m[0].kappa for m in padded], jnp.float32),
+                jnp.asarray([m[0].mass_scale for m in padded], jnp.float32),
+                jnp.asarray([m[0].damping_scale for m in padded], jnp.float32),
+                jnp.stack([_key_for(m[0].run_id, m[0].episodes) for m in padded]))
+            returns = np.asarray(jax.device_get(returns))
+            for (cell, _, _, cfg), r in zip(part, returns):
+                registry.put_evaluation({**cell.spec(), "returns": [float(x) for x in r],
+                                         "code_version": provenance.code_version(),
+                                         "device": provenance.device_description()})
+            log(f"evaluated {len(part)} cell(s) of {key[0]} / {part[0][0].attack} in {time.time() - t0:.1f}s")
+    return ids

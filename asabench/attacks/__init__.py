@@ -1,0 +1,76 @@
+"""Attacks: what perturbs a protagonist at evaluation time.
+
+Kinds (the `attack` column of an evaluation row):
+- none: the clean environment.
+- random-obs, random-action, random-hybrid: uniform noise within the budgets.
+- action, obs, naive-hybrid, hybrid: learned attackers (NR, ATLA, N-HYBRID and the balanced
+  two-head ASA architectures), trained afresh against a frozen victim by `asabench attack`.
+- co-trained: the adversary a run was trained with.
+- mad, critic: white-box observation attacks in the same multiplicative budget (projected
+  gradient steps maximising the policy's KL divergence, or minimising the critic's value);
+  mad-hybrid, critic-hybrid add uniform random action noise within eta.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass
+
+
+class AttackError(ValueError):
+    """An attack request that cannot be served; the message is one line."""
+
+
+@dataclass(frozen=True)
+class AttackKind:
+    name: str
+    family: str
+    """none, random, learned, co-trained, whitebox."""
+    method: str = ""
+    """For learned attackers: the training method whose adversary architecture they use."""
+    target: str = "hybrid"
+    """Which parts are perturbed: obs, action or hybrid."""
+    description: str = ""
+
+
+ATTACKS: dict[str, AttackKind] = {a.name: a for a in (
+    AttackKind("none", "none", target="none", description="no perturbation"),
+    AttackKind("random-obs", "random", target="obs", description="uniform observation noise within kappa"),
+    AttackKind("random-action", "random", target="action", description="uniform action noise within eta"),
+    AttackKind("random-hybrid", "random", target="hybrid", description="uniform noise within both budgets"),
+    AttackKind("action", "learned", "nr", "action", "learned action attacker (NR architecture)"),
+    AttackKind("obs", "learned", "atla", "obs", "learned observation attacker (ATLA architecture)"),
+    AttackKind("naive-hybrid", "learned", "nhybrid", "hybrid", "learned naive joint attacker (N-HYBRID)"),
+    AttackKind("hybrid", "learned", "asa", "hybrid", "learned balanced two-head attacker (ASA)"),
+    AttackKind("co-trained", "co-trained", description="the adversary the run was trained with"),
+    AttackKind("mad", "whitebox", target="obs", description="white-box: maximise the policy's KL divergence"),
+    AttackKind("critic", "whitebox", target="obs", description="white-box: minimise the critic's value"),
+    AttackKind("mad-hybrid", "whitebox", target="hybrid", description="mad + uniform action noise within eta"),
+    AttackKind("critic-hybrid", "whitebox", target="hybrid", description="critic + uniform action noise within eta"),
+)}
+
+LEARNED = tuple(a for a, k in ATTACKS.items() if k.family == "learned")
+
+
+def get_attack(name: str, target: str | None = None) -> AttackKind:
+    """Look up an attack; `random` with a target (obs|action|hybrid) names random-<target>."""
+    if name == "random":
+        target = target or "hybrid"
+        if target not in ("obs", "action", "hybrid"):
+            raise AttackError(f"unknown --target '{target}'; valid targets: obs, action, hybrid")
+        name = f"random-{target}"
+    if name not in ATTACKS:
+        near = difflib.get_close_matches(name, list(ATTACKS) + ["random"], n=1)
+        hint = f" (did you mean {near[0]}?)" if near else ""
+        raise AttackError(f"unknown attack '{name}'{hint}; valid attacks: random, {', '.join(ATTACKS)}")
+    return ATTACKS[name]
+
+
+def check_budgets(attack: AttackKind, eta: float, kappa: float) -> None:
+    for label, v in (("eta", eta), ("kappa", kappa)):
+        if not (0.0 <= v <= 1.0):
+            raise AttackError(f"budget {label}={v:g} is out of range; budgets must lie in [0, 1]")
+    if attack.target == "obs" and eta > 0:
+        raise AttackError(f"attack '{attack.name}' perturbs observations only, so eta must be 0 (got {eta:g})")
+    if attack.target == "action" and kappa > 0:
+        raise AttackError(f"attack '{attack.name}' perturbs actions only, so kappa must be 0 (got {kappa:g})")
