@@ -10,8 +10,9 @@
   ``training/sps`` (the blocked wall time of that epoch's compiled program). Steps/s is taken
   over epochs 2..N (the first holds the compilation); the rate from the progress_fn timestamps,
   which also counts brax's host work between epochs, goes in the notes.
-- ``ours``: for each method, the compile time of ``Trainer.iterate`` (trace + lower + XLA compile,
-  ahead of time), then steady-state env steps/s over several iterations, and device memory.
+- ``ours``: for each method, the compile time of ``Trainer.iterate`` (its first call, including
+  tracing, less one steady iteration), then steady-state env steps/s over several iterations, and
+  the device's peak memory.
 - ``seeds``: the same program vmapped over K seeds: aggregate env steps/s.
 - ``eval``: one Figure-4-like grid (budgets x seeds x episodes, full episodes) as one jitted program:
   wall-clock with and without compilation.
@@ -68,7 +69,7 @@ SCALES: dict[str, dict[str, Any]] = {
 # in all, at most `max_iters`), brax epochs (the first holds the compile), training steps per
 # brax epoch, floor scans of 100 steps.
 EFFORT: dict[str, dict[str, Any]] = {
-    "paper": {"min_iters": 3, "min_seconds": 3.0, "max_iters": 30, "brax_epochs": 3,
+    "paper": {"min_iters": 2, "min_seconds": 3.0, "max_iters": 30, "brax_epochs": 3,
               "brax_steps_per_epoch": 1, "floor_scan": 100, "floor_min_seconds": 2.0},
     "cpu": {"min_iters": 2, "min_seconds": 0.5, "max_iters": 10, "brax_epochs": 3,
             "brax_steps_per_epoch": 2, "floor_scan": 100, "floor_min_seconds": 0.5},
@@ -702,7 +703,7 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
               cache_method: str | None = None, grid_size: int = 5, grid_episodes: int = 20,
               grid_seeds: int = 5, overrides: dict[str, Any] | None = None, tag: str = "",
               deadline_s: float | None = None, command_line: str | None = None,
-              effort: dict[str, Any] | None = None):
+              effort: dict[str, Any] | None = None, order: str = "priority"):
     """Measure every (task, row) and write `out_dir/<date>-<card>[-tag].md` and `.csv`. -> DataFrame.
 
     tasks: Playground task names (e.g. PendulumSwingup, CheetahRun, FingerSpin).
@@ -727,6 +728,8 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
     deadline_s: wall-clock budget; rows that would start after it are recorded as skipped.
     command_line: recorded in the header (default: sys.argv).
     effort: overrides of EFFORT[scale] (min_iters, min_seconds, max_iters, brax_epochs, ...).
+    order: 'priority' (default: every task's floor, ours ppo, brax, ours asa rows first, then the
+        seeds, eval, other-method and cache rows) or 'task' (one task after another).
     """
     t_start = time.monotonic()
     wanted = list(ALL_PARTS if parts is None else parts)
@@ -739,18 +742,20 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
         wanted.remove("eval")
     if scale not in SCALES:
         raise ValueError(f"unknown scale '{scale}'; valid: {', '.join(SCALES)}")
+    if order not in ("priority", "task"):
+        raise ValueError(f"unknown order '{order}'; valid: priority, task")
     eff = dict(EFFORT[scale], **(effort or {}))
     seeds_list = [int(k) for k in seeds_list]
     methods = list(methods)
     with compilation_cache(cache_dir) as cache_path:
         return _run_bench(tasks, methods, scale, Path(out_dir), seeds_list, wanted, log, seeds_methods,
                           cache_path, cache_method, grid_size, grid_episodes, grid_seeds, overrides, tag,
-                          deadline_s, command_line, eff, t_start)
+                          deadline_s, command_line, eff, t_start, order)
 
 
 def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_methods, cache_path,
                cache_method, grid_size, grid_episodes, grid_seeds, overrides, tag, deadline_s,
-               command_line, eff, t_start):
+               command_line, eff, t_start, order):
     import jax
     import pandas as pd
 
@@ -805,10 +810,16 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
 
     rows: list[dict[str, Any]] = []
 
+    part_rank = {p: i for i, p in enumerate(("floor", "brax", "ours", "seeds", "eval", "cache"))}
+    method_rank = {m: i for i, m in enumerate(["ppo"] + [m for m in methods if m != "ppo"])}
+
     def snapshot():
         df = pd.DataFrame(rows, columns=COLUMNS) if rows else pd.DataFrame(columns=COLUMNS)
         if len(df):
             _add_ratios(df)
+            key = [(list(tasks).index(r.task) if r.task in tasks else 99, part_rank.get(r.part, 99),
+                    method_rank.get(r.method, 99), r.seeds) for r in df.itertuples()]
+            df = df.iloc[sorted(range(len(df)), key=key.__getitem__)].reset_index(drop=True)
         return df
 
     def record(task, row, part, method, seeds, num_envs, fn):
@@ -832,53 +843,74 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
         rows.append(base)
         _write(snapshot(), header, md_path, csv_path)
 
+    # Jobs in priority order: with order='priority' every task's floor, ppo, brax and asa rows
+    # come before any task's remaining rows, so a run cut short by its deadline still has the
+    # rows the targets need for every task; order='task' finishes one task before the next.
+    programs: dict[str, _Programs] = {task: _Programs() for task in tasks}
+    cfgs: dict[tuple[str, str], Any] = {}
+
+    def cfg_of(task, m):
+        if (task, m) not in cfgs:
+            cfgs[task, m] = bench_config(task, m, scale, overrides)
+        return cfgs[task, m]
+
+    def n_envs(task):
+        try:
+            return cfg_of(task, "ppo").num_envs
+        except Exception:  # noqa: BLE001
+            return np.nan
+
+    others = [m for m in methods if m not in ("ppo", "asa")]
+    em = "asa" if "asa" in methods or not methods else methods[0]
+    jobs: list[tuple[int, int, tuple]] = []
+    for ti, task in enumerate(tasks):
+        n = n_envs(task)
+
+        def add(stage, *spec):
+            jobs.append((stage, ti, spec))
+
+        if "floor" in wanted:
+            add(0, task, "floor (random actions)", "floor", "", 1, n,
+                lambda task=task: measure_floor(task, cfg_of(task, "ppo"), eff))
+        for stage, m in ((1, "ppo"), (3, "asa")):
+            if "ours" in wanted and m in methods:
+                add(stage, task, f"ours {m}", "ours", m, 1, n,
+                    lambda task=task, m=m: measure_ours(programs[task], cfg_of(task, m), 1, eff))
+        if "brax" in wanted:
+            add(2, task, "brax ppo", "brax", "ppo", 1, n,
+                lambda task=task: measure_brax(task, cfg_of(task, "ppo"), eff))
+        if "seeds" in wanted:
+            for m in seeds_methods:
+                for k in seeds_list:
+                    if k == 1 and "ours" in wanted and m in methods:
+                        continue  # the `ours` row is the same program
+                    add(4, task, f"{m} x{k} seeds", "seeds", m, k, n,
+                        lambda task=task, m=m, k=k: measure_ours(programs[task], cfg_of(task, m), k, eff))
+        if "eval" in wanted:
+            add(5, task, f"eval grid {grid_size}x{grid_size} ({em})", "eval", em, grid_seeds,
+                grid_size**2 * grid_seeds * grid_episodes,
+                lambda task=task: measure_eval_grid(programs[task], cfg_of(task, em), grid_size,
+                                                    grid_episodes, grid_seeds))
+        if "ours" in wanted:
+            for m in others:
+                add(6, task, f"ours {m}", "ours", m, 1, n,
+                    lambda task=task, m=m: measure_ours(programs[task], cfg_of(task, m), 1, eff))
+        if "cache" in wanted:
+            add(7, task, f"cache hit: {cache_method} iterate", "cache", cache_method, 1, n,
+                lambda task=task: measure_cache_probe(task, cache_method, scale, cache_path, overrides))
+    jobs.sort(key=(lambda j: (j[0], j[1])) if order == "priority" else (lambda j: (j[1], j[0])))
+
     old_precision = jax.config.jax_default_matmul_precision
     try:
-        for task in tasks:
-            programs = _Programs()
+        for _, _, (task, row, part, method, k, n, fn) in jobs:
             try:
-                base_cfg = bench_config(task, "ppo", scale, overrides)
-            except Exception as e:  # noqa: BLE001
-                record(task, "config", "config", "", 1, np.nan, lambda e=e: _raise(e))
-                continue
-            _set_precision(base_cfg)
-            n = base_cfg.num_envs
-            cfgs: dict[str, Any] = {}
-
-            def cfg_of(m, task=task):
-                if m not in cfgs:
-                    cfgs[m] = bench_config(task, m, scale, overrides)
-                return cfgs[m]
-
-            if "floor" in wanted:
-                record(task, "floor (random actions)", "floor", "", 1, n,
-                       lambda: measure_floor(task, base_cfg, eff))
-            order = [m for m in ("ppo", "asa") if m in methods] + [m for m in methods if m not in ("ppo", "asa")]
-            for i, m in enumerate(order):
-                if "ours" in wanted:
-                    record(task, f"ours {m}", "ours", m, 1, n,
-                           lambda m=m: measure_ours(programs, cfg_of(m), 1, eff))
-                if i == 0 and "brax" in wanted:
-                    record(task, "brax ppo", "brax", "ppo", 1, n, lambda: measure_brax(task, base_cfg, eff))
-            if "seeds" in wanted:
-                for m in seeds_methods:
-                    for k in seeds_list:
-                        if k == 1 and "ours" in wanted and m in methods:
-                            continue  # the `ours` row is the same program
-                        record(task, f"{m} x{k} seeds", "seeds", m, k, n,
-                               lambda m=m, k=k: measure_ours(programs, cfg_of(m), k, eff))
-            if "eval" in wanted:
-                em = "asa" if "asa" in methods or not methods else methods[0]
-                record(task, f"eval grid {grid_size}x{grid_size} ({em})", "eval", em, grid_seeds,
-                       grid_size**2 * grid_seeds * grid_episodes,
-                       lambda em=em: measure_eval_grid(programs, cfg_of(em), grid_size, grid_episodes,
-                                                       grid_seeds))
-            if "cache" in wanted:
-                record(task, f"cache hit: {cache_method} iterate", "cache", cache_method, 1, n,
-                       lambda: measure_cache_probe(task, cache_method, scale, cache_path, overrides))
-            del programs
+                _set_precision(cfg_of(task, "ppo"))
+            except Exception:  # noqa: BLE001 - the row itself reports the config error
+                pass
+            record(task, row, part, method, k, n, fn)
     finally:
         jax.config.update("jax_default_matmul_precision", old_precision)
+        programs.clear()
 
     df = snapshot()
     _write(df, header, md_path, csv_path)
@@ -890,6 +922,47 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
 
 def _raise(e: BaseException):
     raise e
+
+
+def merge_results(csv_paths: Sequence[str | Path], out_md: str | Path):
+    """Combine the CSVs of several runs (e.g. one per task or per method subset) into one table.
+
+    Rows are keyed by (task, row); a later file wins, and a row without an error wins over one
+    with. The ratios are recomputed across the merged rows, so a run holding only nr/atla rows
+    gets its vs_ppo from another run's ppo row (compare only rows measured on the same card).
+    Writes `out_md` and the CSV beside it. -> DataFrame.
+    """
+    import pandas as pd
+
+    frames = []
+    for i, path in enumerate(csv_paths):
+        f = pd.read_csv(path)
+        f["_file"], f["_i"] = i, range(len(f))
+        frames.append(f)
+    df = pd.concat(frames, ignore_index=True)
+    for col in ("notes", "error", "cache", "method"):
+        df[col] = df[col].fillna("").astype(str)
+    df["_ok"] = df["error"] == ""
+    df = df.sort_values(["_ok", "_file", "_i"]).drop_duplicates(["task", "row"], keep="last")
+    task_order = list(dict.fromkeys(df.sort_values(["_file", "_i"])["task"]))
+    part_rank = {p: i for i, p in enumerate(("floor", "brax", "ours", "seeds", "eval", "cache"))}
+    method_rank = {m: i for i, m in enumerate(("ppo",) + tuple(m for m in ALL_METHODS if m != "ppo"))}
+    df["_k"] = [(task_order.index(r.task), part_rank.get(r.part, 99), method_rank.get(r.method, 99), r.seeds)
+                for r in df.itertuples()]
+    df = df.sort_values("_k").drop(columns=["_file", "_i", "_ok", "_k"]).reset_index(drop=True)
+    _add_ratios(df)
+    lines = ["# asabench speed benchmark: merged results", "", "Sources:", ""]
+    for path in csv_paths:
+        lines.append(f"- `{path}`")
+        md = Path(path).with_suffix(".md")
+        if md.is_file():
+            for ln in md.read_text().splitlines():
+                if ln.startswith(("- device:", "- versions:", "- commit:", "- command:", "- scale:")):
+                    lines.append("  " + ln)
+    lines.append("")
+    out_md = Path(out_md)
+    _write(df, "\n".join(lines), out_md, out_md.with_suffix(".csv"))
+    return df
 
 
 def _split(text: str | Sequence[str] | None) -> list[str]:
@@ -907,7 +980,8 @@ def bench_command(tasks: str | Sequence[str] = ",".join(PAPER_TASKS),
                   seeds_methods: str | Sequence[str] = "asa", cache_dir: str | None = DEFAULT_CACHE_DIR,
                   grid_size: int = 5, grid_episodes: int = 20, grid_seeds: int = 5,
                   overrides: Sequence[str] | None = None, tag: str = "", deadline_s: float | None = None,
-                  command_line: str | None = None, log: Callable[[str], None] = print) -> Path:
+                  command_line: str | None = None, order: str = "priority",
+                  log: Callable[[str], None] = print) -> Path:
     """CLI entry: parse comma-separated strings, run `run_bench`, return the Markdown file's path.
 
     tasks: comma-separated task names.  methods: comma-separated methods of the `ours` rows.
@@ -917,6 +991,7 @@ def bench_command(tasks: str | Sequence[str] = ",".join(PAPER_TASKS),
     'none': off).  grid_size/grid_episodes/grid_seeds: the evaluation grid.  overrides: TrainConfig
     `key=value` items applied on top of the scale.  tag: file-name suffix.  deadline_s: wall-clock
     budget after which remaining rows are recorded as skipped.  command_line: for the header.
+    order: 'priority' or 'task' (see `run_bench`).  log: where progress lines go.
     """
     from asabench.config import parse_overrides
 
@@ -927,7 +1002,7 @@ def bench_command(tasks: str | Sequence[str] = ",".join(PAPER_TASKS),
               log=log, parts=_split(parts), seeds_methods=_split(seeds_methods), cache_dir=cache_dir,
               grid_size=grid_size, grid_episodes=grid_episodes, grid_seeds=grid_seeds,
               overrides=parse_overrides(list(overrides or [])), tag=tag, deadline_s=deadline_s,
-              command_line=command_line)
+              command_line=command_line, order=order)
     return Path(df.attrs["md_path"])
 
 
@@ -949,6 +1024,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     r.add_argument("--tag", default="")
     r.add_argument("--deadline-s", type=float, default=None)
+    r.add_argument("--order", default="priority", choices=["priority", "task"])
+    mg = sub.add_parser("merge", help="combine the CSVs of several runs into one table")
+    mg.add_argument("csv", nargs="+")
+    mg.add_argument("--out", required=True, help="the merged Markdown file (the CSV goes beside it)")
     q = sub.add_parser("probe", help="(internal) compile one iterate program and print PROBE {json}")
     q.add_argument("--task", required=True)
     q.add_argument("--method", required=True)
@@ -957,6 +1036,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     q.add_argument("--cache-dir", default=None)
     q.add_argument("--overrides", default="{}")
     a = p.parse_args(argv)
+    if a.cmd == "merge":
+        df = merge_results(a.csv, a.out)
+        print(markdown_table(df))
+        print(f"wrote {a.out}")
+        return 0
     if a.cmd == "probe":
         res = probe_compile(a.task, a.method, a.scale, a.seeds, a.cache_dir, json.loads(a.overrides))
         print("PROBE " + json.dumps(res), flush=True)
@@ -964,7 +1048,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     bench_command(tasks=a.tasks, methods=a.methods, scale=a.scale, out_dir=a.out_dir, seeds=a.seeds,
                   parts=a.parts, seeds_methods=a.seeds_methods, cache_dir=a.cache_dir, grid_size=a.grid_size,
                   grid_episodes=a.grid_episodes, grid_seeds=a.grid_seeds, overrides=a.overrides, tag=a.tag,
-                  deadline_s=a.deadline_s)
+                  deadline_s=a.deadline_s, order=a.order,
+                  command_line="python -m asabench.bench " + shlex.join(list(argv if argv is not None else sys.argv[1:])))
     return 0
 
 

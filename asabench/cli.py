@@ -122,6 +122,181 @@ def train(
         console.print(f"  {run_id}  ->  {reg.run_dir(run_id)}")
 
 
+# -- attacks and evaluation ----------------------------------------------------------------------
+
+@app.command(epilog="""[bold]Examples[/bold]
+
+  asabench attack --victim pendulumswingup-ppo-1a2b3c4d5e-s0 --attack hybrid --eta 0.05 --kappa 0.05 --steps 2e7
+
+  asabench attack --victim pendulumswingup-ppo --attack action --eta 0.1 --steps 1e6 --set num_envs=64
+""")
+@command
+def attack(
+    victim: List[str] = typer.Option(..., help="Protagonist run id(s), unique prefixes, or a seed group's shared prefix; repeatable."),
+    attack: str = typer.Option(..., "--attack", help="Learned attack: action, obs, naive-hybrid or hybrid."),
+    eta: float = typer.Option(0.0, help="Action budget."),
+    kappa: float = typer.Option(0.0, help="Observation budget."),
+    steps: Optional[float] = typer.Option(None, help="Attacker training steps (default: the victim's)."),
+    set_: Optional[List[str]] = typer.Option(None, "--set", help="Override an attacker config key."),
+    results: Optional[Path] = typer.Option(None, help=RESULTS_HELP),
+    force: bool = typer.Option(False, help="Retrain even if this attacker exists."),
+    progress: bool = typer.Option(True, help="Show the progress bar."),
+):
+    """Train a fresh attacker against frozen protagonist(s); only the adversary learns."""
+    from asabench import config as config_mod
+    from asabench.attacks.learned import train_attackers
+
+    overrides = config_mod.parse_overrides(set_)
+    reg = registry_for(results)
+    setup_jax()
+    ids = train_attackers(reg, list(victim), attack, eta, kappa, None if steps is None else int(steps), overrides,
+                          force=force, progress=progress, log=console.print)
+    for run_id in ids:
+        console.print(f"  attacker {run_id}")
+
+
+@app.command("eval", epilog="""[bold]Examples[/bold]
+
+  asabench eval --run pendulumswingup-asa-1a2b3c4d5e-s0 --attack hybrid --eta 0.05 --kappa 0.05 --attacker pendulumswingup-asa-77
+
+  asabench eval --run pendulumswingup-ppo --attack random --target obs --kappa 0.1 --episodes 20
+
+  asabench eval --run cheetahrun-nr --attack co-trained --eta 0.2 --mass-scale 1.5
+
+  asabench eval --run pendulumswingup-ppo --backend dm_control
+""")
+@command
+def eval_cmd(
+    run: List[str] = typer.Option(..., help="Protagonist run id(s), unique prefixes or a seed group's prefix; repeatable."),
+    attack: str = typer.Option("none", "--attack", help="none, random, action, obs, naive-hybrid, hybrid, co-trained, mad, critic, mad-hybrid, critic-hybrid."),
+    target: Optional[str] = typer.Option(None, help="For --attack random: obs, action or hybrid."),
+    eta: float = typer.Option(0.0, help="Action budget."),
+    kappa: float = typer.Option(0.0, help="Observation budget."),
+    attacker: Optional[str] = typer.Option(None, help="Attacker run for a learned attack (default: the newest matching one)."),
+    episodes: int = typer.Option(20, help="Episodes, all run in parallel."),
+    stochastic: bool = typer.Option(False, help="Sample the protagonist's actions instead of its mean."),
+    mass_scale: float = typer.Option(1.0, help="Scale every body's mass (Figure 8)."),
+    damping_scale: float = typer.Option(1.0, help="Scale every joint's damping (Figure 8)."),
+    backend: str = typer.Option("mjx", help="mjx (the training simulator) or dm_control (C MuJoCo, sim-to-sim)."),
+    results: Optional[Path] = typer.Option(None, help=RESULTS_HELP),
+    force: bool = typer.Option(False, help="Re-evaluate even if the registry has this cell."),
+):
+    """Evaluate protagonist run(s) under one attack; the rows go into the registry."""
+    import numpy as np
+
+    from asabench import grids
+    from asabench.attacks import AttackError, get_attack
+    from asabench.evaluation import EvalCell, evaluate_cells
+
+    kind = get_attack(attack, target)
+    if backend not in ("mjx", "dm_control"):
+        raise AttackError(f"unknown backend '{backend}'; valid backends: mjx, dm_control")
+    reg = registry_for(results)
+    setup_jax()
+    cells = []
+    for run_id in dict.fromkeys(rid for r in run for rid in reg.resolve_group(r)):
+        who = attacker
+        if kind.family == "learned" and who is None:
+            who = grids.find_attacker(reg, run_id, kind.name, eta, kappa)
+            if who is None:
+                raise AttackError(f"no completed '{kind.name}' attacker at eta={eta:g} kappa={kappa:g} against {run_id}; "
+                                  "train one with asabench attack")
+        cells.append(EvalCell(run_id, kind.name, eta, kappa, who, mass_scale, damping_scale, episodes,
+                              not stochastic, backend))
+    if backend == "dm_control":
+        from asabench.dmc_backend import evaluate_dmc_cells
+
+        ids = evaluate_dmc_cells(reg, cells, force=force, log=console.print)
+    else:
+        ids = evaluate_cells(reg, cells, force=force, log=console.print)
+    for cell, eval_id in zip(cells, ids):
+        row = reg.get_evaluation(eval_id)
+        r = np.asarray(row["returns"] if "returns" in row else __import__("json").loads(row["returns_json"]))
+        console.print(f"{cell.run_id}  {kind.name} eta={eta:g} kappa={kappa:g}: "
+                      f"[bold]{row['mean']:.1f} ± {row['std']:.1f}[/bold] over {len(r)} episodes ({backend})")
+
+
+@app.command("cross-evaluate", epilog="""[bold]Examples[/bold]
+
+  asabench cross-evaluate --task PendulumSwingup --method nr --attack co-trained --budgets 0.05,0.1,0.15,0.2,0.25
+
+  asabench cross-evaluate --method ppo --attack random-hybrid,action,obs,naive-hybrid,hybrid --train-attackers --attack-steps 1e7
+
+  asabench cross-evaluate --task CheetahRun --attack none --mass-scales 0.25,0.5,1,1.5,2 --dry-run
+""")
+@command
+def cross_evaluate(
+    task: Optional[str] = typer.Option(None, help="Only protagonists of this task."),
+    method: Optional[str] = typer.Option(None, help="Only this method (comma-separated list allowed)."),
+    train_eta: Optional[float] = typer.Option(None, help="Only protagonists trained at this eta."),
+    train_kappa: Optional[float] = typer.Option(None, help="Only protagonists trained at this kappa."),
+    seeds: Optional[str] = typer.Option(None, help="Only these seeds (0-4 or 0,2)."),
+    attack: str = typer.Option("none", "--attack", help="Comma-separated attacks."),
+    budgets: str = typer.Option("0.05,0.1,0.15,0.2,0.25", help="Evaluation budgets b: action (b,0), obs (0,b), hybrid (b,b)."),
+    mass_scales: Optional[str] = typer.Option(None, help="Clean evaluations at these mass scales."),
+    damping_scales: Optional[str] = typer.Option(None, help="Clean evaluations at these damping scales."),
+    episodes: int = typer.Option(20, help="Episodes per cell."),
+    train_attackers: bool = typer.Option(False, help="Train missing learned attackers first (at each cell's budget)."),
+    attack_steps: Optional[float] = typer.Option(None, help="Steps for attackers trained here."),
+    dry_run: bool = typer.Option(False, help="Only print the cells, marked done or to run."),
+    results: Optional[Path] = typer.Option(None, help=RESULTS_HELP),
+):
+    """Fill an evaluation grid: protagonists (a filter) x attacks x budgets (Figures 4-6, 8, Tables 3-5)."""
+    from rich.table import Table
+
+    from asabench import config as config_mod
+    from asabench import grids
+    from asabench.attacks.learned import train_attackers as train_attacker_runs
+    from asabench.evaluation import evaluate_cells
+    from asabench.methods import get_method
+
+    attacks = grids.check_attacks([a.strip() for a in attack.split(",") if a.strip()])
+    levels = grids.parse_floats(budgets, "budgets")
+    masses, dampings = grids.parse_floats(mass_scales, "mass-scales"), grids.parse_floats(damping_scales, "damping-scales")
+    methods = [m.strip() for m in method.split(",")] if method else [None]
+    for m in methods:
+        if m:
+            get_method(m)
+    if task:
+        from asabench.tasks import check_task
+
+        check_task(task)
+    seed_set = set(config_mod.parse_seeds(seeds)) if seeds else None
+    reg = registry_for(results)
+    runs = []
+    for m in methods:
+        for r in reg.find_runs(kind="train", task=task, method=m, eta=train_eta, kappa=train_kappa, status="completed"):
+            if seed_set is None or r["seed"] in seed_set:
+                runs.append(r)
+    if not runs:
+        raise config_mod.ConfigError("no completed protagonist runs match the filter; see asabench ls")
+    planned = grids.plan(reg, runs, attacks, levels, episodes=episodes, mass_scales=masses, damping_scales=dampings)
+    if train_attackers and not dry_run:
+        setup_jax()
+        for p in planned:
+            if p.missing_attacker:
+                c = p.cell
+                train_attacker_runs(reg, [c.run_id], c.attack, c.eta, c.kappa,
+                                    None if attack_steps is None else int(attack_steps), log=console.print)
+        planned = grids.plan(reg, runs, attacks, levels, episodes=episodes, mass_scales=masses, damping_scales=dampings)
+    table = Table(title=f"{len(planned)} cells")
+    for col in ("run", "attack", "eta", "kappa", "mass", "damping", "state"):
+        table.add_column(col)
+    for p in planned:
+        c = p.cell
+        state = "done" if p.done else ("needs attacker" if p.missing_attacker else "to run")
+        table.add_row(c.run_id, c.attack, f"{c.eta:g}", f"{c.kappa:g}", f"{c.mass_scale:g}", f"{c.damping_scale:g}", state)
+    console.print(table)
+    if dry_run:
+        return
+    todo = [p.cell for p in planned if not p.done and not p.missing_attacker]
+    setup_jax()
+    evaluate_cells(reg, todo, log=console.print)
+    missing = sum(p.missing_attacker for p in planned)
+    console.print(f"filled {len(todo)} cell(s); {len(planned) - len(todo) - missing} were done"
+                  + (f"; {missing} need attackers (pass --train-attackers)" if missing else ""))
+
+
 # -- registry views --------------------------------------------------------------------------------
 
 @app.command("ls", epilog="""[bold]Examples[/bold]

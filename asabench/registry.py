@@ -251,15 +251,16 @@ def make_run_id(kind: str, resolved_config: dict, seed: int) -> str:
 
     ``task`` comes from ``resolved_config['env']`` (a string, or a dict with a 'name'),
     ``method`` from ``resolved_config['method']``; either falls back to ``kind``.
-    The hash covers ``kind``, the config without its top-level 'seed' key, and
-    ``seed`` (the argument wins over any 'seed' inside the config).  Pass plain
+    The hash covers ``kind`` and the config without its top-level 'seed' key, so the
+    seeds of one cell share the prefix ``<task>-<method>-<hash10>`` (which
+    :meth:`Registry.resolve_group` accepts); the seed is the suffix.  Pass plain
     Python values: a numpy float32 hashes as its exact float value.
     """
     if kind not in RUN_KINDS:
         raise ValueError(f"run kind must be one of {RUN_KINDS}, got {kind!r}")
     seed = int(seed)
     cfg = dict(resolved_config)
-    digest = _sha256(canonical_json({"kind": kind, "config": _without_seed(cfg), "seed": seed}))
+    digest = _sha256(canonical_json({"kind": kind, "config": _without_seed(cfg)}))
     task = _slug(_name_of(cfg.get("env")) or "") or kind
     method = _slug(_name_of(cfg.get("method")) or "") or kind
     return f"{task}-{method}-{digest[:10]}-s{seed}"
@@ -628,6 +629,19 @@ class Registry:
             if len(rows) == 1 and prefix:
                 return self._run_dict(rows[0])
             raise self._not_found(conn, run_id, [r["run_id"] for r in rows] if prefix else ())
+
+    def resolve_group(self, run_id: str) -> list[str]:
+        """An exact id, a unique prefix, or the prefix shared by the seeds of one config -> run ids."""
+        try:
+            return [self.get_run(run_id)["run_id"]]
+        except RunNotFoundError:
+            prefix = run_id.rstrip("-")
+            with self._connect() as conn:
+                rows = [r[0] for r in conn.execute("SELECT run_id FROM runs WHERE run_id LIKE ? ORDER BY run_id",
+                                                   (prefix.replace("%", "") + "-s%",)).fetchall()]
+            if rows and all(r.rsplit("-s", 1)[0] == prefix for r in rows):
+                return rows
+            raise
 
     def find_runs(
         self,

@@ -9,8 +9,6 @@ from __future__ import annotations
 import shutil
 import time
 from dataclasses import dataclass
-from typing import Callable
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,6 +35,7 @@ class SeedRun:
     seed: int
     run_id: str
     claim: str
+    parent: str | None = None
 
 
 def run_kind(cfg: TrainConfig) -> str:
@@ -47,14 +46,15 @@ def run_ids(cfg: TrainConfig, seeds) -> list[str]:
     return [make_run_id(run_kind(cfg), cfg.to_dict(), int(s)) for s in seeds]
 
 
-def description(cfg: TrainConfig, trainer: Trainer, seed: int, run_id: str, iteration: int) -> dict:
+def description(cfg: TrainConfig, trainer: Trainer, run: SeedRun, iteration: int) -> dict:
+    seed, run_id = run.seed, run.run_id
     return {
         "run_id": run_id, "kind": run_kind(cfg), "seed": int(seed), "iteration": int(iteration),
         "env_steps": int(iteration) * cfg.env_steps_per_iteration,
         "task": cfg.env, "method": cfg.method, "eta": cfg.eta, "kappa": cfg.kappa,
         "adversary": trainer.adversary.kind, "obs_size": trainer.env.obs_size,
         "action_size": trainer.env.action_size, "config": cfg.to_dict(), "config_hash": cfg.hash(),
-        "code_version": provenance.code_version(), "parent": cfg.frozen_protagonist or None,
+        "code_version": provenance.code_version(), "parent": run.parent,
     }
 
 
@@ -115,7 +115,8 @@ class Progress:
             self.bar.stop()
 
 
-def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, force: bool) -> list[SeedRun]:
+def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, force: bool,
+                victims: dict[int, str] | None = None) -> list[SeedRun]:
     runs = []
     for seed, run_id in zip(seeds, run_ids(cfg, seeds)):
         claim = registry.claim_run(
@@ -123,7 +124,7 @@ def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, fo
             seed=int(seed), config=cfg.to_dict(), code_version=provenance.code_version(),
             packages=provenance.package_versions(), device=provenance.device_description(),
             num_timesteps=cfg.num_iterations * cfg.env_steps_per_iteration,
-            parent=cfg.frozen_protagonist or None, force=force)
+            parent=(victims or {}).get(int(seed)), force=force)
         run_dir = registry.run_dir(run_id)
         if claim == "new" and force and (run_dir / "checkpoints").exists():
             shutil.rmtree(run_dir / "checkpoints")
@@ -132,20 +133,23 @@ def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, fo
             for r in runs:
                 registry.fail_run(r.run_id, "not started: another seed of the group needs --resume")
             raise RunStoppedError(f"run {run_id} was stopped part-way; pass --resume to continue it or --force to restart it")
-        runs.append(SeedRun(int(seed), run_id, claim))
+        runs.append(SeedRun(int(seed), run_id, claim, (victims or {}).get(int(seed))))
     return runs
 
 
 def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, force: bool = False,
-          progress: bool = True, victim_policy: Callable | None = None, time_limit_s: float | None = None,
+          progress: bool = True, victims: dict[int, str] | None = None, time_limit_s: float | None = None,
           max_iterations: int | None = None, log=print) -> list[str]:
     """Train (or continue) one run per seed, all seeds in one vmapped program. Returns run ids.
 
-    `victim_policy(template) -> policy` supplies a frozen protagonist (attacker training).
+    `victims` maps each seed to the run id of its frozen protagonist (attacker training; the
+    config's `frozen_protagonist` then names the victims' config hash).
     `time_limit_s` / `max_iterations` pause the runs cleanly at a checkpoint (status 'failed' with
     a 'paused' message, resumable), so a long run can span several short sessions.
     """
-    runs = claim_seeds(registry, cfg, seeds, resume=resume, force=force)
+    if bool(victims) != bool(cfg.frozen_protagonist):
+        raise ValueError("victims and cfg.frozen_protagonist go together")
+    runs = claim_seeds(registry, cfg, seeds, resume=resume, force=force, victims=victims)
     todo = [r for r in runs if r.claim != "completed"]
     for r in runs:
         if r.claim == "completed":
@@ -153,6 +157,7 @@ def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, 
     if not todo:
         return [r.run_id for r in runs]
     try:
+        victim_policy = None if not victims else (lambda seed: load_policy(registry, victims[seed])[1])
         _train_group(cfg, todo, registry, progress=progress, victim_policy=victim_policy, log=log,
                      deadline=None if time_limit_s is None else time.time() + time_limit_s,
                      max_iterations=max_iterations)
@@ -184,13 +189,8 @@ def _initial_state(trainer: Trainer, todo: list[SeedRun], registry: Registry, vi
         return _stack(states), common
     state = trainer.init_seeds(jnp.stack([jax.random.PRNGKey(r.seed) for r in todo]))
     if victim_policy is not None:
-        policy = victim_policy(checkpoint.policy_of(template))
-        prot = state.protagonist
-        n = len(todo)
-        tile = lambda x: jnp.broadcast_to(jnp.asarray(x), (n,) + np.shape(x))  # noqa: E731
-        state = state.replace(protagonist=prot.replace(
-            params=jax.tree_util.tree_map(tile, policy["protagonist"]["params"]),
-            stats=jax.tree_util.tree_map(tile, policy["protagonist"]["stats"])))
+        victims = _stack([victim_policy(r.seed)["protagonist"] for r in todo])
+        state = state.replace(protagonist=state.protagonist.replace(params=victims["params"], stats=victims["stats"]))
     return state, 0
 
 
@@ -263,7 +263,7 @@ def _checkpoint(cfg, trainer, state, todo, registry, iteration, pending):
     host = jax.device_get(state)
     for i, r in enumerate(todo):
         checkpoint.save(registry.run_dir(r.run_id), iteration, _seed_slice(host, i),
-                        description(cfg, trainer, r.seed, r.run_id, iteration))
+                        description(cfg, trainer, r, iteration))
         if pending[r.run_id]:
             registry.add_curve(r.run_id, "train", pending[r.run_id])
             pending[r.run_id] = []

@@ -78,6 +78,7 @@ def test_run_id_deterministic_and_distinct():
     assert a.startswith("cheetahrun-asa-ppo-") and a.endswith("-s0")
     assert all(c.isdigit() or c == "-" or "a" <= c <= "z" for c in a)
     assert make_run_id("train", CFG, 1) != a
+    assert make_run_id("train", CFG, 1).rsplit("-s", 1)[0] == a.rsplit("-s", 1)[0]  # seeds share a prefix
     assert make_run_id("train", {**CFG, "lr": 1e-3}, 0) != a
     assert make_run_id("attack", CFG, 0) != a
     # seed inside the config is ignored in favour of the argument

@@ -70,6 +70,8 @@ def check_budgets(attack: AttackKind, eta: float, kappa: float) -> None:
     for label, v in (("eta", eta), ("kappa", kappa)):
         if not (0.0 <= v <= 1.0):
             raise AttackError(f"budget {label}={v:g} is out of range; budgets must lie in [0, 1]")
+    if attack.target == "none" and (eta > 0 or kappa > 0):
+        raise AttackError(f"attack 'none' takes no budget (got eta={eta:g}, kappa={kappa:g})")
     if attack.target == "obs" and eta > 0:
         raise AttackError(f"attack '{attack.name}' perturbs observations only, so eta must be 0 (got {eta:g})")
     if attack.target == "action" and kappa > 0:

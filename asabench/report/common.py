@@ -1,0 +1,222 @@
+"""Shared data preparation for the report: which evaluation rows count, and the paper's protocol.
+
+The paper reports "mean ± std over 20 evaluation episodes of the median-performing seed".  A
+*cell* is one (task, method, training budget, attack, evaluation budget, mass scale, damping
+scale); :class:`CellIndex` groups the evaluation rows by cell once and, for a cell, picks the
+median seed with :func:`asabench.stats.median_seed` over the seeds' mean returns and reports
+that seed's mean ± std (population std of its episode returns, as stored by the registry).
+
+Rows that enter a cell (see :func:`prepare_evaluations`):
+
+* evaluations of runs (or attacker runs) the registry knows but that are not 'completed' are
+  left out (a run reset with ``force`` may still carry evaluations of its previous weights);
+* a seed with several rows for one cell keeps one: deterministic-policy rows before stochastic
+  ones, the 'mjx' backend before others, the most episodes, then the *strongest* attacker (the
+  lowest mean return; a victim is as robust as the best attacker found against it).
+
+Missing data stays missing: a cell without rows is ``None`` and is shown as "—", never 0.
+Budgets are rounded to 6 decimals so that 0.1 and 0.1000000001 name the same cell; an absent
+(None) budget means "no adversary" and is read as 0, as the registry documents.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Mapping
+
+import numpy as np
+import pandas as pd
+
+from asabench.methods import METHODS
+from asabench.stats import median_seed
+
+PAPER_TASKS = ("PendulumSwingup", "FingerSpin", "CheetahRun")
+DEFAULT_TABLE_BUDGET: dict[str, float] = {"PendulumSwingup": 0.05, "FingerSpin": 0.05, "CheetahRun": 0.10}
+FALLBACK_BUDGET = 0.05
+METHOD_ORDER = tuple(METHODS)  # ppo, na, nr, atla, nhybrid, asa
+MAX_RETURN = 1000.0  # DM Control episodes of 1000 steps, reward in [0, 1]
+MISSING = "—"
+DECIMALS = 6
+
+CELL = ("task", "method", "train_eta", "train_kappa", "attack", "eta", "kappa", "mass_scale", "damping_scale")
+_BUDGETS = ("train_eta", "train_kappa", "eta", "kappa")
+
+
+def label(method: str) -> str:
+    """The paper's name of a method (METHODS[m].label), or the name itself if unknown."""
+    return METHODS[method].label if method in METHODS else str(method)
+
+
+def rnd(x) -> float:
+    return round(float(x), DECIMALS) + 0.0
+
+
+def resolve_table_budget(table_budget: Mapping[str, float] | None) -> dict[str, float]:
+    out = dict(DEFAULT_TABLE_BUDGET)
+    out.update({k: float(v) for k, v in (table_budget or {}).items()})
+    return out
+
+
+def budget_for(task: str, table_budget: Mapping[str, float]) -> float:
+    return rnd(table_budget.get(task, FALLBACK_BUDGET))
+
+
+def train_budget(method: str, tb: float) -> tuple[float, float]:
+    """The (eta, kappa) a method is trained with "at the table budget" tb."""
+    tb = rnd(tb)
+    return {"ppo": (0.0, 0.0), "nr": (tb, 0.0), "atla": (0.0, tb)}.get(method, (tb, tb))
+
+
+def attack_budget(attack: str, tb: float, train: tuple[float, float] = (0.0, 0.0)) -> tuple[float, float]:
+    """The evaluation (eta, kappa) of an attack kind at the table budget, by what it perturbs.
+
+    none -> (0, 0); action-only kinds -> (tb, 0); observation-only -> (0, tb); hybrids -> (tb, tb);
+    co-trained -> the run's own training budget ``train``.
+    """
+    from asabench.attacks import ATTACKS
+
+    tb = rnd(tb)
+    if attack == "co-trained":
+        return rnd(train[0]), rnd(train[1])
+    target = ATTACKS[attack].target if attack in ATTACKS else "hybrid"
+    return {"none": (0.0, 0.0), "action": (tb, 0.0), "obs": (0.0, tb)}.get(target, (tb, tb))
+
+
+def order_tasks(tasks: Iterable[str]) -> list[str]:
+    """Paper order first (PendulumSwingup, FingerSpin, CheetahRun), then the rest alphabetically."""
+    tasks = {str(t) for t in tasks if isinstance(t, str) and t}
+    return [t for t in PAPER_TASKS if t in tasks] + sorted(tasks - set(PAPER_TASKS))
+
+
+def order_methods(methods: Iterable[str]) -> list[str]:
+    ms = {str(m) for m in methods if isinstance(m, str)}
+    return [m for m in METHOD_ORDER if m in ms] + sorted(ms - set(METHOD_ORDER))
+
+
+def fmt_ms(mean, std, digits: int = 1) -> str:
+    """"mean ± std" with the paper's one decimal, or "—" when missing."""
+    if mean is None or std is None or not np.isfinite(mean):
+        return MISSING
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def fmt_budget(eta: float, kappa: float) -> str:
+    if eta == 0 and kappa == 0:
+        return "no adversary"
+    if eta == kappa:
+        return f"η = κ = {eta:g}"
+    if kappa == 0:
+        return f"η = {eta:g}"
+    if eta == 0:
+        return f"κ = {kappa:g}"
+    return f"η = {eta:g}, κ = {kappa:g}"
+
+
+def _not_completed(runs: pd.DataFrame | None) -> set[str]:
+    if runs is None or runs.empty:
+        return set()
+    return set(runs.loc[runs["status"] != "completed", "run_id"].astype(str))
+
+
+def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = None) -> tuple[pd.DataFrame, dict]:
+    """One row per cell and seed (see the module docstring); returns (rows, counts of what was left out)."""
+    df = evaluations.copy()
+    notes = {"evaluations": int(len(df)), "incomplete_run": 0, "no_returns": 0, "duplicates": 0}
+    if df.empty:
+        return df, notes
+    for col in _BUDGETS:
+        df[col] = df[col].fillna(0.0).astype(float).round(DECIMALS) + 0.0
+    for col in ("mass_scale", "damping_scale"):
+        df[col] = df[col].fillna(1.0).astype(float).round(DECIMALS) + 0.0
+    bad = _not_completed(runs)
+    drop = df["run_id"].astype(str).isin(bad) | df["attacker"].astype(str).isin(bad)
+    notes["incomplete_run"] = int(drop.sum())
+    df = df[~drop]
+    ok = df["mean"].notna() & np.isfinite(df["mean"].astype(float))
+    notes["no_returns"] = int((~ok).sum())
+    df = df[ok].copy()
+    df["seed"] = df["seed"].astype(int)
+    df["_det"] = ~df["deterministic"].astype(bool)
+    df["_mjx"] = df["backend"].astype(str) != "mjx"
+    df["_eps"] = -df["episodes"].astype(int)
+    df = df.sort_values(["_det", "_mjx", "_eps", "mean", "created"], ascending=[True, True, True, True, False])
+    before = len(df)
+    df = df.drop_duplicates(list(CELL) + ["seed"], keep="first").drop(columns=["_det", "_mjx", "_eps"])
+    notes["duplicates"] = before - len(df)
+    return df.reset_index(drop=True), notes
+
+
+def prepare_curves(curves: pd.DataFrame, runs: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Curve points of protagonist ('train' kind) runs, budgets rounded, sorted by step."""
+    df = curves.copy()
+    if df.empty:
+        return df
+    if runs is not None and not runs.empty:
+        train_ids = set(runs.loc[runs["kind"] == "train", "run_id"].astype(str))
+        df = df[df["run_id"].astype(str).isin(train_ids)]
+    df = df[df["task"].notna() & df["method"].notna() & df["value"].notna()].copy()
+    for col in ("eta", "kappa"):
+        df[col] = df[col].fillna(0.0).astype(float).round(DECIMALS) + 0.0
+    return df.sort_values(["run_id", "kind", "step"]).reset_index(drop=True)
+
+
+class CellIndex:
+    """Evaluation rows grouped by cell; ``get`` applies the median-seed protocol."""
+
+    def __init__(self, rows: pd.DataFrame, notes: dict | None = None):
+        self.rows = rows
+        self.notes = notes or {}
+        self._groups: dict[tuple, pd.DataFrame] = {}
+        if not rows.empty:
+            for key, sub in rows.groupby(list(CELL), sort=False):
+                self._groups[tuple(key)] = sub
+
+    @classmethod
+    def from_frames(cls, evaluations: pd.DataFrame, runs: pd.DataFrame | None = None) -> "CellIndex":
+        return cls(*prepare_evaluations(evaluations, runs))
+
+    @staticmethod
+    def key(task, method, train, attack, ev, mass=1.0, damping=1.0) -> tuple:
+        return (task, method, rnd(train[0]), rnd(train[1]), attack, rnd(ev[0]), rnd(ev[1]), rnd(mass), rnd(damping))
+
+    def group(self, *args, **kw) -> pd.DataFrame | None:
+        return self._groups.get(self.key(*args, **kw))
+
+    def seed_means(self, *args, **kw) -> dict[int, float]:
+        """{seed: mean return} of one cell (empty if the cell has no rows)."""
+        sub = self.group(*args, **kw)
+        return {} if sub is None else {int(s): float(m) for s, m in zip(sub["seed"], sub["mean"])}
+
+    def get(self, *args, **kw) -> dict | None:
+        """The cell's median-seed summary: mean, std, seed, n_seeds, episodes; None if no rows."""
+        sub = self.group(*args, **kw)
+        if sub is None or sub.empty:
+            return None
+        by_seed = {int(s): np.asarray(r, dtype=float) for s, r in zip(sub["seed"], sub["returns"])}
+        seed = median_seed(by_seed)
+        row = sub[sub["seed"] == seed].iloc[0]
+        return {"mean": float(row["mean"]), "std": float(row["std"]), "seed": seed,
+                "n_seeds": int(len(sub)), "episodes": int(row["episodes"]), "run_id": str(row["run_id"])}
+
+    def values(self, column: str, **filters) -> list:
+        """Sorted distinct values of ``column`` among rows matching ``filters`` (column=value)."""
+        df = self.rows
+        if df.empty:
+            return []
+        mask = np.ones(len(df), dtype=bool)
+        for col, val in filters.items():
+            mask &= (df[col] == (rnd(val) if isinstance(val, float) else val)).to_numpy()
+        return sorted(df.loc[mask, column].dropna().unique().tolist())
+
+    def summary_frame(self) -> pd.DataFrame:
+        """Every cell's median-seed summary (the numbers all tables and figures are built from)."""
+        out = []
+        for key in self._groups:
+            s = self.get(*key[:2], key[2:4], key[4], key[5:7], key[7], key[8])
+            out.append({**dict(zip(CELL, key)), **s})
+        cols = list(CELL) + ["n_seeds", "seed", "episodes", "mean", "std", "run_id"]
+        df = pd.DataFrame(out, columns=cols)
+        return df.sort_values(list(CELL)).reset_index(drop=True) if not df.empty else df
+
+
+def as_cells(evaluations, runs: pd.DataFrame | None = None) -> CellIndex:
+    return evaluations if isinstance(evaluations, CellIndex) else CellIndex.from_frames(evaluations, runs)

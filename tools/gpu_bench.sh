@@ -1,0 +1,143 @@
+#!/usr/bin/env bash
+# The speed benchmark on a GPU machine that has no registry access (run with carry: ["wheelhouse"]).
+#
+#   tools/gpu_bench.sh                                    # everything that fits in the budget
+#   BENCH_TASKS=CheetahRun tools/gpu_bench.sh             # one task per call (recommended)
+#   BENCH_TASKS=FingerSpin BENCH_PARTS=floor,ours BENCH_METHODS=ppo,asa tools/gpu_bench.sh
+#
+# Installs ./wheelhouse/*.whl (tools/wheelhouse.sh builds it) into $BENCH_SITE (/tmp/site) with
+# --no-deps --no-index, prints nvidia-smi and the JAX devices, runs `python -m asabench.bench run`
+# into benchmarks/results/, and copies the results and logs to $OUT (when set).
+#
+# Environment (all optional):
+#   BENCH_TASKS     comma-separated tasks       (PendulumSwingup,CheetahRun,FingerSpin)
+#   BENCH_METHODS   methods of the `ours` rows  (ppo,nr,atla,nhybrid,asa)
+#   BENCH_PARTS     subset of floor,brax,ours,seeds,eval,cache (all)
+#   BENCH_SEEDS     K values of the seeds rows  (1,5,2: K=5, the target, runs before K=2)
+#   BENCH_SEEDS_METHODS  methods of the seeds rows (asa)
+#   BENCH_SCALE     paper | cpu                 (paper)
+#   BENCH_ORDER     priority | task             (priority: every task's floor/ppo/brax/asa first)
+#   BENCH_BUDGET_S  wall-clock budget of this whole script in seconds (530, under the 9-minute limit)
+#   BENCH_CACHE_DIR JAX persistent compilation cache (~/.cache/asabench/jax; 'off' to disable).
+#                   It survives between calls while the machine stays warm: a rerun then shows
+#                   cache hits in the `cache` column instead of cold compiles.
+#   BENCH_TAG       file-name suffix (default: derived from tasks/methods/parts when not the defaults)
+#   BENCH_SITE      install target (/tmp/site)
+#   BENCH_EXTRA     extra arguments for `python -m asabench.bench run`, e.g. "--set impl=warp"
+#   PYTHON          interpreter (python3)
+#
+# Memory: XLA_PYTHON_CLIENT_PREALLOCATE=false unless already set. peak_bytes_in_use is the BFC
+# allocator's count of bytes handed out, so it is valid either way; without preallocation
+# nvidia-smi shows the real footprint too, and the `cache` row's subprocess is not starved by the
+# parent's 75% reservation. Steady-state speed is the same once the allocator has grown (the
+# first, untimed, iteration of every row does that).
+set -uo pipefail
+
+T0=$(date +%s)
+REPO="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$REPO"
+
+DEFAULT_TASKS="PendulumSwingup,CheetahRun,FingerSpin"
+DEFAULT_METHODS="ppo,nr,atla,nhybrid,asa"
+DEFAULT_PARTS="floor,brax,ours,seeds,eval,cache"
+TASKS="${BENCH_TASKS:-$DEFAULT_TASKS}"
+METHODS="${BENCH_METHODS:-$DEFAULT_METHODS}"
+PARTS="${BENCH_PARTS:-$DEFAULT_PARTS}"
+SEEDS="${BENCH_SEEDS:-1,5,2}"
+SEEDS_METHODS="${BENCH_SEEDS_METHODS:-asa}"
+SCALE="${BENCH_SCALE:-paper}"
+ORDER="${BENCH_ORDER:-priority}"
+BUDGET="${BENCH_BUDGET_S:-530}"
+CACHE_DIR="${BENCH_CACHE_DIR:-$HOME/.cache/asabench/jax}"
+SITE="${BENCH_SITE:-/tmp/site}"
+PY="${PYTHON:-python3}"
+RESULTS="$REPO/benchmarks/results"
+
+if [ -z "${BENCH_TAG+x}" ]; then
+  tag=""
+  [ "$TASKS" != "$DEFAULT_TASKS" ] && tag="${TASKS//,/+}"
+  [ "$METHODS" != "$DEFAULT_METHODS" ] && tag="${tag:+$tag-}m${METHODS//,/+}"
+  [ "$PARTS" != "$DEFAULT_PARTS" ] && tag="${tag:+$tag-}p${PARTS//,/+}"
+  [ "$SCALE" != paper ] && tag="${tag:+$tag-}$SCALE"
+  BENCH_TAG="$tag"
+fi
+
+LOGDIR="${OUT:-$RESULTS/logs}"
+mkdir -p "$LOGDIR" "$RESULTS"
+LOG="$LOGDIR/gpu_bench.log"
+exec > >(tee -a "$LOG") 2>&1
+
+stamp() { echo "[$(date +%H:%M:%S) +$(( $(date +%s) - T0 ))s] $*"; }
+
+MARK="$(mktemp)"
+copy_out() {
+  if [ -n "${OUT:-}" ]; then
+    mkdir -p "$OUT/results"
+    find "$RESULTS" -maxdepth 1 -type f \( -name '*.md' -o -name '*.csv' \) -newer "$MARK" \
+      -exec cp {} "$OUT/results/" \; 2>/dev/null
+    stamp "copied $(ls "$OUT/results" 2>/dev/null | wc -l) result file(s) to \$OUT/results"
+  fi
+  rm -f "$MARK"
+}
+trap copy_out EXIT
+sleep 1  # results written from now on are newer than $MARK
+
+export PYTHONUNBUFFERED=1
+export XLA_PYTHON_CLIENT_PREALLOCATE="${XLA_PYTHON_CLIENT_PREALLOCATE:-false}"
+
+stamp "gpu_bench: tasks=$TASKS methods=$METHODS parts=$PARTS seeds=$SEEDS scale=$SCALE order=$ORDER budget=${BUDGET}s tag=${BENCH_TAG:-none}"
+
+# -- install -------------------------------------------------------------------------------------
+if ls wheelhouse/*.whl >/dev/null 2>&1; then
+  stamp "installing $(ls wheelhouse/*.whl | wc -l) wheels into $SITE"
+  "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --disable-pip-version-check \
+    --target "$SITE" --upgrade wheelhouse/*.whl || { stamp "error: wheel install failed"; exit 3; }
+else
+  stamp "no wheelhouse/*.whl here: using the packages already installed (run tools/wheelhouse.sh and carry wheelhouse)"
+fi
+# The working tree's asabench comes first (the wheel's copy may be older than the tree).
+export PYTHONPATH="$REPO:$SITE${PYTHONPATH:+:$PYTHONPATH}"
+if [ -z "${ASABENCH_COMMIT:-}" ] && [ -f wheelhouse/COMMIT ] && ! git -C "$REPO" rev-parse HEAD >/dev/null 2>&1; then
+  export ASABENCH_COMMIT="$(cat wheelhouse/COMMIT) (wheelhouse/COMMIT)"
+fi
+
+# -- machine ---------------------------------------------------------------------------------------
+stamp "nvidia-smi"
+nvidia-smi || stamp "nvidia-smi not available"
+stamp "python and packages"
+"$PY" - <<'EOF' || { stamp "error: the stack does not import"; exit 4; }
+import importlib.metadata as md, sys
+import jax
+print(sys.version.split()[0], "jax", jax.__version__, "devices", jax.devices())
+print("device_kind", jax.devices()[0].device_kind)
+import mujoco, mujoco_playground, brax.training.agents.ppo.train  # noqa: F401
+import asabench, asabench.bench  # noqa: F401
+print("asabench from", asabench.__file__)
+for n in ("jaxlib", "mujoco", "mujoco-mjx", "playground", "brax", "flax", "optax"):
+    try:
+        print(f"  {n} {md.version(n)}")
+    except md.PackageNotFoundError:
+        print(f"  {n} missing")
+EOF
+
+# -- bench -------------------------------------------------------------------------------------------
+elapsed=$(( $(date +%s) - T0 ))
+hard=$(( BUDGET - elapsed - 10 ))        # kill the bench after this many seconds
+deadline=$(( hard - 150 ))               # no new row starts after this (a row can take ~2 min)
+[ "$deadline" -lt 30 ] && deadline=30
+stamp "bench: hard limit ${hard}s, no new row after ${deadline}s"
+# shellcheck disable=SC2086
+timeout --signal=INT --kill-after=15 "$hard" \
+  "$PY" -m asabench.bench run --tasks "$TASKS" --methods "$METHODS" --parts "$PARTS" \
+    --seeds "$SEEDS" --seeds-methods "$SEEDS_METHODS" --scale "$SCALE" --order "$ORDER" \
+    --out-dir "$RESULTS" --cache-dir "$CACHE_DIR" --deadline-s "$deadline" --tag "$BENCH_TAG" \
+    ${BENCH_EXTRA:-} 2>&1 | tee "$LOGDIR/bench.log"
+rc=$?
+if [ "$rc" -eq 124 ] || [ "$rc" -eq 130 ] || [ "$rc" -eq 137 ]; then
+  stamp "bench stopped at the hard limit (rc $rc); the results files hold every row finished before it"
+fi
+
+stamp "GPU memory after the run"
+nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv 2>/dev/null || true
+stamp "done (rc $rc)"
+exit "$rc"
