@@ -348,7 +348,7 @@ def measure_floor(task: str, cfg, effort: dict[str, Any]) -> dict[str, Any]:
     state, times = _timed_loop(lambda s, i: roll_c(s, jax.random.PRNGKey(3 + i)), state,
                                effort["min_iters"], effort["floor_min_seconds"], 4 * effort["max_iters"])
     steps = n * length * len(times)
-    return {"env_steps_per_s": steps / sum(times), "compile_s": t2 - t0, "lower_s": float("nan"),
+    return {"env_steps_per_s": steps / sum(times), "compile_s": t2 - t0,
             "first_call_s": first, "measured_s": sum(times), "iterations": len(times), "env_steps": steps,
             "peak_mem_mib": _peak_mib(), "program_mem_mib": _program_mib(roll_c), "cache": mon.cache,
             "notes": f"scan of {length} steps; compile = reset ({t1 - t0:.1f}s) + scan; {mon.describe()}"}
@@ -451,7 +451,7 @@ def measure_ours(programs: _Programs, cfg, seeds: int, effort: dict[str, Any]) -
     steps = cfg.env_steps_per_iteration * seeds * len(times)
     del state
     per_iter = float(np.median(times))
-    return {"env_steps_per_s": steps / sum(times), "compile_s": first - per_iter, "lower_s": float("nan"),
+    return {"env_steps_per_s": steps / sum(times), "compile_s": first - per_iter,
             "first_call_s": first, "measured_s": sum(times), "iterations": len(times), "env_steps": steps,
             "peak_mem_mib": _peak_mib(), "program_mem_mib": float("nan"), "cache": mon.cache,
             "notes": (f"eta={cfg.eta} kappa={cfg.kappa}; {cfg.env_steps_per_iteration:,} env steps/iteration/seed; "
@@ -489,7 +489,7 @@ def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, s
     if out.shape != (grid_size**2, seeds, episodes) or not np.all(np.isfinite(out)):
         raise RuntimeError(f"grid returned shape {out.shape}, finite={np.all(np.isfinite(out))}")
     steps = grid_size**2 * seeds * episodes * trainer.env.episode_steps * cfg.action_repeat
-    return {"env_steps_per_s": steps / (t3 - t2), "compile_s": t1 - t0, "lower_s": float("nan"),
+    return {"env_steps_per_s": steps / (t3 - t2), "compile_s": t1 - t0,
             "first_call_s": t2 - t0, "measured_s": t3 - t2, "iterations": 1, "env_steps": steps,
             "peak_mem_mib": _peak_mib(), "program_mem_mib": _program_mib(compiled),
             "cache": mon.cache,

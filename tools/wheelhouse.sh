@@ -61,9 +61,12 @@ for req in "${PURE[@]}"; do
 done
 
 echo "build asabench wheel"
-"$PY" -m pip wheel -q --no-deps --no-build-isolation --disable-pip-version-check -w "$DEST" . \
-  || "$PY" -m pip wheel -q --no-deps --disable-pip-version-check -w "$DEST" .
-rm -rf build asabench.egg-info/SOURCES.txt.bak 2>/dev/null || true
+had_build=0; [ -e build ] && had_build=1
+# An isolated build fetches setuptools/wheel from the registry; offline, fall back to the
+# interpreter's own setuptools (needs the `wheel` package there).
+"$PY" -m pip wheel -q --no-deps --disable-pip-version-check -w "$DEST" . \
+  || "$PY" -m pip wheel -q --no-deps --no-build-isolation --disable-pip-version-check -w "$DEST" .
+[ "$had_build" = 0 ] && rm -rf build   # setuptools' scratch directory, if this script made it
 
 # Record the source commit: the GPU machine's copy of the tree has no .git.
 commit="$(git rev-parse --short HEAD 2>/dev/null || echo unknown)"

@@ -108,8 +108,10 @@ def worst_frame(cells: CellIndex, tasks: list[str], table_budget: Mapping[str, f
             rows.append(dict(scope=ALL_TASKS, method=method, label=label(method), worst_attack=None,
                              worst_attack_iqm=np.nan, n_attacks=None, n_seeds=sum(len(d) for d in per_task),
                              iqm=pt, lo=lo, hi=hi, normalised=True))
-    return pd.DataFrame(rows, columns=["scope", "method", "label", "worst_attack", "worst_attack_iqm", "n_attacks",
-                                       "n_seeds", "iqm", "lo", "hi", "normalised"])
+    df = pd.DataFrame(rows, columns=["scope", "method", "label", "worst_attack", "worst_attack_iqm", "n_attacks",
+                                     "n_seeds", "iqm", "lo", "hi", "normalised"])
+    order = {s: i for i, s in enumerate(list(tasks) + [ALL_TASKS])}
+    return df.sort_values("scope", key=lambda c: c.map(order), kind="stable").reset_index(drop=True)
 
 
 def poi_frame(cells: CellIndex, tasks: list[str], table_budget: Mapping[str, float], target: str = "asa",
@@ -164,7 +166,7 @@ def worst_display(worst: pd.DataFrame) -> pd.DataFrame:
     for r in worst.itertuples(index=False):
         d = 3 if r.normalised else 0
         rows.append({"Scope": r.scope, "Method": r.label,
-                     "worst attack (lowest IQM)": r.worst_attack or MISSING,
+                     "worst attack (lowest IQM)": r.worst_attack if isinstance(r.worst_attack, str) else MISSING,
                      "its IQM": MISSING if not np.isfinite(r.worst_attack_iqm) else f"{r.worst_attack_iqm:.0f}",
                      "per-seed worst case: IQM [95% CI]": _fmt_ci(r.iqm, r.lo, r.hi, d),
                      "attacks": MISSING if r.n_attacks is None or pd.isna(r.n_attacks) else int(r.n_attacks),

@@ -18,9 +18,9 @@ padding:0 1em;color:#222;line-height:1.45}
 h1{font-size:1.6em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:2em}h3{margin-top:1.5em}
 table{border-collapse:collapse;margin:.6em 0 1.2em;font-size:.85em}
 th,td{border:1px solid #ccc;padding:.25em .5em;text-align:right;white-space:nowrap}
-th{background:#f2f2f2}td:first-child,th:first-child{text-align:left}
+th{background:#f2f2f2}td:first-child,th:first-child,td.t{text-align:left}
 tr:nth-child(even) td{background:#fafafa}
-figure{margin:1em 0 2em}figure img{max-width:100%;border:1px solid #ddd}
+figure{margin:1em 0 2em}figure img{max-width:100%;border:1px solid #ddd}figure.empty img{max-width:420px}
 figcaption{font-size:.9em;color:#444;margin-top:.3em}
 .caption{font-size:.9em;color:#444}.note{font-size:.85em;color:#666}
 code{background:#f4f4f4;padding:0 .2em}
@@ -42,10 +42,19 @@ def md_table(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+_NUMERIC = re.compile(r"^\s*([-+−]?\d|—$|nan$)")
+
+
+def _td(value) -> str:
+    text = str(value)
+    cls = "" if _NUMERIC.match(text) else ' class="t"'
+    return f"<td{cls}>{html.escape(text)}</td>"
+
+
 def html_table(df: pd.DataFrame) -> str:
+    """An HTML table; text cells are left-aligned, numbers (and "—") right-aligned."""
     head = "".join(f"<th>{html.escape(str(c))}</th>" for c in df.columns)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in row) + "</tr>"
-                   for row in df.itertuples(index=False))
+    body = "".join("<tr>" + "".join(_td(v) for v in row) + "</tr>" for row in df.itertuples(index=False))
     return f'<div class="table-wrap"><table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table></div>'
 
 
@@ -83,6 +92,7 @@ def latex_table(df: pd.DataFrame, caption: str, label: str, groups: Sequence[tup
 def _inline_html(text: str) -> str:
     s = html.escape(text)
     s = re.sub(r"`([^`]+)`", r"<code>\1</code>", s)
+    s = re.sub(r"\[([^\]]+)\]\(([^)\s]+)\)", r'<a href="\2">\1</a>', s)
     return re.sub(r"\*\*([^*]+)\*\*", r"<b>\1</b>", s)
 
 
@@ -105,15 +115,15 @@ class Doc:
     def table(self, df: pd.DataFrame, caption: str | None = None):
         self.blocks.append(("table", df, caption))
 
-    def figure(self, src: str, caption: str, alt: str):
+    def figure(self, src: str, caption: str, alt: str, cls: str | None = None):
         """``src`` is relative to the document's folder."""
-        self.blocks.append(("img", src, caption, alt))
+        self.blocks.append(("img", src, caption, alt, cls))
 
     def to_markdown(self) -> str:
         out = [f"# {self.title}", ""]
         for b in self.blocks:
             if b[0] == "h":
-                out += ["#" * b[1] + " " + b[2], ""]
+                out += ([f'<a id="{b[3]}"></a>', ""] if b[3] else []) + ["#" * b[1] + " " + b[2], ""]
             elif b[0] == "p":
                 out += [b[1], ""]
             elif b[0] == "ul":
@@ -142,7 +152,8 @@ class Doc:
                     body.append(f'<p class="caption">{_inline_html(b[2])}</p>')
                 body.append(html_table(b[1]))
             elif b[0] == "img":
-                body.append(f'<figure><img src="{html.escape(b[1])}" alt="{html.escape(b[3])}">'
+                cls = f' class="{b[4]}"' if b[4] else ""
+                body.append(f'<figure{cls}><img src="{html.escape(b[1])}" alt="{html.escape(b[3])}">'
                             f"<figcaption>{_inline_html(b[2])}</figcaption></figure>")
         return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
                 f"<title>{html.escape(self.title)}</title><style>{CSS}</style></head>\n<body>\n"

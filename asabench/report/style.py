@@ -67,10 +67,10 @@ def shades(color: str, n: int) -> list:
     return out
 
 
-def new_figure(ncols: int, width: float = 3.4, height: float = 2.9, nrows: int = 1):
+def new_figure(ncols: int, width: float = 3.4, height: float = 2.9, nrows: int = 1, sharey: bool = False):
     with plt.rc_context(RC):
         fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols + 0.4, height * nrows + 0.5),
-                                 squeeze=False, layout="constrained")
+                                 squeeze=False, layout="constrained", sharey=sharey)
     return fig, list(axes.ravel())
 
 
@@ -106,18 +106,20 @@ def _text_color(rgba) -> str:
     return "black" if 0.299 * r + 0.587 * g + 0.114 * b > 0.5 else "white"
 
 
-def heatmap(ax, values: np.ndarray, rows: list, cols: list, cmap: str, norm, fmt: str, row_title: str,
+def heatmap(ax, values: np.ndarray, rows: list, cols: list, cmap: str, norm, fmt, row_title: str,
             col_title: str):
-    """Cells with numbers; NaN cells hatched grey with "n/a".  Returns the image (for a colour bar)."""
-    cm = plt.get_cmap(cmap).copy()
-    cm.set_bad((0, 0, 0, 0))
+    """Cells with numbers (``fmt``: a format spec or a callable); NaN cells hatched grey with "n/a".
+
+    Rows are drawn bottom-up (row 0 at the bottom).  Returns the image (for a colour bar).
+    """
+    cm = plt.get_cmap(cmap).with_extremes(bad=(0, 0, 0, 0))
     data = np.ma.masked_invalid(values)
     im = ax.imshow(data, cmap=cm, norm=norm, aspect="auto", origin="lower")
     for i in range(values.shape[0]):
         for j in range(values.shape[1]):
             v = values[i, j]
             if np.isfinite(v):
-                ax.text(j, i, format(v, fmt), ha="center", va="center", fontsize=8,
+                ax.text(j, i, fmt(v) if callable(fmt) else format(v, fmt), ha="center", va="center", fontsize=8,
                         color=_text_color(cm(norm(v))))
             else:
                 ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, facecolor="#e0e0e0", edgecolor="#9a9a9a",

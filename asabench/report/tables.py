@@ -96,7 +96,10 @@ def table_long(cells: CellIndex, number: int, tasks: list[str], table_budget: Ma
                     "paper_mean": pm, "paper_std": ps, "paper": fmt_ms(pm, ps),
                     "delta": mean - pm if got and np.isfinite(pm) else np.nan,
                 })
-    return pd.DataFrame(rows, columns=LONG_COLUMNS)
+    df = pd.DataFrame(rows, columns=LONG_COLUMNS)
+    for col in ("median_seed", "episodes"):
+        df[col] = df[col].astype("Int64")
+    return df
 
 
 def _group_title(task: str, attack: str, spec: TableSpec) -> str:
@@ -166,8 +169,8 @@ def missing_cells(long: pd.DataFrame) -> list[str]:
     out = []
     for r in long.itertuples(index=False):
         if not np.isfinite(r.mean):
-            out.append(f"table {r.table}: {r.label} / {r.task} ({r.attack} at "
-                       f"{fmt_budget(r.eval_eta, r.eval_kappa)}, trained at "
+            where = "no attack" if r.attack == "none" else f"{r.attack} at {fmt_budget(r.eval_eta, r.eval_kappa)}"
+            out.append(f"table {r.table}: {r.label} / {r.task} ({where}, trained at "
                        f"{fmt_budget(r.train_eta, r.train_kappa)}): no evaluation")
     return out
 

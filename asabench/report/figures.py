@@ -1,0 +1,240 @@
+"""The paper's Figures 3-8 from registry frames (matplotlib, Agg).  One PNG per figure and task.
+
+Each function takes the frames (evaluations may also be a prepared :class:`CellIndex`), writes
+``fig<N>_<task>.png`` into ``out_dir`` and returns the :class:`FigureFile` list; a figure (or a
+task of it) without data still gets a PNG saying so, returned with ``empty=True``.
+Evaluation values follow the paper's protocol: mean ± std of the median-performing seed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping
+
+import matplotlib.colors as mcolors
+import numpy as np
+import pandas as pd
+
+from asabench.report.common import (as_cells, fmt_budget, label, order_tasks, prepare_curves,
+                                    resolve_table_budget)
+from asabench.report.series import (CROSS_TYPE, PPO_ATTACKS, SAME_TYPE, cross_type_grid, curve_kind,
+                                    curve_mean_std, model_change_points, ppo_attack_points, same_type_grid)
+from asabench.report.style import (ATTACK_STYLE, FigureFile, empty_panel, fig_name, heatmap, method_color,
+                                   new_figure, placeholder, save, shades)
+
+PROTOCOL = "median-performing seed, mean ± std over its evaluation episodes"
+
+
+def _tasks(frame: pd.DataFrame, tasks) -> list[str]:
+    if tasks is not None:
+        return list(tasks)
+    return order_tasks(frame["task"].dropna().unique()) if not frame.empty else []
+
+
+def _per_task(prefix: str, out_dir: Path, tasks: list[str], draw) -> list[FigureFile]:
+    """Call draw(task, path) per task (it returns a FigureFile or None for no data)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if not tasks:
+        return [placeholder(out_dir / fig_name(prefix, None), prefix, None, f"Figure {prefix[3:]} — no tasks",
+                            f"Figure {prefix[3:]}: no data in registry for this figure.")]
+    files = []
+    for task in tasks:
+        path = out_dir / fig_name(prefix, task)
+        got = draw(task, path)
+        files.append(got or placeholder(path, prefix, task, f"Figure {prefix[3:]} — {task}",
+                                        f"Figure {prefix[3:]}, {task}: no data in registry for this figure."))
+    return files
+
+
+# -- Figures 3 and 7: learning curves ----------------------------------------------------------
+
+def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[FigureFile]:
+    df = prepare_curves(curves, runs)
+
+    def draw(task, path):
+        sub_t = df[df["task"] == task] if not df.empty else df
+        if sub_t.empty or not sub_t["method"].isin(methods).any():
+            return None
+        fig, axes = new_figure(len(methods), width=3.3, height=2.8, sharey=True)
+        kinds = {}
+        for ax, method in zip(axes, methods):
+            sub = sub_t[sub_t["method"] == method]
+            kind = curve_kind(sub) if not sub.empty else "eval"
+            sub = sub[sub["kind"] == kind]
+            ax.set_title(label(method))
+            if sub.empty:
+                empty_panel(ax, "no runs")
+                continue
+            kinds[method] = kind
+            budgets = sorted({(e, k) for e, k in zip(sub["eta"], sub["kappa"])}, key=lambda b: (max(b), b))
+            for color, (eta, kappa) in zip(shades(method_color(method), len(budgets)), budgets):
+                x, m, s, n = curve_mean_std(sub[(sub["eta"] == eta) & (sub["kappa"] == kappa)])
+                ax.plot(x, m, color=color, lw=1.4, label=f"{fmt_budget(eta, kappa)} (n={n})")
+                ax.fill_between(x, m - s, m + s, color=color, alpha=0.18, lw=0)
+            ax.set_xlabel("environment steps")
+            ax.set_ylabel("episode return" + (" (clean eval)" if kind == "eval" else " (training, attacked)"))
+            ax.yaxis.set_tick_params(labelleft=True)
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
+            ax.legend(loc="lower right", frameon=False)
+        fig.suptitle(f"{title} — {task}")
+        train_only = [label(m) for m, k in kinds.items() if k == "train"]
+        caption = (f"{title}, {task}: one panel per method, one line per training budget; mean ± std over seeds "
+                   "(n in the legend) of clean deterministic evaluation returns")
+        caption += (f"; {', '.join(train_only)}: no evaluation points, so training-episode returns under the "
+                    "training adversary are shown." if train_only else ".")
+        return save(fig, path, prefix, task, caption)
+
+    return _per_task(prefix, out_dir, _tasks(df, tasks), draw)
+
+
+def fig3_learning_curves(curves, out_dir, tasks=None, runs=None) -> list[FigureFile]:
+    """Figure 3: PPO, NR-PPO and ATLA-PPO learning curves at each training budget."""
+    return _curves(curves, out_dir, "fig3", ("ppo", "nr", "atla"), tasks, runs, "Learning curves")
+
+
+def fig7_hybrid_curves(curves, out_dir, tasks=None, runs=None) -> list[FigureFile]:
+    """Figure 7: N-HYBRID-PPO and ASA-PPO learning curves at each training budget."""
+    return _curves(curves, out_dir, "fig7", ("nhybrid", "asa"), tasks, runs, "Learning curves, hybrid adversaries")
+
+
+# -- Figures 4 and 5: train budget x eval budget heatmaps --------------------------------------
+
+def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None) -> list[FigureFile]:
+    """Figure 4: NR-PPO and ATLA-PPO against same-type attacks, training × evaluation budget."""
+    cells = as_cells(evaluations, runs)
+
+    def draw(task, path):
+        grids = {m: same_type_grid(cells, task, m) for m in SAME_TYPE}
+        if not any(np.isfinite(g[3]).any() for g in grids.values()):
+            return None
+        fig, axes = new_figure(2, width=3.4, height=3.0)
+        norm = mcolors.Normalize(0, 1000)
+        im = None
+        for ax, (method, (src, rows, cols, vals)) in zip(axes, grids.items()):
+            sym = SAME_TYPE[method][1]
+            ax.set_title(f"{label(method)} vs {src} attack")
+            if not np.isfinite(vals).any():
+                empty_panel(ax)
+                continue
+            im = heatmap(ax, vals, rows, cols, "viridis", norm, ".0f", f"training budget {sym}",
+                         f"evaluation budget {sym}")
+        fig.colorbar(im, ax=axes, label="episode return (median seed)", shrink=0.9)
+        fig.suptitle(f"Same-type attacks — {task}")
+        srcs = ", ".join(f"{label(m)}: {g[0]}" for m, g in grids.items())
+        caption = (f"Figure 4, {task}: return of protagonists (rows: training budget) against an attack of the "
+                   f"type they were trained for (columns: evaluation budget; attack used — {srcs}; 'co-trained' is "
+                   f"the run's own adversary). Cell: {PROTOCOL} (mean shown). Hatched n/a: not evaluated.")
+        return save(fig, path, "fig4", task, caption)
+
+    return _per_task("fig4", out_dir, _tasks(cells.rows, tasks), draw)
+
+
+def fig5_transfer(evaluations, out_dir, tasks=None, runs=None) -> list[FigureFile]:
+    """Figure 5: NR-PPO under observation attacks and ATLA-PPO under action attacks, % vs Fig. 4."""
+    cells = as_cells(evaluations, runs)
+    def draw(task, path):
+        grids = {m: cross_type_grid(cells, task, m) for m in CROSS_TYPE}
+        finite = np.concatenate([g[3][np.isfinite(g[3])] for g in grids.values()])
+        if finite.size == 0:
+            return None
+        lim = max(10.0, float(np.ceil(np.abs(finite).max() / 10.0) * 10.0))
+        norm = mcolors.TwoSlopeNorm(vcenter=0.0, vmin=-lim, vmax=lim)
+        fig, axes = new_figure(2, width=3.4, height=3.0)
+        im = None
+        for ax, (method, (src, rows, cols, vals)) in zip(axes, grids.items()):
+            tsym, esym = SAME_TYPE[method][1], CROSS_TYPE[method][1]
+            ax.set_title(f"{label(method)} vs {CROSS_TYPE[method][0]} attack")
+            if not np.isfinite(vals).any():
+                empty_panel(ax)
+                continue
+            im = heatmap(ax, vals, rows, cols, "RdBu", norm, lambda v: f"{v:+.0f}%", f"training budget {tsym}",
+                         f"evaluation budget {esym}")
+        fig.colorbar(im, ax=axes, label="change vs same-type attack (%)", shrink=0.9)
+        fig.suptitle(f"Cross-type attacks — {task}")
+        caption = (f"Figure 5, {task}: relative change (%) of the median-seed mean return under the other attack type "
+                   "(NR-PPO under a learned observation attacker, ATLA-PPO under a learned action attacker) with respect "
+                   "to Figure 4's value at the same training budget and the same numeric evaluation budget; "
+                   "negative (red) = worse. Hatched n/a: either value missing.")
+        return save(fig, path, "fig5", task, caption)
+
+    return _per_task("fig5", out_dir, _tasks(cells.rows, tasks), draw)
+
+
+# -- Figure 6: vulnerability of PPO ---------------------------------------------------------------
+
+def fig6_vulnerability(evaluations, out_dir, tasks=None, runs=None) -> list[FigureFile]:
+    """Figure 6: non-robust PPO's return against each attack type as the budget grows."""
+    cells = as_cells(evaluations, runs)
+
+    def draw(task, path):
+        series = {a: ppo_attack_points(cells, task, a) for a in PPO_ATTACKS}
+        series = {a: p for a, p in series.items() if p}
+        if not series:
+            return None
+        fig, (ax,) = new_figure(1, width=6.2, height=3.4)
+        clean = cells.get(task, "ppo", (0.0, 0.0), "none", (0.0, 0.0))
+        if clean:
+            ax.axhline(clean["mean"], color="black", ls="--", lw=1, label="no attack")
+            ax.axhspan(clean["mean"] - clean["std"], clean["mean"] + clean["std"], color="black", alpha=0.07, lw=0)
+        n = len(series)
+        for i, (attack, pts) in enumerate(series.items()):
+            color, ls, marker = ATTACK_STYLE.get(attack, ("#7f7f7f", "-", "o"))
+            x = np.array([p[0] for p in pts]) + 0.0015 * (i - (n - 1) / 2)
+            ax.errorbar(x, [p[1]["mean"] for p in pts], yerr=[p[1]["std"] for p in pts], color=color, ls=ls,
+                        marker=marker, ms=4, lw=1.3, capsize=2, label=attack)
+        ticks = sorted({p[0] for pts in series.values() for p in pts})
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.set_xlabel("attack budget (η for action, κ for observation, η = κ for hybrid attacks)")
+        ax.set_ylabel("episode return")
+        ax.set_title(f"Non-robust PPO under attack — {task}")
+        ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
+        caption = (f"Figure 6, {task}: return of non-robust PPO against each attack type vs. the attack budget "
+                   f"({PROTOCOL}; lower means a stronger attacker). Points are dodged slightly along x for "
+                   "readability; the dashed line and band are the clean return.")
+        return save(fig, path, "fig6", task, caption)
+
+    return _per_task("fig6", out_dir, _tasks(cells.rows, tasks), draw)
+
+
+# -- Figure 8: model changes -------------------------------------------------------------------
+
+def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
+                      table_budget: Mapping[str, float] | None = None) -> list[FigureFile]:
+    """Figure 8: return vs mass scale and vs damping scale (no attack), per method at the table budget."""
+    cells = as_cells(evaluations, runs)
+    tbud = resolve_table_budget(table_budget)
+
+    def draw(task, path):
+        methods = ("ppo", "na", "nr", "atla", "nhybrid", "asa")
+        data = {s: {m: model_change_points(cells, task, m, s, tbud) for m in methods}
+                for s in ("mass_scale", "damping_scale")}
+        if not any(p for d in data.values() for p in d.values()):
+            return None
+        fig, axes = new_figure(2, width=3.5, height=3.0)
+        for ax, (scale, per) in zip(axes, data.items()):
+            name = scale.split("_")[0]
+            ax.set_title(f"{name} scale")
+            if not any(per.values()):
+                empty_panel(ax, f"no {name}-scale evaluations")
+                continue
+            for method, pts in per.items():
+                if pts:
+                    ax.errorbar([p[0] for p in pts], [p[1]["mean"] for p in pts], yerr=[p[1]["std"] for p in pts],
+                                color=method_color(method), marker="o", ms=3.5, lw=1.3, capsize=2,
+                                label=label(method))
+            ax.axvline(1.0, color="#999999", lw=0.8, ls=":")
+            ax.set_xlabel(f"{name} scale (× nominal)")
+            ax.set_ylabel("episode return")
+        handles, labels_ = [], []
+        for ax in axes:
+            for h, lab in zip(*ax.get_legend_handles_labels()):
+                if lab not in labels_:
+                    handles.append(h), labels_.append(lab)
+        fig.legend(handles, labels_, loc="outside right center", frameon=False)
+        fig.suptitle(f"Model changes, no attack — {task}")
+        caption = (f"Figure 8, {task}: return of each method (trained at the table budget) when body masses "
+                   f"(left) or joint damping (right) are scaled, no attack; {PROTOCOL}.")
+        return save(fig, path, "fig8", task, caption)
+
+    return _per_task("fig8", out_dir, _tasks(cells.rows, tasks), draw)

@@ -1,0 +1,107 @@
+"""The report's provenance section: what the numbers were computed from, and when."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import platform
+from importlib import metadata
+from pathlib import Path
+
+import pandas as pd
+
+from asabench.report.common import label
+from asabench.report.render import Doc
+
+
+def _versions() -> str:
+    out = [f"python {platform.python_version()}"]
+    for name in ("asabench", "numpy", "pandas", "matplotlib"):
+        try:
+            out.append(f"{name} {metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            pass
+    return ", ".join(out)
+
+
+def _report_code_version() -> str:
+    try:
+        from asabench.provenance import code_version
+
+        return code_version()
+    except Exception:  # noqa: BLE001 - provenance must never break the report
+        return "unknown"
+
+
+def _count_by(frames: dict[str, pd.DataFrame], column: str) -> pd.DataFrame:
+    parts = []
+    for name, df in frames.items():
+        if not df.empty and column in df:
+            parts.append(df[column].fillna("(none)").astype(str).value_counts().rename(name))
+    if not parts:
+        return pd.DataFrame(columns=[column] + list(frames))
+    out = pd.concat(parts, axis=1).fillna(0).astype(int)
+    return out.rename_axis(column).reset_index()
+
+
+def config_table(runs: pd.DataFrame) -> pd.DataFrame:
+    """One row per (kind, task, method, budget, config hash): seeds, timesteps, statuses."""
+    cols = ["kind", "task", "method", "eta", "kappa", "config_hash", "runs", "seeds", "num_timesteps", "status"]
+    if runs.empty:
+        return pd.DataFrame(columns=cols)
+    df = runs.copy()
+    df[["eta", "kappa"]] = df[["eta", "kappa"]].fillna(0.0).round(6)
+    rows = []
+    for key, g in df.groupby(["kind", "task", "method", "eta", "kappa", "config_hash"], dropna=False, sort=True):
+        kind, task, method, eta, kappa, chash = key
+        statuses = g["status"].value_counts()
+        rows.append({"kind": kind, "task": task, "method": label(method) if kind == "train" else method,
+                     "eta": f"{eta:g}", "kappa": f"{kappa:g}", "config_hash": chash, "runs": len(g),
+                     "seeds": ",".join(str(int(s)) for s in sorted(g["seed"].dropna().unique())),
+                     "num_timesteps": ",".join(str(int(t)) for t in sorted(g["num_timesteps"].dropna().unique())),
+                     "status": ", ".join(f"{k} {v}" for k, v in statuses.items())})
+    return pd.DataFrame(rows, columns=cols)
+
+
+def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, notes: dict,
+               registry_path: Path | str) -> dict:
+    """Plain facts for manifest.json."""
+    return {
+        "generated": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "registry": str(registry_path),
+        "report_code_version": _report_code_version(),
+        "software": _versions(),
+        "runs": int(len(runs)),
+        "train_runs": int((runs["kind"] == "train").sum()) if not runs.empty else 0,
+        "attack_runs": int((runs["kind"] == "attack").sum()) if not runs.empty else 0,
+        "curve_points": int(len(curves)),
+        "evaluations": int(len(evals)),
+        "evaluations_left_out": {k: int(v) for k, v in notes.items() if k != "evaluations"},
+        "code_versions": sorted({str(v) for df in (runs, evals) if not df.empty for v in df["code_version"].dropna()}),
+        "devices": sorted({str(v) for df in (runs, evals) if not df.empty for v in df["device"].dropna()}),
+        "config_hashes": int(runs["config_hash"].nunique()) if not runs.empty else 0,
+    }
+
+
+def add_provenance(doc: Doc, prov: dict, runs: pd.DataFrame, evals: pd.DataFrame, config_csv: str | None) -> None:
+    left = prov["evaluations_left_out"]
+    doc.h(2, "Provenance", "provenance")
+    doc.items([
+        f"Generated {prov['generated']} from registry `{prov['registry']}`.",
+        f"Report code version `{prov['report_code_version']}`; {prov['software']}.",
+        f"{prov['runs']} runs ({prov['train_runs']} protagonist, {prov['attack_runs']} attacker), "
+        f"{prov['curve_points']} curve points, {prov['evaluations']} evaluation rows.",
+        f"Evaluation rows left out: {left.get('incomplete_run', 0)} of runs or attackers not completed, "
+        f"{left.get('no_returns', 0)} without returns, {left.get('duplicates', 0)} superseded by another row "
+        "of the same cell and seed (selection rule above).",
+        f"{prov['config_hashes']} distinct config hashes"
+        + (f" (all listed in [{config_csv}]({config_csv}))." if config_csv else "."),
+    ])
+    frames = {"runs": runs, "evaluations": evals}
+    doc.table(_count_by(frames, "code_version"), "Code versions (number of runs and evaluation rows).")
+    doc.table(_count_by(frames, "device"), "Devices (number of runs and evaluation rows).")
+    if not runs.empty:
+        status = runs.groupby(["kind", "status"]).size().rename("runs").reset_index()
+        doc.table(status, "Runs by kind and status.")
+        table = config_table(runs[runs["kind"] == "train"])
+        doc.table(table, "Protagonist configurations: one row per cell and config hash (runs differing only by "
+                         "seed share a hash).")

@@ -1,0 +1,333 @@
+"""Tests of the report (asabench.report) on a synthetic registry with known numbers.
+
+The registry is written through the real Registry API (claim_run/complete_run, add_curve,
+put_evaluation) once per module; the report is built once and inspected by the tests.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from asabench.registry import Registry, make_run_id
+
+PEND, CHEE = "PendulumSwingup", "CheetahRun"
+SEEDS = (0, 1, 2)
+BASE = {"ppo": 800.0, "na": 700.0, "nr": 780.0, "atla": 760.0, "nhybrid": 820.0, "asa": 850.0}
+RESIST = {"ppo": 0.0, "na": 0.2, "nr": 0.5, "atla": 0.5, "nhybrid": 0.7, "asa": 0.9}
+SEVERITY = {"none": 0.0, "random-hybrid": 40.0, "action": 60.0, "obs": 90.0, "naive-hybrid": 150.0,
+            "hybrid": 200.0, "co-trained": 80.0, "mad": 100.0, "critic-hybrid": 120.0}
+# Table 2, PPO, PendulumSwingup: seed -> (mean, std). The median seed is seed 2 (mean 500).
+PPO_CLEAN = {0: (900.0, 5.0), 1: (100.0, 5.0), 2: (500.0, 20.0)}
+
+
+def mean_std(task, method, seed, attack="none", eta=0.0, kappa=0.0, mass=1.0, damping=1.0):
+    if (task, method, attack, mass, damping) == (PEND, "ppo", "none", 1.0, 1.0):
+        return PPO_CLEAN[seed]
+    b = max(eta, kappa) / 0.05
+    m = BASE[method] - SEVERITY[attack] * (1.0 - RESIST[method]) * b
+    m -= 300.0 * (abs(mass - 1.0) + abs(damping - 1.0)) * (1.5 - RESIST[method])
+    return float(np.clip(m + 10.0 * (seed - 1), 0.0, 1000.0)), 10.0 + 2.0 * seed
+
+
+def returns(mean, std, n=20):
+    return [mean - std, mean + std] * (n // 2)  # population std is exactly `std`
+
+
+def _train(reg, task, method, eta, kappa, seed):
+    cfg = {"env": task, "method": method, "eta": eta, "kappa": kappa, "seed": seed, "num_timesteps": 4000}
+    rid = make_run_id("train", cfg, seed)
+    reg.claim_run(rid, kind="train", task=task, method=method, eta=eta, kappa=kappa, seed=seed, config=cfg,
+                  code_version="test-abc", packages={"jax": "x"}, device="cpu:test", num_timesteps=4000)
+    reg.complete_run(rid, 4000)
+    return rid
+
+
+def _attacker(reg, victim, method, eta, kappa, seed, tag, complete=True):
+    cfg = {"env": PEND, "method": method, "eta": eta, "kappa": kappa, "victim": victim, "tag": tag}
+    rid = make_run_id("attack", cfg, seed)
+    reg.claim_run(rid, kind="attack", task=PEND, method=method, eta=eta, kappa=kappa, seed=seed, config=cfg,
+                  code_version="test-abc", packages={}, device="cpu:test", num_timesteps=1000, parent=victim)
+    if complete:
+        reg.complete_run(rid, 1000)
+    else:
+        reg.fail_run(rid, "synthetic failure")
+    return rid
+
+
+def _eval(reg, rid, task, method, seed, attack, eta=0.0, kappa=0.0, mass=1.0, damping=1.0, attacker=None,
+          value=None):
+    m, s = value or mean_std(task, method, seed, attack, eta, kappa, mass, damping)
+    reg.put_evaluation(dict(run_id=rid, attack=attack, eta=eta, kappa=kappa, attacker=attacker, mass_scale=mass,
+                            damping_scale=damping, episodes=20, deterministic=True, backend="mjx",
+                            returns=returns(m, s), code_version="test-abc", device="cpu:test"))
+
+
+def _train_budgets(method, budgets):
+    return {"ppo": [(0.0, 0.0)], "nr": [(b, 0.0) for b in budgets], "atla": [(0.0, b) for b in budgets]}.get(
+        method, [(budgets[0], budgets[0])])
+
+
+def make_registry(root: Path) -> Registry:
+    reg = Registry(root)
+    budgets = (0.05, 0.10)
+    for method in BASE:
+        for eta, kappa in _train_budgets(method, budgets):
+            at_tb = (eta, kappa) in [(0.0, 0.0), (0.05, 0.0), (0.0, 0.05), (0.05, 0.05)]
+            for seed in SEEDS:
+                rid = _train(reg, PEND, method, eta, kappa, seed)
+                steps = [0, 1000, 2000, 3000, 4000]
+                vals = [(BASE[method] - 200 * max(eta, kappa)) * (1 - np.exp(-st / 1500)) + 5 * seed for st in steps]
+                reg.add_curve(rid, "train" if method == "nhybrid" else "eval", list(zip(steps, vals)))
+                ev = lambda *a, **k: _eval(reg, rid, PEND, method, seed, *a, **k)  # noqa: E731
+                ev("none")
+                if not at_tb:
+                    ev("co-trained", *((0.05, 0.0) if method == "nr" else (0.0, 0.05)))
+                    continue
+                for scale in (0.5, 1.5):
+                    ev("none", mass=scale)
+                    ev("none", damping=scale)
+                for attack in ("naive-hybrid", "hybrid"):
+                    if method != "ppo":
+                        ev(attack, 0.05, 0.05)
+                if method in ("nhybrid", "asa"):
+                    ev("action", 0.05, 0.0)
+                    ev("obs", 0.0, 0.05)
+                if method in ("nr", "atla"):
+                    for b in budgets:
+                        same, cross = ((b, 0.0), (0.0, b)) if method == "nr" else ((0.0, b), (b, 0.0))
+                        ev("co-trained", *same)
+                        ev("obs" if method == "nr" else "action", *cross)
+                if method == "ppo":
+                    for b in budgets:
+                        for attack, eb in (("random-hybrid", (b, b)), ("action", (b, 0.0)), ("obs", (0.0, b)),
+                                           ("naive-hybrid", (b, b)), ("mad", (0.0, b)), ("critic-hybrid", (b, b))):
+                            ev(attack, *eb)
+                        if b != 0.05:
+                            ev("hybrid", b, b)
+                    a1 = _attacker(reg, rid, "asa", 0.05, 0.05, seed, "a1")
+                    ev("hybrid", 0.05, 0.05, attacker=a1)
+                    if seed == 1:  # a second, stronger attacker for seed 1, and a failed one
+                        a2 = _attacker(reg, rid, "asa", 0.05, 0.05, seed, "a2")
+                        ev("hybrid", 0.05, 0.05, attacker=a2, value=(123.0, 7.0))
+                        a3 = _attacker(reg, rid, "asa", 0.05, 0.05, seed, "a3", complete=False)
+                        ev("hybrid", 0.05, 0.05, attacker=a3, value=(1.0, 1.0))
+    for method in ("ppo", "nr", "asa"):  # CheetahRun: a few methods, clean and hybrid only, no curves
+        eta, kappa = {"ppo": (0.0, 0.0), "nr": (0.1, 0.0), "asa": (0.1, 0.1)}[method]
+        for seed in SEEDS:
+            rid = _train(reg, CHEE, method, eta, kappa, seed)
+            _eval(reg, rid, CHEE, method, seed, "none")
+            _eval(reg, rid, CHEE, method, seed, "hybrid", 0.1, 0.1)
+    return reg
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    from asabench.report import build_report
+
+    root = tmp_path_factory.mktemp("registry") / "results"
+    make_registry(root)
+    out = tmp_path_factory.mktemp("report") / "report"
+    manifest = build_report(root, out, suite_name="suites/synthetic.toml")
+    return root, out, manifest
+
+
+def _row(md: str, start: str) -> str:
+    rows = [ln for ln in md.splitlines() if ln.startswith(f"| {start} ")]
+    assert len(rows) == 1, (start, md)
+    return rows[0]
+
+
+def test_median_seed_protocol_and_paper_values(built):
+    _, out, _ = built
+    md = (out / "table2.md").read_text()
+    row = _row(md, "PPO")
+    # seeds 0, 1, 2 have means 900, 100, 500 -> the 500 seed, its own std (20), 3 seeds; the paper beside it
+    assert "500.0 ± 20.0 (n=3)" in row
+    assert "932.5 ± 41.6" in row  # published PPO / PendulumSwingup
+    assert "919.2 ± 2.6" in row  # published PPO / CheetahRun, our CheetahRun cell next to it
+    csv = pd.read_csv(out / "table2.csv")
+    cell = csv[(csv.method == "ppo") & (csv.task == PEND)].iloc[0]
+    assert (cell["mean"], cell["std"], cell["median_seed"], cell["n_seeds"]) == (500.0, 20.0, 2, 3)
+    assert cell["paper_mean"] == 932.5 and cell["delta"] == pytest.approx(500.0 - 932.5)
+    asa = csv[(csv.method == "asa") & (csv.task == PEND)].iloc[0]
+    assert asa["mean"] == pytest.approx(850.0) and asa["median_seed"] == 1
+
+
+def test_missing_cells_are_dashes_never_zero(built):
+    _, out, manifest = built
+    md = (out / "table3.md").read_text()
+    row = _row(md, "NA-PPO")
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    # columns: Method, Pendulum ours, Pendulum paper, Cheetah ours, Cheetah paper (FingerSpin absent)
+    assert cells[3] == "—" and cells[4] == "731.4 ± 27.4"
+    assert "0.0 ± 0.0" not in md
+    t5 = pd.read_csv(out / "table5.csv")
+    gone = t5[(t5.task == CHEE)]
+    assert gone["mean"].isna().all() and (gone["ours"] == "—").all()
+    assert any("table 3: NA-PPO / CheetahRun" in m for m in manifest["missing"])
+    tex = (out / "table3.tex").read_text()
+    assert "---" in tex and r"$\pm$" in tex
+    assert "PPO$^\\dagger$" in tex  # beyond-paper row marked
+
+
+def test_strongest_completed_attacker_is_used(built):
+    _, out, _ = built
+    t4 = pd.read_csv(out / "table4.csv")
+    ppo = t4[(t4.method == "ppo") & (t4.task == PEND)].iloc[0]
+    assert bool(ppo["beyond_paper"]) and np.isnan(ppo["paper_mean"])
+    cells = pd.read_csv(out / "cells.csv")
+    c = cells[(cells.task == PEND) & (cells.method == "ppo") & (cells.attack == "hybrid") & (cells.eta == 0.05)]
+    assert len(c) == 1
+    # seed means: 0 -> 800-200-10=590, 1 -> 123 (stronger attacker; the failed one's 1.0 is ignored), 2 -> 610
+    assert c.iloc[0]["mean"] == pytest.approx(590.0) and c.iloc[0]["seed"] == 0
+    assert ppo["mean"] == pytest.approx(590.0)
+
+
+def test_every_file_exists_and_pngs_are_readable(built):
+    import matplotlib.image as mpimg
+
+    _, out, manifest = built
+    for n in (2, 3, 4, 5):
+        for ext in ("md", "tex", "csv"):
+            assert (out / f"table{n}.{ext}").is_file()
+    for name in ("stats.md", "index.md", "index.html", "manifest.json", "cells.csv"):
+        assert (out / name).is_file(), name
+    expected = {f"fig{k}_{t}.png" for k in (3, 4, 5, 6, 7, 8) for t in (PEND, CHEE)}
+    assert {Path(p).name for p in manifest["figures"]} == expected
+    for p in manifest["figures"]:
+        img = mpimg.imread(p)
+        assert img.ndim == 3 and min(img.shape[:2]) > 100
+        assert float(np.std(img[..., :3])) > 0.02, f"{p} looks blank"
+    empty = {Path(p).name for p in manifest["empty_figures"]}
+    # CheetahRun has no curves, no nr/atla budget grids and no model changes (but a PPO hybrid point: fig 6)
+    assert empty == {f"fig{k}_{CHEE}.png" for k in (3, 4, 5, 7, 8)}
+    rel = json.loads((out / "manifest.json").read_text())
+    assert all((out / p).is_file() for p in rel["figures"] + rel["tables"])
+
+
+def test_statistics(built):
+    _, out, _ = built
+    iqm = pd.read_csv(out / "stats_iqm.csv")
+    clean = iqm[(iqm.scope == PEND) & (iqm.method == "asa") & (iqm.attack == "none")].iloc[0]
+    assert clean["iqm"] == pytest.approx(850.0) and clean["lo"] <= 850.0 <= clean["hi"]
+    assert (iqm.scope.str.startswith("all tasks")).any()
+    poi = pd.read_csv(out / "stats_poi.csv")
+    nr = poi[(poi.scope == PEND) & (poi.baseline == "nr")].iloc[0]
+    # attacks evaluated for both ASA-PPO and NR-PPO (clean and co-trained excluded); ASA's worst case wins
+    assert nr["poi"] == 1.0 and nr["attacks"].split(",") == ["obs", "naive-hybrid", "hybrid"]
+    worst = pd.read_csv(out / "stats_worst.csv")
+    ppo = worst[(worst.scope == PEND) & (worst.method == "ppo")].iloc[0]
+    assert ppo["worst_attack"] == "hybrid" and ppo["n_attacks"] == 7  # seeds' worst: 590, 123, 610
+    assert ppo["iqm"] == pytest.approx(np.mean([123.0, 590.0, 610.0]))  # IQM of 3 values keeps all 3
+    assert 0.0 <= nr["lo"] <= nr["poi"] <= nr["hi"] <= 1.0
+    text = (out / "stats.md").read_text()
+    assert "IQM" in text and "Probability of improvement" in text
+
+
+def test_table_budget_override_and_figure_functions_on_raw_frames(built, tmp_path):
+    import os
+
+    from asabench.report import figures, tables
+    from asabench.report.common import CellIndex
+
+    root, _, _ = built
+    reg = Registry(root)
+    runs, evals = reg.runs_frame(), reg.evaluations_frame()
+    cells = CellIndex.from_frames(evals, runs)
+    long = tables.table_long(cells, 2, [PEND], {PEND: 0.10})
+    by = long.set_index("method")
+    assert by.at["nr", "train_eta"] == 0.10 and by.at["nr", "mean"] == pytest.approx(780.0)  # NR trained at 0.10
+    assert np.isnan(by.at["na", "mean"]) and by.at["na", "ours"] == "—"  # no NA run at (0.10, 0.10)
+    files = figures.fig6_vulnerability(evals, tmp_path, runs=runs)
+    assert [(f.task, f.empty) for f in files] == [(PEND, False), (CHEE, False)]
+    assert all(os.path.isfile(f) for f in files)  # FigureFile is path-like
+    files = figures.fig3_learning_curves(reg.curves_frame(), tmp_path, tasks=[PEND, "FingerSpin"], runs=runs)
+    assert [f.empty for f in files] == [False, True]
+
+
+def test_empty_registry(tmp_path):
+    from asabench.report import build_report
+
+    Registry(tmp_path / "results")
+    manifest = build_report(tmp_path / "results", tmp_path / "report")
+    assert len(manifest["figures"]) == 6 and manifest["empty_figures"] == manifest["figures"]
+    md = (tmp_path / "report" / "table4.md").read_text()
+    row = _row(md, "ASA-PPO")
+    assert "922.4 ± 61.4" in row and row.count("—") == 3
+    html = (tmp_path / "report" / "index.html").read_text()
+    assert all((tmp_path / "report" / ref).is_file() for ref in _local_refs(html))
+    with pytest.raises(FileNotFoundError):
+        build_report(tmp_path / "nowhere", tmp_path / "report2")
+
+
+def _local_refs(html: str) -> list[str]:
+    refs = re.findall(r'(?:src|href)="([^"]+)"', html)
+    return [r for r in refs if not r.startswith(("#", "http:", "https:", "mailto:"))]
+
+
+def test_index_references_only_existing_files(built):
+    _, out, manifest = built
+    html = (out / "index.html").read_text()
+    refs = _local_refs(html)
+    assert len([r for r in refs if r.endswith(".png")]) == len(manifest["figures"])
+    for ref in refs:
+        assert (out / ref).is_file(), ref
+    assert "Provenance" in html and "test-abc" in html and "cpu:test" in html
+    assert "500.0 ± 20.0" in html and "932.5 ± 41.6" in html
+    md = (out / "index.md").read_text()
+    for ref in re.findall(r"\]\(([^)#][^)]*)\)", md):
+        assert (out / ref).is_file(), ref
+
+
+def _chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+CHECK_SCRIPT = """<script>
+window.addEventListener('load', function () {
+  var out = [];
+  document.querySelectorAll('img').forEach(function (im) {
+    out.push([im.getAttribute('src'), im.complete && im.naturalWidth > 0]);
+  });
+  var pre = document.createElement('pre'); pre.id = 'imgcheck';
+  pre.textContent = JSON.stringify(out); document.body.appendChild(pre);
+});
+</script>"""
+
+
+def test_html_renders_in_chromium(built, tmp_path):
+    browser = _chromium()
+    if browser is None:
+        pytest.skip("chromium is not installed (apt-get install chromium); HTML rendering not checked")
+    _, out, manifest = built
+    flags = [browser, "--headless", "--disable-gpu", "--no-sandbox", "--hide-scrollbars",
+             "--allow-file-access-from-files", f"--user-data-dir={tmp_path / 'profile'}"]
+    shot = tmp_path / "index.png"
+    subprocess.run(flags + [f"--screenshot={shot}", "--window-size=1280,4000", (out / "index.html").as_uri()],
+                   capture_output=True, timeout=60, check=False)
+    assert shot.is_file() and shot.stat().st_size > 20_000
+    import matplotlib.image as mpimg
+
+    assert float(np.std(mpimg.imread(shot)[..., :3])) > 0.02
+    probe = out / "_imgcheck.html"  # next to the PNGs so relative links resolve
+    try:
+        probe.write_text((out / "index.html").read_text().replace("</body>", CHECK_SCRIPT + "</body>"))
+        dom = subprocess.run(flags + ["--virtual-time-budget=10000", "--dump-dom", probe.as_uri()],
+                             capture_output=True, text=True, timeout=60, check=False).stdout
+    finally:
+        probe.unlink(missing_ok=True)
+    found = re.search(r'<pre id="imgcheck">(.*?)</pre>', dom, re.S)
+    assert found, "chromium did not run the image check"
+    import html as _html
+
+    loaded = json.loads(_html.unescape(found.group(1)))
+    assert len(loaded) == len(manifest["figures"])
+    assert all(ok for _, ok in loaded), [src for src, ok in loaded if not ok]
