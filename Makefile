@@ -51,7 +51,7 @@ wheelhouse:
 	bash tools/wheelhouse.sh
 
 bench-cpu:
-	$(BIN)/asabench bench --scale cpu --tasks PendulumSwingup
+	$(BIN)/asabench bench --scale cpu --tasks PendulumSwingup --methods ppo,asa --seeds 1,2 --grid-size 2 --grid-episodes 4 --grid-seeds 2
 
 clean:
 	rm -rf build dist *.egg-info .pytest_cache

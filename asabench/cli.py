@@ -412,6 +412,97 @@ def tasks():
         console.print(f"[bold]{m.name}[/bold] ({m.label}): {m.description}")
 
 
+# -- suites, report, bench --------------------------------------------------------------------------
+
+@app.command(epilog="""[bold]Examples[/bold]
+
+  asabench sweep suites/smoke.toml --dry-run
+
+  asabench sweep suites/quick.toml --results results/quick --only train --time-limit 8
+
+  asabench sweep suites/paper.toml --launcher ray
+""")
+@command
+def sweep(
+    suite: Path = typer.Argument(..., help="Suite TOML file (see suites/)."),
+    dry_run: bool = typer.Option(False, help="Print the plan (cells done / to run) and stop."),
+    only: Optional[str] = typer.Option(None, help="Only one stage: train, attack or eval."),
+    results: Optional[Path] = typer.Option(None, help=RESULTS_HELP),
+    time_limit: Optional[float] = typer.Option(None, help="Stop cleanly (checkpointed) after this many minutes; rerun to carry on."),
+    launcher: str = typer.Option("local", help="local, or ray (needs asabench[ray])."),
+    progress: bool = typer.Option(True, help="Show progress bars."),
+):
+    """Run whatever a suite needs that the registry does not hold yet, in dependency order."""
+    from asabench import suites
+
+    spec = suites.load_suite(suite)
+    if only is not None and only not in suites.STAGES:
+        raise suites.SuiteError(f"unknown stage '{only}'; valid stages: {', '.join(suites.STAGES)}")
+    reg = registry_for(results)
+    setup_jax()
+    suites.sweep(spec, reg, dry_run=dry_run, only=only, progress=progress, launcher=launcher,
+                 time_limit_s=None if time_limit is None else 60 * time_limit, log=console.print)
+
+
+@app.command(epilog="""[bold]Examples[/bold]
+
+  asabench report --results results/smoke --suite suites/smoke.toml --out results/smoke/report
+
+  asabench report --results results/reference/quick-h100
+""")
+@command
+def report(
+    results: Optional[Path] = typer.Option(None, help=RESULTS_HELP),
+    suite: Optional[Path] = typer.Option(None, help="Suite TOML: its name and table budgets label the report."),
+    out: Optional[Path] = typer.Option(None, help="Report directory (default: RESULTS/report)."),
+):
+    """Regenerate Figures 3-8, Tables 2-5 and the statistics from the registry alone."""
+    from asabench.registry import RegistryError, default_root
+    from asabench.report.build import build_report
+
+    root = Path(results or default_root())
+    if not (root / "registry.sqlite").is_file():
+        raise RegistryError(f"no registry at {root} (expected {root / 'registry.sqlite'}); pass --results DIR")
+    name, budgets = None, None
+    if suite is not None:
+        from asabench import suites
+
+        spec = suites.load_suite(suite)
+        name, budgets = spec.name, spec.table_budget
+    manifest = build_report(root, out or root / "report", name, budgets)
+    console.print(f"report: {manifest['index']}  ({len(manifest['figures'])} figures, {len(manifest['tables'])} tables, "
+                  f"{len(manifest['missing'])} with missing data)")
+
+
+@app.command(epilog="""[bold]Examples[/bold]
+
+  asabench bench --scale cpu --tasks PendulumSwingup --methods ppo,asa --seeds 1,2 --grid-size 2
+
+  asabench bench --tasks PendulumSwingup,CheetahRun,FingerSpin      (paper scale, on a GPU)
+""")
+@command
+def bench(
+    tasks: str = typer.Option("PendulumSwingup,CheetahRun,FingerSpin", help="Comma-separated tasks."),
+    methods: str = typer.Option("ppo,nr,atla,nhybrid,asa", help="Our methods to time."),
+    scale: str = typer.Option("paper", help="paper (2048 envs, unroll 25, 32 minibatches, batch 1024) or cpu."),
+    parts: str = typer.Option("floor,brax,ours,seeds,eval,cache", help="Which rows to measure."),
+    seeds: str = typer.Option("1,2,5", help="K values for vmapped-seed rows."),
+    grid_size: int = typer.Option(5, help="Evaluation grid is grid_size x grid_size budgets."),
+    grid_episodes: int = typer.Option(20, help="Episodes per evaluation cell."),
+    grid_seeds: int = typer.Option(5, help="Seeds in the evaluation grid."),
+    out: Path = typer.Option(Path("benchmarks/results"), help="Where the .md and .csv go."),
+    set_: Optional[List[str]] = typer.Option(None, "--set", help="Config overrides for every row."),
+    budget_s: Optional[float] = typer.Option(None, help="Wall-clock budget; rows after it are marked skipped."),
+):
+    """Time the raw env floor, brax PPO (the anchor) and our trainers in one run; write a table with ratios."""
+    from asabench.bench import bench_command
+
+    path = bench_command(tasks=tasks, methods=methods, scale=scale, out_dir=out, seeds=seeds, parts=parts,
+                         grid_size=grid_size, grid_episodes=grid_episodes, grid_seeds=grid_seeds,
+                         overrides=set_ or [], deadline_s=budget_s, command_line=" ".join(sys.argv))
+    console.print(f"bench results: {path}")
+
+
 def main():
     try:
         app()

@@ -1,0 +1,326 @@
+"""Suites: a TOML file describes a whole experiment; `sweep` fills what the registry lacks.
+
+Stages run in dependency order: train (protagonists) -> attack (fresh attackers against frozen
+protagonists) -> eval (every grid). Each stage asks the registry what is done, so a sweep can be
+stopped at any point and rerun to carry on. See suites/paper.toml for every key, documented.
+"""
+
+from __future__ import annotations
+
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from asabench import config as config_mod
+from asabench import grids, runner, tasks
+from asabench.attacks import get_attack
+from asabench.config import ConfigError
+from asabench.evaluation import EvalCell, evaluate_cells
+from asabench.methods import get_method
+from asabench.registry import RunNotFoundError
+
+STAGES = ("train", "attack", "eval")
+PAPER_TABLE_BUDGET = {"PendulumSwingup": 0.05, "FingerSpin": 0.05, "CheetahRun": 0.10}
+METHOD_MODES = ("clean", "table", "budgets")
+
+
+class SuiteError(ConfigError):
+    """A malformed suite file; one line."""
+
+
+@dataclass(frozen=True)
+class Suite:
+    name: str
+    description: str
+    tasks: tuple[str, ...]
+    seeds: tuple[int, ...]
+    budgets: tuple[float, ...]
+    table_budget: dict[str, float]
+    methods: dict[str, str]
+    train: dict[str, Any]
+    train_by_task: dict[str, dict[str, Any]]
+    episodes: int = 20
+    mass_scales: tuple[float, ...] = ()
+    damping_scales: tuple[float, ...] = ()
+    attack_steps: int | None = None
+    attack_train: dict[str, Any] = field(default_factory=dict)
+    table_attacks: tuple[str, ...] = ()
+    fig6_attacks: tuple[str, ...] = ()
+    fig5: bool = False
+    cotrained: bool = True
+    whitebox: tuple[str, ...] = ()
+    dm_control: bool = False
+
+
+_TOP = {"suite", "train", "methods", "attack", "eval"}
+
+
+def _check_keys(table: dict, allowed: set, where: str):
+    for k in table:
+        if k not in allowed:
+            raise SuiteError(f"unknown key '{k}' in [{where}]; valid keys: {', '.join(sorted(allowed))}")
+
+
+def load_suite(path: str | Path) -> Suite:
+    p = Path(path)
+    if not p.is_file():
+        raise SuiteError(f"suite file '{p}' does not exist; suites live in suites/ (smoke, quick, paper)")
+    try:
+        raw = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise SuiteError(f"suite file '{p}' is not valid TOML: {e}") from None
+    _check_keys(raw, _TOP, "top level")
+    s = raw.get("suite", {})
+    _check_keys(s, {"name", "description", "tasks", "seeds", "budgets", "table_budget"}, "suite")
+    names = tuple(s.get("tasks", list(PAPER_TABLE_BUDGET)))
+    for t in names:
+        tasks.check_task(t)
+    table_budget = {**PAPER_TABLE_BUDGET, **{k: float(v) for k, v in s.get("table_budget", {}).items()}}
+    for t in names:
+        if t not in table_budget:
+            raise SuiteError(f"task '{t}' needs a table budget: [suite] table_budget = {{ {t} = 0.05 }}")
+    methods = dict(raw.get("methods", {}))
+    for m, mode in methods.items():
+        get_method(m)
+        if mode not in METHOD_MODES:
+            raise SuiteError(f"method '{m}' has mode '{mode}'; valid modes: {', '.join(METHOD_MODES)}")
+    train = dict(raw.get("train", {}))
+    by_task = {k: train.pop(k) for k in list(train) if isinstance(train[k], dict)}
+    for k in list(train) + [k for d in by_task.values() for k in d]:
+        if k not in config_mod.FIELD_NAMES or k in ("env", "method", "eta", "kappa"):
+            raise config_mod.unknown_key_error(k) if k not in config_mod.FIELD_NAMES else SuiteError(
+                f"[train] cannot set '{k}': the suite sets it per cell")
+    a = raw.get("attack", {})
+    _check_keys(a, {"steps", "kinds", "fig6", "fig5", "train"}, "attack")
+    e = raw.get("eval", {})
+    _check_keys(e, {"episodes", "mass_scales", "damping_scales", "cotrained", "whitebox", "dm_control"}, "eval")
+    for kind in list(a.get("kinds", [])) + list(a.get("fig6", [])) + list(e.get("whitebox", [])):
+        get_attack(kind)
+    budgets = tuple(float(b) for b in s.get("budgets", grids.PAPER_BUDGETS))
+    if any(not (0 < b <= 1) for b in budgets):
+        raise SuiteError(f"[suite] budgets must lie in (0, 1]: {budgets}")
+    return Suite(
+        name=s.get("name", p.stem), description=s.get("description", ""), tasks=names,
+        seeds=tuple(config_mod.parse_seeds(str(s.get("seeds", "0-4")))), budgets=budgets,
+        table_budget=table_budget, methods=methods, train=train, train_by_task=by_task,
+        episodes=int(e.get("episodes", 20)), mass_scales=tuple(e.get("mass_scales", ())),
+        damping_scales=tuple(e.get("damping_scales", ())),
+        attack_steps=None if "steps" not in a else int(float(a["steps"])), attack_train=dict(a.get("train", {})),
+        table_attacks=tuple(a.get("kinds", ())), fig6_attacks=tuple(a.get("fig6", ())), fig5=bool(a.get("fig5", False)),
+        cotrained=bool(e.get("cotrained", True)), whitebox=tuple(e.get("whitebox", ())),
+        dm_control=bool(e.get("dm_control", False)))
+
+
+# -- the plan ------------------------------------------------------------------------------------
+
+def table_pair(method: str, tb: float) -> tuple[float, float]:
+    """A method's training budget at the paper's table budget (eta = kappa = tb where it applies)."""
+    m = get_method(method)
+    return (tb if m.perturbs_action else 0.0, tb if m.perturbs_observation else 0.0)
+
+
+def method_budgets(suite: Suite, task: str, method: str) -> list[tuple[float, float]]:
+    mode, tb = suite.methods[method], suite.table_budget[task]
+    if mode == "clean":
+        return [(0.0, 0.0)]
+    if mode == "table":
+        return [table_pair(method, tb)]
+    return sorted({table_pair(method, b) for b in set(suite.budgets) | {tb}})
+
+
+def train_config(suite: Suite, task: str, method: str, eta: float, kappa: float):
+    values = {**suite.train, **suite.train_by_task.get(task, {}), "env": task, "method": method,
+              "eta": eta, "kappa": kappa}
+    return config_mod.resolve(values)
+
+
+@dataclass
+class Protagonists:
+    """The suite's training cells and their run ids."""
+
+    cells: list[tuple[str, str, float, float, object]]  # task, method, eta, kappa, cfg
+
+    def ids(self, suite: Suite, task=None, method=None, eta=None, kappa=None) -> list[str]:
+        out = []
+        for t, m, e, k, cfg in self.cells:
+            if (task in (None, t)) and (method in (None, m)) and (eta is None or abs(e - eta) < 1e-9) \
+                    and (kappa is None or abs(k - kappa) < 1e-9):
+                out += runner.run_ids(cfg, suite.seeds)
+        return out
+
+
+def protagonists(suite: Suite) -> Protagonists:
+    cells = []
+    for task in suite.tasks:
+        for method in suite.methods:
+            for eta, kappa in method_budgets(suite, task, method):
+                cells.append((task, method, eta, kappa, train_config(suite, task, method, eta, kappa)))
+    return Protagonists(cells)
+
+
+def at_table_budget(suite: Suite, task: str, method: str, eta: float, kappa: float) -> bool:
+    return (eta, kappa) == table_pair(method, suite.table_budget[task])
+
+
+def attacker_jobs(suite: Suite, prot: Protagonists) -> list[tuple[list[str], str, float, float]]:
+    """(victim run ids, attack kind, eta, kappa) for every fresh attacker the suite needs."""
+    jobs: dict[tuple, list[str]] = {}
+
+    def add(ids, kind, b):
+        eta, kappa = grids.budget_pair(kind, "asa", b)
+        jobs.setdefault((kind, eta, kappa, tuple(ids)), list(ids))
+
+    for task, method, eta, kappa, cfg in prot.cells:
+        ids = runner.run_ids(cfg, suite.seeds)
+        tb = suite.table_budget[task]
+        if at_table_budget(suite, task, method, eta, kappa):
+            for kind in suite.table_attacks:
+                add(ids, kind, tb)
+        if method == "ppo":
+            for kind in suite.fig6_attacks:
+                if get_attack(kind).family == "learned":
+                    for b in suite.budgets:
+                        add(ids, kind, b)
+        if suite.fig5 and method in ("nr", "atla"):
+            add(ids, "obs" if method == "nr" else "action", eta or kappa)
+    return [(ids, kind, eta, kappa) for (kind, eta, kappa, _), ids in jobs.items()]
+
+
+def eval_cells(suite: Suite, prot: Protagonists, registry) -> tuple[list[EvalCell], int]:
+    """Every evaluation cell whose inputs exist, and how many cells still wait for attackers."""
+    cells, waiting = [], 0
+    n = suite.episodes
+
+    def learned(run_id, kind, eta, kappa, attacker_budget=None):
+        nonlocal waiting
+        ae, ak = attacker_budget or (eta, kappa)
+        who = grids.find_attacker(registry, run_id, kind, ae, ak)
+        if who is None:
+            waiting += 1
+        else:
+            cells.append(EvalCell(run_id, kind, eta, kappa, who, episodes=n))
+
+    for task, method, eta, kappa, cfg in prot.cells:
+        tb = suite.table_budget[task]
+        table = at_table_budget(suite, task, method, eta, kappa)
+        for run_id in runner.run_ids(cfg, suite.seeds):
+            if not _all_completed(registry, [run_id]):
+                continue
+            if table:
+                cells.append(EvalCell(run_id, "none", episodes=n))
+                cells += [EvalCell(run_id, "none", mass_scale=float(m), episodes=n) for m in suite.mass_scales if m != 1]
+                cells += [EvalCell(run_id, "none", damping_scale=float(d), episodes=n) for d in suite.damping_scales if d != 1]
+                for kind in suite.table_attacks:
+                    e, k = grids.budget_pair(kind, method, tb)
+                    learned(run_id, kind, e, k)
+                for kind in suite.whitebox:
+                    e, k = grids.budget_pair(kind, method, tb)
+                    cells.append(EvalCell(run_id, kind, e, k, episodes=n))
+                if suite.dm_control:
+                    cells.append(EvalCell(run_id, "none", episodes=n, backend="dm_control"))
+            if method in ("nr", "atla") and suite.cotrained:
+                for b in suite.budgets:
+                    e, k = grids.budget_pair("co-trained", method, b)
+                    cells.append(EvalCell(run_id, "co-trained", e, k, episodes=n))
+            if method in ("nr", "atla") and suite.fig5:
+                other = "obs" if method == "nr" else "action"
+                trained_at = grids.budget_pair(other, method, eta or kappa)
+                for b in suite.budgets:
+                    e, k = grids.budget_pair(other, method, b)
+                    learned(run_id, other, e, k, attacker_budget=trained_at)
+            if method == "ppo":
+                for kind in suite.fig6_attacks:
+                    for b in suite.budgets:
+                        e, k = grids.budget_pair(kind, method, b)
+                        if get_attack(kind).family == "learned":
+                            learned(run_id, kind, e, k)
+                        else:
+                            cells.append(EvalCell(run_id, kind, e, k, episodes=n))
+    unique = list({c: None for c in cells})
+    return unique, waiting
+
+
+# -- the sweep -----------------------------------------------------------------------------------
+
+def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, launcher="local",
+          time_limit_s=None, log=print) -> dict:
+    if launcher not in ("local", "ray"):
+        raise SuiteError(f"unknown launcher '{launcher}'; valid launchers: local, ray")
+    if launcher == "ray":
+        from asabench.launch import ray_sweep
+
+        return ray_sweep(suite, registry, dry_run=dry_run, only=only, log=log)
+    deadline = None if time_limit_s is None else time.time() + time_limit_s
+    prot = protagonists(suite)
+    summary = {}
+    left = lambda: None if deadline is None else max(1.0, deadline - time.time())  # noqa: E731
+    out_of_time = lambda: deadline is not None and time.time() > deadline  # noqa: E731
+
+    # Stage 1: protagonists.
+    todo = [(t, m, e, k, cfg) for t, m, e, k, cfg in prot.cells if not _all_completed(registry, runner.run_ids(cfg, suite.seeds))]
+    log(f"[bold]{suite.name}[/bold]: train {len(prot.cells) - len(todo)}/{len(prot.cells)} cells done "
+        f"({len(suite.seeds)} seeds each)")
+    summary["train"] = {"cells": len(prot.cells), "todo": len(todo)}
+    if not dry_run and only in (None, "train"):
+        for t, m, e, k, cfg in todo:
+            if out_of_time():
+                break
+            log(f"train {t} {m} eta={e:g} kappa={k:g}")
+            runner.train(cfg, list(suite.seeds), registry, resume=True, progress=progress, log=log, time_limit_s=left())
+
+    # Stage 2: attackers.
+    jobs = attacker_jobs(suite, prot)
+    pending = [j for j in jobs if not _attackers_done(registry, *j)]
+    log(f"attack: {len(jobs) - len(pending)}/{len(jobs)} attacker groups done")
+    summary["attack"] = {"groups": len(jobs), "todo": len(pending)}
+    if not dry_run and only in (None, "attack"):
+        from asabench.attacks.learned import train_attackers
+
+        for ids, kind, eta, kappa in pending:
+            if out_of_time():
+                break
+            if not _all_completed(registry, ids):
+                log(f"attack {kind} eta={eta:g} kappa={kappa:g}: victims not trained yet, skipped")
+                continue
+            log(f"attack {kind} eta={eta:g} kappa={kappa:g} against {ids[0].rsplit('-s', 1)[0]} ({len(ids)} seeds)")
+            train_attackers(registry, ids, kind, eta, kappa, suite.attack_steps, suite.attack_train,
+                            progress=progress, log=log, time_limit_s=left())
+
+    # Stage 3: evaluations.
+    cells, waiting = eval_cells(suite, prot, registry)
+    missing = [c for c in cells if not registry.has_evaluation(c.spec())]
+    log(f"eval: {len(cells) - len(missing)}/{len(cells)} cells done, {waiting} waiting for attackers")
+    summary["eval"] = {"cells": len(cells), "todo": len(missing), "waiting": waiting}
+    if not dry_run and only in (None, "eval") and not out_of_time():
+        mjx = [c for c in missing if c.backend == "mjx"]
+        evaluate_cells(registry, mjx, log=log)
+        dmc = [c for c in missing if c.backend == "dm_control"]
+        if dmc:
+            from asabench.dmc_backend import evaluate_dmc_cells
+
+            evaluate_dmc_cells(registry, dmc, log=log)
+    if not dry_run:
+        prot_done = sum(_all_completed(registry, runner.run_ids(c[4], suite.seeds)) for c in prot.cells)
+        cells, waiting = eval_cells(suite, prot, registry)
+        ev_done = sum(registry.has_evaluation(c.spec()) for c in cells)
+        att_done = sum(_attackers_done(registry, *j) for j in jobs)
+        log(f"[bold]summary[/bold]: train {prot_done}/{len(prot.cells)}, attackers {att_done}/{len(jobs)}, "
+            f"evaluations {ev_done}/{len(cells)} (+{waiting} waiting)"
+            + ("; stopped at the time limit, rerun to carry on" if out_of_time() else ""))
+    return summary
+
+
+def _all_completed(registry, ids) -> bool:
+    for run_id in ids:
+        try:
+            if registry.get_run(run_id)["status"] != "completed":
+                return False
+        except RunNotFoundError:
+            return False
+    return True
+
+
+def _attackers_done(registry, ids, kind, eta, kappa) -> bool:
+    return all(grids.find_attacker(registry, v, kind, eta, kappa) for v in ids)
