@@ -68,10 +68,17 @@ def _restore_tree(path: Path, template):
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
-def policy_of(state) -> dict:
-    """The part of a TrainState that a policy needs: params and normalisers of both players."""
-    return {"protagonist": {"params": state.protagonist.params, "stats": state.protagonist.stats},
-            "adversary": {"params": state.adversary.params, "stats": state.adversary.stats}}
+def policy_of(state, players=("protagonist", "adversary")) -> dict:
+    """The part of a TrainState that a policy needs: params and normalisers of the players.
+
+    An attacker's checkpoint keeps only its adversary: its protagonist is a frozen copy of the
+    victim, whose own checkpoint already holds it.
+    """
+    return {name: {"params": getattr(state, name).params, "stats": getattr(state, name).stats} for name in players}
+
+
+def policy_players(description: dict) -> tuple[str, ...]:
+    return ("adversary",) if description.get("kind") == "attack" else ("protagonist", "adversary")
 
 
 def save(run_dir: Path, iteration: int, state, description: dict, keep: int = 2) -> Path:
@@ -83,7 +90,7 @@ def save(run_dir: Path, iteration: int, state, description: dict, keep: int = 2)
     path.mkdir(parents=True)
     state = jax.device_get(state)
     _save_tree(path / "state", state)
-    _save_tree(path / "policy", policy_of(state))
+    _save_tree(path / "policy", policy_of(state, policy_players(description)))
     tmp = path / (DESCRIPTION + ".tmp")
     tmp.write_text(json.dumps(description, indent=2, sort_keys=True))
     os.replace(tmp, path / DESCRIPTION)

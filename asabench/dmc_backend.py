@@ -419,14 +419,21 @@ def dmc_episode_returns(task: str, protagonist: Protagonist, adversary, prot: Pl
     qpos0 = None
     if not settings.dminit and task in PLAYGROUND_INIT:
         qpos0 = playground_initial_qpos(task, keys[1:], envs[0].physics.model)
+    from dm_control.rl.control import PhysicsError
+
     seeds = [_seed_for(k) for k in keys[1:]]
-    obs = np.stack([reset_env(env, task, settings, keys[1 + i], seeds[i], mass_scale, damping_scale,
-                              None if qpos0 is None else qpos0[i]) for i, env in enumerate(envs)])
+    obs = np.zeros((num_episodes, protagonist.obs_size), np.float32)
+    alive = np.ones(num_episodes, bool)
+    for i, env in enumerate(envs):
+        try:
+            obs[i] = reset_env(env, task, settings, keys[1 + i], seeds[i], mass_scale, damping_scale,
+                               None if qpos0 is None else qpos0[i])
+        except PhysicsError:  # diverged while settling: ends at once, as a NaN state does in MJX
+            alive[i] = False
     t_reset = time.perf_counter()
     program = _action_program(protagonist, adversary, bool(deterministic))
     eta_j, kappa_j = jnp.float32(eta), jnp.float32(kappa)
     totals = np.zeros(num_episodes)
-    alive = np.ones(num_episodes, bool)
     t_policy = 0.0
     for t in range(steps):
         tp = time.perf_counter()
@@ -457,24 +464,34 @@ def _check_cell(cell: EvalCell):
         raise DMCError(f"--episodes must be positive (got {cell.episodes})")
 
 
-def evaluate_dmc(registry, cell: EvalCell, log=print, *, policies: PolicyCache | None = None,
-                 store: bool = True) -> list[float]:
-    """Run `cell.episodes` episodes of the cell's run in dm_control; store the row; -> per-episode returns."""
-    from asabench import provenance
-
+def _prepare(registry, cell: EvalCell, policies: PolicyCache):
+    """Validate a cell and load what it needs -> (cell, cfg, protagonist, adversary, their states)."""
     if cell.backend == "mjx":
         cell = replace(cell, backend=BACKEND)
     _check_cell(cell)
-    settings = parse_backend(cell.backend)
-    policies = policies or PolicyCache(registry)
     cell = replace(cell, run_id=registry.get_run(cell.run_id)["run_id"])
     cfg, policy, desc = policies.get(cell.run_id)
+    _check_task(cfg.env)
     d_s, d_a = desc["obs_size"], desc["action_size"]
     protagonist = Protagonist(d_s, d_a, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
     adv_net, adv_state = _adversary_for(cell, cfg, policies, d_s, d_a, protagonist)
     if adv_state is None:  # white-box: built from the victim inside the program
         adv_state = PlayerState({}, None, _identity_stats(d_s))
     prot_state = PlayerState(policy["protagonist"]["params"], None, policy["protagonist"]["stats"])
+    return cell, cfg, protagonist, adv_net, prot_state, adv_state
+
+
+def evaluate_dmc(registry, cell: EvalCell, log=print, *, policies: PolicyCache | None = None,
+                 store: bool = True) -> list[float]:
+    """Run `cell.episodes` episodes of the cell's run in dm_control; store the row; -> per-episode returns.
+
+    A cell whose backend is still the default 'mjx' is run (and stored) as 'dm_control'.
+    """
+    from asabench import provenance
+
+    policies = policies or PolicyCache(registry)
+    cell, cfg, protagonist, adv_net, prot_state, adv_state = _prepare(registry, cell, policies)
+    settings = parse_backend(cell.backend)
     stats: dict = {}
     returns = dmc_episode_returns(
         cfg.env, protagonist, adv_net, prot_state, adv_state, _key_for(cell.run_id, cell.episodes), cell.episodes,
@@ -498,8 +515,7 @@ def evaluate_dmc_cells(registry, cells: list[EvalCell], force: bool = False, log
     policies = PolicyCache(registry)
     ids, todo = [], []
     for cell in cells:
-        cell = replace(cell, run_id=registry.get_run(cell.run_id)["run_id"])
-        _check_cell(cell)
+        cell = _prepare(registry, cell, policies)[0]  # every cell is checked before any runs
         ids.append(make_eval_id(cell.spec()))
         if force or not registry.has_evaluation(cell.spec()):
             todo.append(cell)
@@ -653,17 +669,12 @@ def check_adapter(task: str, n_states: int = 16, seed: int = 0, settings: DMCSet
             "dm_obs": dm_obs, "pg_obs": pg_obs, "dm_reward": dm_rew, "pg_reward": pg_rew}
 
 
-def compare_trajectory(task: str, actions, settings: DMCSettings = DMCSettings(pgmodel=True), seed: int = 0) -> dict:
-    """Step Playground (MJX) and dm_control from the same Playground reset with the same env actions.
-
-    actions: [T, nu]. -> {'pg_obs', 'dm_obs' [T+1, d], 'pg_reward', 'dm_reward' [T]}.
-    """
+@functools.lru_cache(maxsize=None)
+def _pg_rollout_program(task: str):
+    """jit: (key, actions [T, nu]) -> Playground's reset obs, qpos, qvel, then per-step obs and rewards."""
     from asabench import tasks
 
-    _check_task(task)
     pg = tasks.load_env(task, "jax")
-    actions = np.asarray(actions, np.float32)
-    key = jax.random.PRNGKey(seed)
 
     def rollout(key, actions):
         state = pg.reset(key)
@@ -675,7 +686,18 @@ def compare_trajectory(task: str, actions, settings: DMCSettings = DMCSettings(p
         _, (obs, rew) = jax.lax.scan(body, state, actions)
         return state.obs, state.data.qpos, state.data.qvel, obs, rew
 
-    obs0, qpos0, qvel0, pg_obs, pg_rew = jax.jit(rollout)(key, jnp.asarray(actions))
+    return jax.jit(rollout)
+
+
+def compare_trajectory(task: str, actions, settings: DMCSettings = DMCSettings(pgmodel=True), seed: int = 0) -> dict:
+    """Step Playground (MJX) and dm_control from the same Playground reset with the same env actions.
+
+    actions: [T, nu]. -> {'pg_obs', 'dm_obs' [T+1, d], 'pg_reward', 'dm_reward' [T]}.
+    """
+    _check_task(task)
+    actions = np.asarray(actions, np.float32)
+    key = jax.random.PRNGKey(seed)
+    obs0, qpos0, qvel0, pg_obs, pg_rew = _pg_rollout_program(task)(key, jnp.asarray(actions))
     env = make_env(task, settings, seed=seed)
     env.reset()
     env._asabench_base = (np.array(env.physics.model.body_mass), np.array(env.physics.model.body_inertia),

@@ -187,7 +187,10 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
     policies = PolicyCache(registry)
     todo, ids = [], []
     for cell in cells:
-        cell = replace(cell, run_id=registry.get_run(cell.run_id)["run_id"])
+        run = registry.get_run(cell.run_id)
+        if run["kind"] != "train":
+            raise AttackError(f"run {run['run_id']} is an attacker; evaluate a protagonist (a 'train' run)")
+        cell = replace(cell, run_id=run["run_id"])
         if cell.backend != "mjx":
             raise AttackError(f"backend '{cell.backend}' is served by evaluate_dmc, not the MJX grid")
         if not (MASS_RANGE[0] - 1e-9 <= cell.mass_scale <= 4.0 and 0.0 < cell.damping_scale <= 4.0):

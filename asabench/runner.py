@@ -83,6 +83,7 @@ class Progress:
         self.enabled = enabled
         self.total = total_steps
         self._rate_start: tuple[float, int] | None = None
+        self._last: tuple[float, int] | None = None
         if not enabled:
             return
         from rich.progress import BarColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
@@ -95,12 +96,21 @@ class Progress:
         self.bar.start()
         self.task = self.bar.add_task(label, total=total_steps, completed=start_steps, rate="compiling", ret="-")
 
+    def rate(self, seeds: int) -> float | None:
+        """Aggregate env steps/s since the first (compiling) iteration, or None."""
+        if self._rate_start is None or self._last is None or self._last[1] == self._rate_start[1]:
+            return None
+        (t0, s0), (t1, s1) = self._rate_start, self._last
+        return seeds * (s1 - s0) / max(t1 - t0, 1e-9)
+
     def update(self, steps: int, ret: float, eval_ret: float | None = None):
-        if not self.enabled:
-            return
         now = time.time()
         if self._rate_start is None:
             self._rate_start = (now, steps)
+        self._last = (now, steps)
+        if not self.enabled:
+            return
+        if self._last == self._rate_start:
             rate = "…"
         else:
             t0, s0 = self._rate_start
@@ -239,6 +249,12 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
                 if done and cfg.num_iterations in evals:
                     last_eval = _evaluate(trainer, state, todo, registry, seeds, it + 1, per_iter)
                 _checkpoint(cfg, trainer, state, todo, registry, it + 1, pending)
+                if not progress:
+                    rate = bar.rate(len(todo))
+                    log(f"  iteration {it + 1}/{cfg.num_iterations}: train return "
+                        f"{float(np.nanmean(m['train_return'])) if np.any(np.isfinite(m['train_return'])) else float('nan'):.1f}"
+                        + (f", eval {last_eval:.1f}" if last_eval is not None else "")
+                        + (f", {rate:,.0f} steps/s" if rate else ""))
     finally:
         bar.close()
     if paused_at is not None:
@@ -248,7 +264,9 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
         return
     for r in todo:
         registry.complete_run(r.run_id, cfg.num_iterations * per_iter)
+    rate = bar.rate(len(todo))
     log(f"completed {len(todo)} run(s): {', '.join(r.run_id for r in todo)}"
+        + (f"; {rate:,.0f} env steps/s over all seeds after the first iteration" if rate else "")
         + (f"; final clean eval return {last_eval:.1f} (mean over seeds)" if last_eval is not None else ""))
 
 
@@ -288,10 +306,10 @@ def load_policy(registry: Registry, run_id: str):
     adv = Adversary(get_method(cfg.method).adversary, d_s, d_a, cfg.adversary_hidden_layer_sizes,
                     cfg.value_hidden_layer_sizes)
     key = jax.random.PRNGKey(0)
-    template = {
-        "protagonist": {"params": jax.eval_shape(prot.init, key), "stats": jax.eval_shape(lambda: init_stats(d_s))},
-        "adversary": {"params": jax.eval_shape(adv.init, key), "stats": jax.eval_shape(lambda: init_stats(d_s))},
-    }
-    policy = checkpoint.restore_policy(path, template)
+    stats = jax.eval_shape(lambda: init_stats(d_s))
+    template = {"protagonist": {"params": jax.eval_shape(prot.init, key), "stats": stats},
+                "adversary": {"params": jax.eval_shape(adv.init, key), "stats": stats}}
+    players = checkpoint.policy_players(desc)
+    policy = checkpoint.restore_policy(path, {k: template[k] for k in players})
     return cfg, policy, desc
 

@@ -1,6 +1,6 @@
 """make_train(cfg) -> Trainer: the whole training iteration as one jit-compiled program.
 
-One iteration = fresh reset states for auto-reset, `num_unrolls` joint rollouts, advantages, and
+One iteration = `num_unrolls` joint rollouts (auto-resetting from a pool of initial states), advantages, and
 all epochs and minibatches for whichever player learns in this iteration. Seeds are a vmap
 axis: the program takes a TrainState whose every leaf has a leading seed dimension.
 
@@ -39,6 +39,9 @@ class TrainState:
     protagonist: PlayerState
     adversary: PlayerState
     env_state: EnvState
+    reset_pool: EnvState
+    """Initial states that finished environments restart from (drawn once, as brax does: a
+    fresh reset every iteration costs CheetahRun's 200-step stabilisation each time)."""
     key: jax.Array
     iteration: jnp.ndarray
     last_return: jnp.ndarray
@@ -96,10 +99,12 @@ class Trainer:
 
     def init(self, key) -> TrainState:
         k_p, k_a, k_env, key = jax.random.split(key, 4)
+        k_env, k_pool = jax.random.split(k_env)
         env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.cfg.num_envs))
+        reset_pool = jax.vmap(self.env.reset)(jax.random.split(k_pool, self.cfg.num_envs))
         return TrainState(protagonist=self._player(self.protagonist.init(k_p)),
                           adversary=self._player(self.adversary.init(k_a)),
-                          env_state=env_state, key=key, iteration=jnp.zeros((), jnp.int32),
+                          env_state=env_state, reset_pool=reset_pool, key=key, iteration=jnp.zeros((), jnp.int32),
                           last_return=jnp.full((), jnp.nan, jnp.float32))
 
     # -- one iteration -----------------------------------------------------------------------
@@ -143,8 +148,8 @@ class Trainer:
     def _iteration(self, state: TrainState, phase, eta, kappa):
         cfg = self.cfg
         game = dataclasses.replace(self.game, eta=eta, kappa=kappa)
-        key, k_reset, k_roll, k_p, k_a = jax.random.split(state.key, 5)
-        first_state = jax.vmap(self.env.reset)(jax.random.split(k_reset, cfg.num_envs))
+        key, k_roll, k_p, k_a = jax.random.split(state.key, 4)
+        first_state = state.reset_pool
         prot, adv = state.protagonist, state.adversary
 
         def one(env_state, k):
@@ -174,7 +179,7 @@ class Trainer:
             for leaf in jax.tree_util.tree_leaves(tree):
                 finite = finite & jnp.all(jnp.isfinite(leaf))
         metrics.update(train_return=last_return, episodes=episodes, finite=finite)
-        new = TrainState(protagonist=prot, adversary=adv, env_state=env_state, key=key,
+        new = TrainState(protagonist=prot, adversary=adv, env_state=env_state, reset_pool=state.reset_pool, key=key,
                          iteration=state.iteration + 1, last_return=last_return)
         return new, metrics
 

@@ -46,19 +46,19 @@ def test_task_table_names_real_tasks_in_both_suites():
 @pytest.mark.parametrize("task", PAPER)
 def test_adapter_matches_playground_observation(task):
     """Same random qpos/qvel/ctrl in Playground (mjx.forward) and dm_control (physics.forward())."""
-    r = D.check_adapter(task, n_states=12, seed=1)
+    r = D.check_adapter(task, n_states=32, seed=0)
     err = r["obs_err"]
-    assert r["dm_obs"].shape == (12, tasks.dims(task)[0])
+    assert r["dm_obs"].shape == (32, tasks.dims(task)[0])
     solver_dims = [7, 8] if task == "FingerSpin" else []  # touch: contact forces (MJX vs C solver)
     exact = np.delete(err, solver_dims)
     assert exact.max() <= 1e-5, err
     assert np.all(err[solver_dims] <= 1e-3), err
     assert r["reward_err"] <= 1e-5
     # dm_control's own model: identical kinematics, so the same mapping holds there too.
-    native = D.check_adapter(task, n_states=12, seed=1, settings=D.DMCSettings())
+    native = D.check_adapter(task, n_states=32, seed=0, settings=D.DMCSettings())
     assert np.delete(native["obs_err"], solver_dims).max() <= 1e-5, native["obs_err"]
     if task == "FingerSpin":  # the mapping alone, touch included: C forward read by Playground's code
-        c = D.check_adapter(task, n_states=12, seed=1, forward="c")
+        c = D.check_adapter(task, n_states=32, seed=0, forward="c")
         assert c["obs_err"].max() <= 1e-5, c["obs_err"]
         assert np.any(c["pg_obs"][:, 7:] > 0), "no random state touched the spinner"
 

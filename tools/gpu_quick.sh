@@ -1,0 +1,66 @@
+#!/usr/bin/env bash
+# Run (or continue) suites/quick.toml on an offline GPU machine, within one command's time limit.
+#
+#   carry: ["wheelhouse", "results/quick-carry"]       (the second folder only when continuing on a cold machine)
+#   QUICK_MINUTES=7.5 bash tools/gpu_quick.sh
+#
+# Installs the wheelhouse, unpacks a carried registry (results/quick-carry/registry.tar.gz) if
+# there is one, sweeps for QUICK_MINUTES (runs pause cleanly at a checkpoint), and packs the
+# registry into $OUT/registry.tar.gz. Training state (needed only to resume) is kept for runs
+# that are not completed; completed runs keep their policy checkpoints, which is all that
+# evaluation and the report need, so the tarball stays small.
+set -uo pipefail
+T0=$(date +%s)
+REPO="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$REPO"
+MINUTES="${QUICK_MINUTES:-7.5}"
+SUITE="${QUICK_SUITE:-suites/quick.toml}"
+RES="${QUICK_RESULTS:-$REPO/results/quick-gpu}"   # git-ignored: kept while the machine stays warm
+SITE=/tmp/site
+OUTDIR="${OUT:-/tmp/quick-out}"
+mkdir -p "$OUTDIR" "$RES"
+exec > >(tee -a "$OUTDIR/quick.log") 2>&1
+stamp() { echo "[$(date +%H:%M:%S) +$(( $(date +%s) - T0 ))s] $*"; }
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+export ASABENCH_JAX_CACHE=/tmp/jax-cache
+
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$SITE" --upgrade wheelhouse/*.whl \
+  || { stamp "wheel install failed"; exit 3; }
+export PYTHONPATH="$REPO:$SITE"
+[ -z "${ASABENCH_COMMIT:-}" ] && [ -f wheelhouse/COMMIT ] && export ASABENCH_COMMIT="$(cat wheelhouse/COMMIT) (wheelhouse)"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv || true
+
+if [ -f "$RES/registry.sqlite" ]; then
+  stamp "continuing the registry left on this (warm) machine"
+elif ls results/quick-carry/registry.tar.gz.part* >/dev/null 2>&1; then
+  stamp "unpacking the carried registry"
+  cat results/quick-carry/registry.tar.gz.part* | tar -xzf - -C "$RES"
+fi
+
+stamp "sweep $SUITE for $MINUTES minutes"
+python3 -m asabench.cli sweep "$SUITE" --results "$RES" --time-limit "$MINUTES" --no-progress
+rc=$?
+stamp "sweep rc=$rc"
+python3 -m asabench.cli sweep "$SUITE" --results "$RES" --dry-run --no-progress | tail -4
+
+stamp "packing the registry"
+python3 - "$RES" <<'PY'
+import shutil, sqlite3, sys
+from pathlib import Path
+root = Path(sys.argv[1])
+con = sqlite3.connect(root / "registry.sqlite")
+done = {r[0] for r in con.execute("select run_id from runs where status='completed'")}
+con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+con.close()
+for run in (root / "runs").iterdir():
+    if run.name in done:
+        ckpts = sorted(p for p in (run / "checkpoints").iterdir() if (p / "description.json").is_file())
+        for old in ckpts[:-1]:
+            shutil.rmtree(old)
+        for state in run.glob("checkpoints/*/state"):
+            shutil.rmtree(state)
+PY
+tar -czf - -C "$RES" registry.sqlite runs | split -b 15m -d - "$OUTDIR/registry.tar.gz.part"
+ls -la "$OUTDIR"
+stamp "done"
+exit $rc
