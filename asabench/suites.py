@@ -164,6 +164,13 @@ def at_table_budget(suite: Suite, task: str, method: str, eta: float, kappa: flo
     return (eta, kappa) == table_pair(method, suite.table_budget[task])
 
 
+def table_kinds_for(suite: Suite, method: str) -> tuple[str, ...]:
+    """Fresh attackers a table-budget protagonist needs: the hybrid attackers for every method
+    (Tables 3-4), single-type attackers for the hybrid methods only (Table 5)."""
+    single = method in ("nhybrid", "asa")
+    return tuple(k for k in suite.table_attacks if get_attack(k).target == "hybrid" or single)
+
+
 def attacker_jobs(suite: Suite, prot: Protagonists) -> list[tuple[list[str], str, float, float]]:
     """(victim run ids, attack kind, eta, kappa) for every fresh attacker the suite needs."""
     jobs: dict[tuple, list[str]] = {}
@@ -176,7 +183,7 @@ def attacker_jobs(suite: Suite, prot: Protagonists) -> list[tuple[list[str], str
         ids = runner.run_ids(cfg, suite.seeds)
         tb = suite.table_budget[task]
         if at_table_budget(suite, task, method, eta, kappa):
-            for kind in suite.table_attacks:
+            for kind in table_kinds_for(suite, method):
                 add(ids, kind, tb)
         if method == "ppo":
             for kind in suite.fig6_attacks:
@@ -212,7 +219,7 @@ def eval_cells(suite: Suite, prot: Protagonists, registry) -> tuple[list[EvalCel
                 cells.append(EvalCell(run_id, "none", episodes=n))
                 cells += [EvalCell(run_id, "none", mass_scale=float(m), episodes=n) for m in suite.mass_scales if m != 1]
                 cells += [EvalCell(run_id, "none", damping_scale=float(d), episodes=n) for d in suite.damping_scales if d != 1]
-                for kind in suite.table_attacks:
+                for kind in table_kinds_for(suite, method):
                     e, k = grids.budget_pair(kind, method, tb)
                     learned(run_id, kind, e, k)
                 for kind in suite.whitebox:
