@@ -3,25 +3,28 @@
 Backends (the `backend` field of an evaluation cell; flags are joined with '+'):
 
 - ``dm_control``: dm_control's own suite task -- its MJCF model (solver, integrator, iterations,
-  contact settings and geometry as shipped with dm_control), its observation and reward code
-  and its step semantics (``legacy_step``: positions and velocities are brought up to date after
-  each step) -- with Playground's *timing* (physics timestep = Playground ``sim_dt``,
-  ``n_sub_steps = ctrl_dt / sim_dt``) and Playground's initial-state distribution, drawn from
-  the same keys as the MJX evaluation (`evaluation._key_for`), so episode i starts from the
-  same state in both simulators (tasks in `PLAYGROUND_INIT`; others use dm_control's own).
-- ``dm_control+pgmodel``: Playground's model (its compiled ``MjModel``: Playground's XML and
-  Python-side edits) and MJX's step semantics (``mj_step``: kinematics and sensors read after a
-  step are those computed at the start of its last sub-step, as in ``mjx.step``), stepped by C
-  MuJoCo through dm_control's task code. Same MDP as training; only the engine differs (C,
-  float64 vs MJX, float32).
-- ``+dminit``: dm_control's own initial-state distribution (``task.initialize_episode``) instead.
+  contact settings and geometry as shipped with dm_control) and its observation and reward code
+  -- with Playground's conventions everywhere else: Playground's *timing* (physics timestep =
+  Playground ``sim_dt``, ``n_sub_steps = ctrl_dt / sim_dt``); MJX's step semantics (a plain
+  ``mj_step``, so kinematics and sensors read after a step are those computed at the start of
+  its last sub-step, exactly as after ``mjx.step`` -- the observation vector is Playground's
+  function of the simulator state); and Playground's initial-state distribution, drawn from the
+  same keys as the MJX evaluation (`evaluation._key_for`), so episode i starts from the same
+  state in both simulators (tasks in `PLAYGROUND_INIT`; the others use dm_control's own).
+- ``+pgmodel``: Playground's model instead (its compiled ``MjModel``: Playground's XML and
+  Python-side edits), stepped by C MuJoCo through dm_control's task code. The same MDP as
+  training; only the engine differs (C, float64, vs MJX, float32). It reproduces MJX returns.
+- ``+dminit``: dm_control's own initial-state distribution (``task.initialize_episode``).
 - ``+dmtiming``: dm_control's native physics timestep (the control period stays Playground's
   ``ctrl_dt``, so the policy's clock and the episode duration are unchanged).
+- ``+legacy``: dm_control's default ``legacy_step`` (positions and velocities brought up to
+  date after each step, so orientation observations are one sub-step fresher than in training).
+  This alone moves a trained Pendulum policy's return at mass x1.5 from 432 to 725.
 
 Timing as shipped (Playground ctrl_dt / sim_dt vs dm_control control / physics timestep):
 PendulumSwingup 0.02/0.01 (2 sub-steps) vs 0.02/0.02 (1); FingerSpin 0.02/0.005 (4) vs 0.02/0.01
-(2); CheetahRun 0.01/0.01 vs 0.01/0.01. Control periods agree for every task listed here;
-physics timesteps differ for many, hence the default above.
+(2); CheetahRun 0.01/0.01 vs 0.01/0.01. Control periods agree for every task in `DMC_TASKS`;
+physics timesteps also differ for Fish, Reacher and Swimmer, hence the default above.
 
 Observation adapters (`ADAPTERS`) turn dm_control's OrderedDict observation (plus the physics,
 where Playground defines a field differently) into exactly Playground's vector; `check_adapter`
@@ -45,7 +48,6 @@ from __future__ import annotations
 
 import copy
 import functools
-import math
 import time
 from dataclasses import dataclass, replace
 from typing import Any, Callable, Mapping
@@ -91,7 +93,7 @@ DMC_TASKS: dict[str, tuple[str, str]] = {
 }
 
 BACKEND = "dm_control"
-FLAGS = ("pgmodel", "dminit", "dmtiming")
+FLAGS = ("pgmodel", "dminit", "dmtiming", "legacy")
 
 
 class DMCError(ValueError):
@@ -176,15 +178,17 @@ def adapt_observation(task: str, obs: Mapping[str, np.ndarray], physics) -> np.n
 @dataclass(frozen=True)
 class DMCSettings:
     pgmodel: bool = False
-    """Playground's compiled MjModel and MJX step semantics instead of dm_control's model and legacy step."""
+    """Playground's compiled MjModel instead of dm_control's."""
     dminit: bool = False
     """dm_control's initial-state distribution instead of Playground's (same keys as MJX)."""
     dmtiming: bool = False
     """dm_control's native physics timestep instead of Playground's sim_dt."""
+    legacy: bool = False
+    """dm_control's legacy_step (kinematics refreshed after each step) instead of mjx.step's semantics."""
 
     @property
     def legacy_step(self) -> bool:
-        return not self.pgmodel
+        return self.legacy
 
     @property
     def backend(self) -> str:

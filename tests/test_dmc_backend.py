@@ -10,9 +10,11 @@ Observed sim-to-sim agreement (asabench.dmc_backend.check_adapter / compare_traj
   1.2e-7 after 20 steps with identical rewards; FingerSpin within 1e-6 until the finger strikes
   the spinner (then contact amplifies it: 2e-2 after 20 steps at a constant 0.5 action);
   CheetahRun within 2.5e-5 (the 200 settling steps of its reset already differ by 5e-6).
-- With dm_control's own model (default backend) Pendulum drifts by about 1e-2 in 20 steps
-  (legacy-step observation timing and eulerdamp); Finger and Cheetah, whose solver and
-  integrator settings differ most, by 1e-1 to a few units.
+  Whole evaluations of a trained Pendulum policy reproduce MJX's returns episode by episode.
+- With dm_control's own model (the default backend): Pendulum drifts by 5e-3 to 1e-2 in 20 steps
+  (dm_control keeps eulerdamp on), rewards identical; FingerSpin as above until contact, then
+  0.6; CheetahRun differs by 2e-2 after settling and by a few units within 5 steps (solver
+  iterations 100 vs 4, and contact), rewards within 2e-2 per step.
 """
 
 import math
@@ -72,7 +74,9 @@ def test_timing_matches_playground(task):
         assert math.isclose(env.physics.timestep(), sim_dt)
     native = D.make_env(task, D.DMCSettings(dmtiming=True))
     assert math.isclose(native.control_timestep(), ctrl_dt)  # the policy's clock never changes
-    assert native.physics.legacy_step and not D.make_env(task, D.DMCSettings(pgmodel=True)).physics.legacy_step
+    # mjx.step's semantics unless asked: observations are Playground's function of the state.
+    assert not D.make_env(task, D.DMCSettings()).physics.legacy_step
+    assert D.make_env(task, D.parse_backend("dm_control+legacy")).physics.legacy_step
 
 
 def test_pendulum_initial_states_rewards_and_dynamics_agree():

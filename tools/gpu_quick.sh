@@ -23,6 +23,8 @@ exec > >(tee -a "$OUTDIR/quick.log") 2>&1
 stamp() { echo "[$(date +%H:%M:%S) +$(( $(date +%s) - T0 ))s] $*"; }
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export ASABENCH_JAX_CACHE=/tmp/jax-cache
+# Compilation dominates a short suite; cuBLAS autotuning is most of it on a fresh machine.
+export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=${QUICK_AUTOTUNE:-0}"
 
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$SITE" --upgrade wheelhouse/*.whl \
   || { stamp "wheel install failed"; exit 3; }
@@ -37,12 +39,20 @@ elif ls results/quick-carry/registry.tar.gz.part* >/dev/null 2>&1; then
   cat results/quick-carry/registry.tar.gz.part* | tar -xzf - -C "$RES"
 fi
 
-stamp "sweep $SUITE for $MINUTES minutes"
-python3 -m asabench.cli sweep "$SUITE" --results "$RES" --time-limit "$MINUTES" --no-progress
-rc=$?
-stamp "sweep rc=$rc"
-python3 -m asabench.cli sweep "$SUITE" --results "$RES" --dry-run --no-progress | tail -4
-
+# Stages in the order that gives the most findings per minute: protagonists, then the cheap
+# evaluations (clean, co-trained adversaries, random noise, mass/damping), then fresh attackers,
+# then the evaluations they unlock. Every stage stops cleanly at its deadline; rerun to carry on.
+left() { python3 -c "import time; print(max(0.2, ($T0 + 60 * $MINUTES - time.time()) / 60))"; }
+sweep() { python3 -m asabench.cli sweep "$SUITE" --results "$RES" --no-progress "$@"; }
+stamp "sweep $SUITE for $MINUTES minutes in all"
+sweep --only train --time-limit "$(python3 -c "print(min(4.5, $(left)))")"; rc=$?
+stamp "train rc=$rc"
+sweep --only eval; stamp "eval rc=$?"
+sweep --only attack --time-limit "$(python3 -c "print(max(0.2, $(left) - 1.0))")"; stamp "attack rc=$?"
+# A killed evaluation loses only the cells in flight (rows are written per batch).
+timeout "$(python3 -c "print(int(max(5, 60 * $(left) - 25)))")" python3 -m asabench.cli sweep "$SUITE" \
+  --results "$RES" --no-progress --only eval; stamp "eval rc=$?"
+timeout 20 python3 -m asabench.cli sweep "$SUITE" --results "$RES" --no-progress --dry-run | tail -4
 stamp "packing the registry"
 python3 - "$RES" <<'PY'
 import shutil, sqlite3, sys
