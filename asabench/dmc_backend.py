@@ -418,7 +418,7 @@ def dmc_episode_returns(task: str, protagonist: Protagonist, adversary, prot: Pl
     repeat = int(action_repeat)
     steps = -(-int(episode_length) // repeat)
     keys = jax.random.split(key, num_episodes + 1)
-    step_keys = jax.random.split(keys[0], steps)
+    step_keys = np.asarray(jax.random.split(keys[0], steps))  # host rows: no per-step indexing op
     envs = _POOL.get(task, settings, num_episodes)
     qpos0 = None
     if not settings.dminit and task in PLAYGROUND_INIT:
@@ -436,12 +436,12 @@ def dmc_episode_returns(task: str, protagonist: Protagonist, adversary, prot: Pl
             alive[i] = False
     t_reset = time.perf_counter()
     program = _action_program(protagonist, adversary, bool(deterministic))
-    eta_j, kappa_j = jnp.float32(eta), jnp.float32(kappa)
+    eta_j, kappa_j = np.float32(eta), np.float32(kappa)
     totals = np.zeros(num_episodes)
     t_policy = 0.0
     for t in range(steps):
         tp = time.perf_counter()
-        actions = np.asarray(program(prot, adv, jnp.asarray(obs), step_keys[t], eta_j, kappa_j), np.float64)
+        actions = np.asarray(program(prot, adv, obs, step_keys[t], eta_j, kappa_j), np.float64)
         t_policy += time.perf_counter() - tp
         for i in np.flatnonzero(alive):
             reward, o, diverged = step_env(envs[i], task, actions[i], repeat)
@@ -735,7 +735,8 @@ def speed_comparison(task: str, episodes: int = 8, episode_length: int = 1000, a
     MJX: `evaluation.episode_returns` under jit; compile (lower + compile) timed apart from the
     run (the mean of `mjx_repeats` runs). dm_control: `dmc_episode_returns`; its "compile" is the
     environment creation plus the first (compiling) call of the action program, timed by a
-    one-step warm-up evaluation. Returns seconds and env steps per second. Measure in a fresh
+    one-step warm-up evaluation (`envs_s` of it is creating the environments; dm_control is
+    imported before timing). Returns seconds and env steps per second. Measure in a fresh
     process without JAX's persistent compilation cache for honest compile numbers.
     """
     from asabench import tasks
@@ -771,16 +772,20 @@ def speed_comparison(task: str, episodes: int = 8, episode_length: int = 1000, a
     out["mjx"] = {"compile_s": t1 - t0, "run_s": float(np.mean(runs)), "total_s": t1 - t0 + runs[0],
                   "env_steps_per_s": steps / float(np.mean(runs)), "mean_return": float(mjx_returns.mean())}
 
+    import dm_control.suite  # noqa: F401  (imported before timing, as MJX and Playground are)
+
     t0 = time.perf_counter()
+    _POOL.get(task, settings, episodes)
+    t_envs = time.perf_counter() - t0
     dmc_episode_returns(task, protagonist, adversary, prot, adv, key, episodes, action_repeat=action_repeat,
-                        episode_length=action_repeat, settings=settings)  # envs + action program compile
+                        episode_length=action_repeat, settings=settings)  # compiles the action program
     t1 = time.perf_counter()
     st: dict = {}
     dm_returns = dmc_episode_returns(task, protagonist, adversary, prot, adv, key, episodes,
                                      action_repeat=action_repeat, episode_length=episode_length,
                                      settings=settings, stats=st)
     t2 = time.perf_counter()
-    out["dm_control"] = {"compile_s": t1 - t0, "run_s": t2 - t1, "total_s": t2 - t0,
+    out["dm_control"] = {"compile_s": t1 - t0, "envs_s": t_envs, "run_s": t2 - t1, "total_s": t2 - t0,
                          "env_steps_per_s": steps / (t2 - t1), "policy_s": st["policy_s"], "reset_s": st["reset_s"],
                          "mean_return": float(np.mean(dm_returns))}
     out["speedup_run"] = out["mjx"]["run_s"] / out["dm_control"]["run_s"]

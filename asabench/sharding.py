@@ -10,19 +10,23 @@ the visible devices (``jax.devices()``; restrict them with ``CUDA_VISIBLE_DEVICE
   keys, the counters) is replicated on every device.
 
 Nothing else changes: `Trainer.iterate` is still one ``jax.jit(jax.vmap(...))`` program, and jit
-partitions it from the shardings of its inputs (GSPMD). No pmap, no hand-written collectives:
-the rollout of each device's environments runs on that device, and every mean over the batch
-(the minibatch losses, the advantage normalisation, the observation statistics) becomes a
-cross-device reduction that XLA inserts, so the gradients every device applies are the
-gradients of the whole minibatch, averaged over all devices' transitions, and the replicated
-parameters stay identical everywhere. The result equals the one-device run up to float
-reassociation (tests/test_sharding.py compares 1 and 4 devices).
+partitions it from the shardings of its inputs (GSPMD); no pmap, no hand-written collectives.
+The rollout of each device's environments (the MJX physics, most of an iteration) runs on that
+device. The iteration then flattens (unrolls, envs) into one trajectory axis and shuffles whole
+trajectories into minibatches (a gather), which XLA partitions by all-gathering the trajectories.
+What happens next depends on one hook in `ppo.update`:
 
-What XLA does not split: the iteration flattens (unrolls, envs) into one trajectory axis and
-shuffles whole trajectories into minibatches (a gather), so parts of the PPO update may run on
-gathered (replicated) data. With the MJX physics dominating an iteration this still pays, but
-how well it scales was not measured here (no multi-GPU machine was available); see
-docs/scaling.md.
+* with ``shuffled = sharding.constrain_batch(shuffled)`` after the shuffle, each minibatch's
+  trajectories are split across the devices again, so every mean over the minibatch (the PPO
+  losses, the advantage normalisation) becomes a cross-device reduction that XLA inserts: each
+  device computes the gradient of its share and an all-reduce averages the gradients, and the
+  replicated parameters stay identical everywhere;
+* without it, XLA runs the PPO update on the gathered batch on every device (replicated):
+  correct, but only the rollout gets faster with more devices.
+
+Either way the result equals the one-device run up to float reassociation (tests/test_sharding.py
+compares 1 and 4 devices). How well it scales on real GPUs was not measured (no multi-GPU machine
+was available); see docs/scaling.md.
 
 The device count should divide ``num_envs``. When it does not, `place` uses the largest number
 of the devices that does (``describe`` says so), rather than replicating the environments on
@@ -43,6 +47,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 AXIS = "env"
 ENV_FIELDS = ("env_state", "reset_pool")
+
+_ACTIVE: Mesh | None = None
+"""The mesh of the latest `place` that sharded anything (this process's devices), for `constrain_batch`."""
 
 
 def _num_envs(state) -> int | None:
@@ -73,9 +80,11 @@ def place(state, devices: Sequence | None = None):
 
     Returns `state` itself when there is one device (or no device count > 1 divides num_envs).
     """
+    global _ACTIVE
     mesh = mesh_for(_num_envs(state), devices)
     if mesh is None:
         return state
+    _ACTIVE = mesh
     env = NamedSharding(mesh, PartitionSpec(None, AXIS))
     rep = NamedSharding(mesh, PartitionSpec())
 
@@ -86,6 +95,32 @@ def place(state, devices: Sequence | None = None):
     rest = {f: jax.tree_util.tree_map(lambda x: jax.device_put(x, rep), getattr(state, f))
             for f in state.__dataclass_fields__ if f not in ENV_FIELDS}
     return state.replace(**replaced, **rest)
+
+
+def active_mesh() -> Mesh | None:
+    """The mesh `place` last sharded a state over, or None (nothing sharded in this process)."""
+    return _ACTIVE
+
+
+def constrain_batch(tree, axis: int = 1):
+    """Inside a traced program: split `axis` of every leaf across the active mesh's devices.
+
+    For `ppo.update`, whose shuffled minibatches are ``[num_minibatches, trajectories, T, ...]``
+    (per seed: it runs under the seed vmap, which leaves the seed axis alone). The identity when
+    no state was placed on several devices, or where the axis does not divide evenly, so
+    single-device programs are unchanged.
+    """
+    mesh = _ACTIVE
+    if mesh is None:
+        return tree
+    spec = NamedSharding(mesh, PartitionSpec(*([None] * axis), AXIS))
+
+    def one(x):
+        if x.ndim <= axis or x.shape[axis] % mesh.size:
+            return x
+        return jax.lax.with_sharding_constraint(x, spec)
+
+    return jax.tree_util.tree_map(one, tree)
 
 
 def _kind(x) -> str:
