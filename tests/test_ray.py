@@ -95,3 +95,34 @@ def test_ray_sweep_survives_a_killed_worker(monkeypatch, tmp_path):
     # A second sweep finds nothing to do.
     again = suites.sweep(suite, registry, launcher="ray", dry_run=True, log=lambda *_: None)
     assert again["train"]["todo"] == again["attack"]["todo"] == again["eval"]["todo"] == 0
+
+
+def _claim(registry, run_id):
+    return registry.claim_run(run_id, kind="train", task="PendulumSwingup", method="ppo", eta=0.0, kappa=0.0, seed=0,
+                              config={"x": run_id}, code_version=None, packages={}, device=None, num_timesteps=10)
+
+
+@pytest.mark.skipif(not HAS_RAY, reason="ray is not installed (pip install asabench[ray])")
+def test_busy_group_releases_its_own_claims_and_waits(monkeypatch, tmp_path):
+    """A group whose second run is held by a live process frees the first run it claimed, waits,
+    and claims both once the holder is done (a task retried while a dead worker looks alive)."""
+    import os
+
+    from asabench.launch import ray_launcher
+
+    monkeypatch.setattr(ray_launcher, "BUSY_WAIT_S", 0.01)
+    registry = Registry(tmp_path / "results")
+    _claim(registry, "held")
+    with registry._write() as conn:  # held by another live process: our parent
+        conn.execute("UPDATE runs SET pid = ? WHERE run_id = 'held'", (os.getppid(),))
+    attempts = []
+
+    def group():
+        attempts.append(_claim(registry, "mine"))
+        if len(attempts) == 2:
+            registry.complete_run("held", 10)  # the holder finishes while we wait
+        return _claim(registry, "held")
+
+    assert ray_launcher._while_busy(registry, group, log=lambda *_: None) == "completed"
+    assert attempts == ["new", "resume"]
+    assert registry.get_run("mine")["status"] == "running"  # ours again, not stuck under a live pid

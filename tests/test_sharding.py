@@ -51,6 +51,24 @@ diffs = [float(np.max(np.abs(a - b))) for a, b in zip(leaves((one.protagonist.pa
 rels = [float(np.max(np.abs(a - b) / np.maximum(np.abs(a), 1e-3))) for a, b in zip(params(one), params(four))]
 np.testing.assert_allclose(np.concatenate([p.ravel() for p in params(four)]),
                            np.concatenate([p.ravel() for p in params(one)]), rtol=1e-4, atol=1e-5)
+import inspect, re
+from asabench import ppo
+state = sharding.place(tr.init_seeds(trainer.seed_keys(seeds)))
+hlo = tr._iterate.lower(state, np.int32(0), np.float32(0.05), np.float32(0.05)).compile().as_text()
+hooked = "constrain_batch" in inspect.getsource(ppo.update)
+all_reduces = len(re.findall(r"all-reduce(?:-start)?\(", hlo))
+
+# constrain_batch on its own: a sharded batch, shuffled (a gather), then a mean under the seed vmap.
+def loss(x, perm):
+    mb = sharding.constrain_batch(x[perm].reshape((2, 4) + x.shape[1:]))
+    return jnp.mean(mb ** 2, axis=(1, 2))
+x = jnp.arange(2 * 8 * 3, dtype=jnp.float32).reshape(2, 8, 3)
+perm = jnp.stack([jax.random.permutation(jax.random.PRNGKey(i), 8) for i in range(2)])
+f = jax.jit(jax.vmap(loss))
+xs = jax.device_put(x, jax.sharding.NamedSharding(sharding.active_mesh(), jax.sharding.PartitionSpec(None, "env")))
+toy_hlo = f.lower(xs, perm).compile().as_text()
+toy_diff = float(np.max(np.abs(np.asarray(f(xs, perm)) - np.asarray(jax.vmap(loss)(x, perm)))))
+
 keys = jnp.stack([jax.random.PRNGKey(7), jax.random.PRNGKey(8)])
 eval_one = np.asarray(tr.evaluate(one, keys))
 eval_four = np.asarray(tr.evaluate(four, keys))
@@ -66,6 +84,8 @@ print(json.dumps({
     "mesh_3_of_4_for_8_envs": len(sharding.mesh_for(8, jax.devices()[:3]).devices),
     "mesh_for_6_envs": len(sharding.mesh_for(6).devices),
     "mesh_for_7_envs": sharding.mesh_for(7) is None,
+    "ppo_hooked": hooked, "iteration_all_reduces": all_reduces,
+    "toy_all_reduces": len(re.findall(r"all-reduce(?:-start)?\(", toy_hlo)), "toy_diff": toy_diff,
 }))
 """
 
@@ -86,6 +106,10 @@ def test_four_devices_match_one_device():
     assert out["max_abs_diff"] < 1e-5 and out["max_rel_diff"] < 1e-4
     assert out["eval_max_abs_diff"] < 1e-3
     assert out["describe"].startswith("4 devices (cpu): env_state+reset_pool sharded")
+    # With the hook in ppo.update the minibatches stay split and gradients are all-reduced; without
+    # it XLA replicates the update (still correct, as checked above).
+    assert (out["iteration_all_reduces"] > 0) == out["ppo_hooked"]
+    assert out["toy_all_reduces"] > 0 and out["toy_diff"] < 1e-4
     assert out["mesh_3_of_4_for_8_envs"] == 2 and out["mesh_for_6_envs"] == 3 and out["mesh_for_7_envs"]
 
 
@@ -97,3 +121,6 @@ def test_one_device_returns_the_state_unchanged():
     assert sharding.place(state, devices=jax.devices()[:1]) is state
     assert sharding.describe(state).startswith("1 device")
     assert sharding.mesh_for(8, jax.devices()[:1]) is None
+    if sharding.active_mesh() is None:  # nothing placed on several devices in this process
+        tree = {"a": jnp.ones((4, 8))}
+        assert sharding.constrain_batch(tree)["a"] is tree["a"]

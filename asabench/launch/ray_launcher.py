@@ -175,8 +175,19 @@ def _one_line(e: BaseException) -> str:
     return (text.splitlines()[0] if text else type(cause).__name__)[:300]
 
 
+def _plain(log):
+    """Text that came from tasks (labels, error messages) for `log`: escaped for a rich Console."""
+    try:
+        from rich.console import Console
+        from rich.markup import escape
+    except ImportError:
+        return str
+    return escape if isinstance(getattr(log, "__self__", None), Console) else str
+
+
 def _run_stage(name: str, jobs: list[tuple[str, object]], log) -> dict:
     """Wait for every (label, object ref); -> {tasks, done, failed, results}."""
+    safe = _plain(log)
     pending = {ref: label for label, ref in jobs}
     done, failed, results = 0, [], []
     t0 = time.time()
@@ -188,12 +199,12 @@ def _run_stage(name: str, jobs: list[tuple[str, object]], log) -> dict:
                 out = ray.get(ref)
             except Exception as e:  # RayTaskError (the task raised), WorkerCrashedError (retries spent), ...
                 failed.append(label)
-                log(f"  {name} failed: {label}: {_one_line(e)}")
+                log(f"  {name} failed: {safe(label)}: {safe(_one_line(e))}")
                 continue
             done += 1
             results.append(out)
             extra = f" in {out['seconds']:.0f}s" if "seconds" in out else ""
-            log(f"  {name} done ({done + len(failed)}/{len(jobs)}): {label}{extra}")
+            log(f"  {name} done ({done + len(failed)}/{len(jobs)}): {safe(label)}{extra}")
     return {"tasks": len(jobs), "done": done, "failed": len(failed), "failed_labels": failed,
             "results": results, "seconds": time.time() - t0}
 
@@ -215,9 +226,14 @@ def _start_ray(address, num_cpus, log) -> bool:
 def _options(num_gpus_per_task):
     if num_gpus_per_task is None:
         num_gpus_per_task = 1 if ray.cluster_resources().get("GPU", 0) > 0 else 0
-    if num_gpus_per_task:
-        return {"num_gpus": num_gpus_per_task}
-    return {"num_cpus": 1}
+    if not num_gpus_per_task:
+        return {"num_cpus": 1}
+    opts = {"num_gpus": num_gpus_per_task}
+    if num_gpus_per_task < 1:
+        # JAX preallocates 75% of a GPU per process; tasks sharing a GPU must each take their share.
+        fraction = f"{0.9 * num_gpus_per_task:.3f}"
+        opts["runtime_env"] = {"env_vars": {"XLA_PYTHON_CLIENT_MEM_FRACTION": fraction}}
+    return opts
 
 
 def _eval_batches(cells, task_of: dict[str, str]) -> list[tuple[str, list]]:
@@ -286,7 +302,7 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
                 label = f"attack {kind} eta={eta:g} kappa={kappa:g} vs {ids[0].rsplit('-s', 1)[0]}"
                 if not _all_completed(registry, ids):
                     skipped += 1
-                    log(f"  {label}: victims not trained yet, skipped")
+                    log(f"  {_plain(log)(label)}: victims not trained yet, skipped")
                     continue
                 refs.append((label, _remote["attack_group"].options(**opts).remote(
                     root, ids, kind, eta, kappa, suite.attack_steps, suite.attack_train, label)))

@@ -1,0 +1,104 @@
+"""The command line: examples in every --help, one-line errors with exit code 2, kill and resume."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from asabench.cli import app
+
+runner = CliRunner()
+COMMANDS = ["train", "attack", "eval", "cross-evaluate", "ls", "show", "config", "tasks", "sweep", "report", "bench"]
+TINY = ["--set", "num_envs=8", "--set", "batch_size=8", "--set", "num_minibatches=2", "--set", "unroll_length=5",
+        "--set", "num_updates_per_batch=2", "--set", "episode_length=40", "--set", "num_eval_envs=4",
+        "--set", "num_evals=2", "--set", "policy_hidden_layer_sizes=16,16", "--set", "value_hidden_layer_sizes=16,16",
+        "--set", "adversary_hidden_layer_sizes=16,16"]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_command_has_help_with_examples(command):
+    result = runner.invoke(app, [command, "--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0
+    assert "Examples" in result.output and "asabench " + command.split()[0] in result.output
+
+
+@pytest.mark.parametrize("args,expect", [
+    (["train", "--env", "PendulumSwingUp"], "unknown task 'PendulumSwingUp' (did you mean PendulumSwingup?)"),
+    (["train", "--method", "rarl"], "unknown method 'rarl'"),
+    (["train", "--method", "asa", "--eta", "-0.1"], "budgets must lie in [0, 1]"),
+    (["train", "--set", "num_env=3"], "unknown config key 'num_env'"),
+    (["train", "--steps", "-5"], "--steps must be positive"),
+    (["train", "--seeds", "4-1"], "--seeds expects"),
+    (["show", "no-such-run"], "no run 'no-such-run'"),
+    (["eval", "--run", "no-such-run"], "no run 'no-such-run'"),
+    (["eval", "--run", "x", "--attack", "fgsm"], "unknown attack 'fgsm'"),
+    (["sweep", "suites/none.toml"], "suite file 'suites/none.toml' does not exist"),
+    (["report"], "no registry at"),
+])
+def test_bad_input_is_one_clear_line(args, expect, tmp_path):
+    result = runner.invoke(app, args + (["--results", str(tmp_path)] if args[0] in ("show", "eval", "report") else []),
+                           env={"COLUMNS": "300"})
+    assert result.exit_code == 2, result.output
+    text = " ".join(result.output.split())
+    assert expect in text, text
+    assert "Traceback" not in result.output
+
+
+def test_corrupt_registry_is_one_clear_line(tmp_path):
+    (tmp_path / "registry.sqlite").write_bytes(b"this is not a database" * 100)
+    result = runner.invoke(app, ["ls", "--results", str(tmp_path)], env={"COLUMNS": "300"})
+    assert result.exit_code == 2 and "registry" in result.output and "Traceback" not in result.output
+    assert (tmp_path / "registry.sqlite").read_bytes().startswith(b"this is not")  # nothing overwritten
+
+
+def _cli(*args, results, timeout=600):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.run([sys.executable, "-m", "asabench.cli", *args, "--results", str(results)],
+                          capture_output=True, text=True, timeout=timeout, env=env)
+
+
+@pytest.mark.slow
+def test_killed_training_and_evaluation_leave_a_consistent_resumable_registry(tmp_path):
+    from asabench.registry import Registry
+
+    results = tmp_path / "results"
+    args = ["train", "--env", "CartpoleBalance", "--method", "nr", "--eta", "0.1", "--steps", "40000",
+            "--set", "checkpoint_every=1", "--no-progress", *TINY]
+    proc = subprocess.Popen([sys.executable, "-m", "asabench.cli", *args, "--results", str(results)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(results.glob("runs/*/checkpoints/*/description.json")):
+        time.sleep(0.5)
+    assert proc.poll() is None, "training ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    reg = Registry(results)
+    assert reg.integrity_check() == "ok"
+    (run,) = reg.find_runs()
+    assert run["status"] == "running"  # left by a dead process: stale, so resumable
+    done = _cli(*args, "--resume", results=results)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "resuming" in done.stdout and reg.get_run(run["run_id"])["status"] == "completed"
+
+    # Kill a cross-evaluation mid-way: whatever was written is whole, and a rerun fills the rest.
+    ev = ["cross-evaluate", "--attack", "none", "--mass-scales", "0.25,0.5,1.5,2", "--damping-scales",
+          "0.5,2", "--episodes", "3"]
+    proc = subprocess.Popen([sys.executable, "-m", "asabench.cli", *ev, "--results", str(results)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    while time.time() < deadline and not reg.find_evaluations():
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert reg.integrity_check() == "ok"
+    partial = reg.find_evaluations()
+    assert all(len(e["returns"]) == 3 for e in partial)
+    again = _cli(*ev, results=results)
+    assert again.returncode == 0, again.stdout + again.stderr
+    full = reg.find_evaluations()
+    assert len(full) == 1 + 4 + 2  # nominal, 4 mass scales, 2 damping scales
+    assert len({e["eval_id"] for e in full}) == len(full)
