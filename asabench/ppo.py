@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from asabench import sharding
 from asabench.normalizer import RunningStats
 
 
@@ -91,6 +92,8 @@ def update(player: PlayerState, data: dict, key, *, optimizer, loss_fn: Callable
         perm = jax.random.permutation(k, n)
         shuffled = jax.tree_util.tree_map(
             lambda x: x[perm].reshape((num_minibatches, n // num_minibatches) + x.shape[1:]), data)
+        # Keep minibatches split across devices (a no-op on one), so gradients are all-reduced.
+        shuffled = sharding.constrain_batch(shuffled)
         return jax.lax.scan(minibatch, carry, shuffled)
 
     (params, opt_state), metrics = jax.lax.scan(

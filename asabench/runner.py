@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asabench import checkpoint, provenance
+from asabench import checkpoint, provenance, sharding
 from asabench.config import TrainConfig
 from asabench.registry import Registry, make_run_id
 from asabench.trainer import Trainer, make_train
@@ -125,16 +125,26 @@ class Progress:
             self.bar.stop()
 
 
+def _claim(registry: Registry, cfg: TrainConfig, seed: int, run_id: str, victims, force: bool) -> str:
+    return registry.claim_run(
+        run_id, kind=run_kind(cfg), task=cfg.env, method=cfg.method, eta=cfg.eta, kappa=cfg.kappa,
+        seed=int(seed), config=cfg.to_dict(), code_version=provenance.code_version(),
+        packages=provenance.package_versions(), device=provenance.device_description(),
+        num_timesteps=cfg.num_iterations * cfg.env_steps_per_iteration,
+        parent=(victims or {}).get(int(seed)), force=force)
+
+
 def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, force: bool,
                 victims: dict[int, str] | None = None) -> list[SeedRun]:
-    runs = []
+    runs: list[SeedRun] = []
     for seed, run_id in zip(seeds, run_ids(cfg, seeds)):
-        claim = registry.claim_run(
-            run_id, kind=run_kind(cfg), task=cfg.env, method=cfg.method, eta=cfg.eta, kappa=cfg.kappa,
-            seed=int(seed), config=cfg.to_dict(), code_version=provenance.code_version(),
-            packages=provenance.package_versions(), device=provenance.device_description(),
-            num_timesteps=cfg.num_iterations * cfg.env_steps_per_iteration,
-            parent=(victims or {}).get(int(seed)), force=force)
+        try:
+            claim = _claim(registry, cfg, seed, run_id, victims, force)
+        except BaseException:
+            for r in runs:  # release the seeds this call already holds, so a retry is not blocked
+                if r.claim != "completed":
+                    registry.fail_run(r.run_id, "not started: another seed of the group could not be claimed")
+            raise
         run_dir = registry.run_dir(run_id)
         if claim == "new" and force and (run_dir / "checkpoints").exists():
             shutil.rmtree(run_dir / "checkpoints")
@@ -210,6 +220,9 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
     trainer = make_train(cfg)
     seeds = [r.seed for r in todo]
     state, start = _initial_state(trainer, todo, registry, victim_policy)
+    state = sharding.place(state)  # every visible device: environments split, gradients all-reduced
+    if len(jax.devices()) > 1:
+        log(sharding.describe(state))
     per_iter = cfg.env_steps_per_iteration
     evals = eval_iterations(cfg)
     label = f"{cfg.env} {cfg.method}" + (f" eta={cfg.eta:g} kappa={cfg.kappa:g}" if cfg.eta or cfg.kappa else "")
