@@ -301,18 +301,34 @@ def playground_initial_qpos(task: str, keys, model) -> np.ndarray:
 # -- episodes -----------------------------------------------------------------------------------------
 
 class _Pool:
-    """dm_control environments per (task, settings), created once per process and reused."""
+    """dm_control environments per (task, settings), created once per process and reused.
+
+    Each key keeps an untouched template (built by `make_env` and reset once, so task-side model
+    edits such as finger spin's hinge damping are in its base masses and dampings); episode
+    environments are copies of it (about 1 ms each instead of about 90 ms for `suite.load`).
+    """
 
     def __init__(self):
         self._envs: dict[tuple, list] = {}
+        self._templates: dict[tuple, Any] = {}
 
     def get(self, task: str, settings: DMCSettings, n: int) -> list:
-        envs = self._envs.setdefault((task, settings), [])
+        from dm_control.rl import control
+
+        key = (task, settings)
+        if key not in self._templates:
+            template = make_env(task, settings, seed=0)
+            template.reset()
+            m = template.physics.model
+            template._asabench_base = (np.array(m.body_mass), np.array(m.body_inertia), np.array(m.dof_damping))
+            self._templates[key] = template
+        template = self._templates[key]
+        envs = self._envs.setdefault(key, [])
         while len(envs) < n:
-            env = make_env(task, settings, seed=len(envs))
-            env.reset()  # task-side model edits (e.g. finger spin's hinge damping) happen here
-            m = env.physics.model
-            env._asabench_base = (np.array(m.body_mass), np.array(m.body_inertia), np.array(m.dof_damping))
+            env = control.Environment(template.physics.copy(share_model=False), copy.deepcopy(template.task),
+                                      time_limit=float("inf"), n_sub_steps=template._n_sub_steps,
+                                      legacy_step=settings.legacy_step)
+            env._asabench_base = template._asabench_base
             envs.append(env)
         return envs[:n]
 
