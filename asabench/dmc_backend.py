@@ -292,10 +292,35 @@ PLAYGROUND_INIT: dict[str, tuple[Callable, int]] = {
 }
 
 
+class _ModelInfo:
+    """The few model fields the samplers read, hashable so the jitted sampler can be cached."""
+
+    def __init__(self, model):
+        self.nq = int(model.nq)
+        self.jnt_range = np.array(model.jnt_range)
+        self.jnt_qposadr = np.array(model.jnt_qposadr)
+        self._names = {model.joint(j).name: j for j in range(model.njnt)}
+        self._key = (self.nq, self.jnt_range.tobytes(), self.jnt_qposadr.tobytes())
+
+    def joint(self, name):
+        return type("Joint", (), {"id": self._names[name]})
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, _ModelInfo) and self._key == other._key
+
+
+@functools.lru_cache(maxsize=64)
+def _init_program(task: str, info: _ModelInfo):
+    fn, _ = PLAYGROUND_INIT[task]
+    return jax.jit(jax.vmap(lambda k: fn(k, info)))
+
+
 def playground_initial_qpos(task: str, keys, model) -> np.ndarray:
     """[N, nq] initial qpos Playground's reset draws from `keys` (before any settling steps)."""
-    fn, _ = PLAYGROUND_INIT[task]
-    return np.asarray(jax.vmap(lambda k: fn(k, model))(keys), np.float64)
+    return np.asarray(_init_program(task, _ModelInfo(model))(jnp.asarray(keys)), np.float64)
 
 
 # -- episodes -----------------------------------------------------------------------------------------
@@ -429,6 +454,8 @@ def dmc_episode_returns(task: str, protagonist: Protagonist, adversary, prot: Pl
     uses split(split(key)[0], steps)[t] for the attacker and a sampled protagonist. `stats`, if
     given, receives timings and the number of diverged episodes.
     """
+    from dm_control.rl.control import PhysicsError
+
     _check_task(task)
     t0 = time.perf_counter()
     repeat = int(action_repeat)
@@ -439,8 +466,6 @@ def dmc_episode_returns(task: str, protagonist: Protagonist, adversary, prot: Pl
     qpos0 = None
     if not settings.dminit and task in PLAYGROUND_INIT:
         qpos0 = playground_initial_qpos(task, keys[1:], envs[0].physics.model)
-    from dm_control.rl.control import PhysicsError
-
     seeds = [_seed_for(k) for k in keys[1:]]
     obs = np.zeros((num_episodes, protagonist.obs_size), np.float32)
     alive = np.ones(num_episodes, bool)

@@ -116,16 +116,16 @@ def test_zero_budget_random_attack_and_scales():
     rand = Adversary("random", d_s, d_a, target="hybrid")
     adv = PlayerState({}, None, init_stats(d_s))
     key = jax.random.PRNGKey(3)
-    kw = dict(action_repeat=1, episode_length=60)
+    # Sampled protagonist actions: the attacker must not shift the protagonist's keys either
+    # (the deterministic case is covered through the registry below).
+    kw = dict(action_repeat=1, episode_length=60, deterministic=False)
 
     def run(adversary, **extra):
         return D.dmc_episode_returns(task, prot_net, adversary, prot, adv, key, 3, **{**kw, **extra})
 
-    for det in (True, False):
-        clean = run(none, deterministic=det)
-        assert np.all(np.isfinite(clean)) and np.all(clean > 0)
-        np.testing.assert_array_equal(run(rand, eta=0.0, kappa=0.0, deterministic=det), clean)
     clean = run(none)
+    assert np.all(np.isfinite(clean)) and np.all(clean > 0)
+    np.testing.assert_array_equal(run(rand, eta=0.0, kappa=0.0), clean)
     assert not np.array_equal(run(rand, eta=0.5, kappa=0.5), clean)
     heavy = run(none, mass_scale=2.0, damping_scale=0.5)
     assert not np.array_equal(heavy, clean)
