@@ -151,7 +151,8 @@ def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, fo
         if claim == "resume" and not resume and checkpoint.latest(run_dir) is not None:
             registry.fail_run(run_id, "stopped; waiting for --resume")
             for r in runs:
-                registry.fail_run(r.run_id, "not started: another seed of the group needs --resume")
+                if r.claim != "completed":  # a completed seed stays completed
+                    registry.fail_run(r.run_id, "not started: another seed of the group needs --resume")
             raise RunStoppedError(f"run {run_id} was stopped part-way; pass --resume to continue it or --force to restart it")
         runs.append(SeedRun(int(seed), run_id, claim, (victims or {}).get(int(seed))))
     return runs
