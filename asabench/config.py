@@ -176,14 +176,19 @@ def parse_overrides(items: list[str] | None) -> dict[str, str]:
     return out
 
 
-def load_toml(path: str | Path) -> dict[str, Any]:
+def read_toml(path: str | Path, what: str = "config file", hint: str = "", error=ConfigError) -> dict[str, Any]:
+    """Parse a TOML file, or raise `error` with one line naming the file and the problem."""
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"config file '{p}' does not exist")
+        raise error(f"{what} '{p}' does not exist{hint}")
     try:
-        data = tomllib.loads(p.read_text())
+        return tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"config file '{p}' is not valid TOML: {e}") from None
+        raise error(f"{what} '{p}' is not valid TOML: {e}") from None
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    data = read_toml(path)
     # Allow either a flat table or a [train] section.
     data = data.get("train", data)
     for key in data:

@@ -8,7 +8,6 @@ stopped at any point and rerun to carry on. See suites/paper.toml for every key,
 from __future__ import annotations
 
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -65,12 +64,7 @@ def _check_keys(table: dict, allowed: set, where: str):
 
 def load_suite(path: str | Path) -> Suite:
     p = Path(path)
-    if not p.is_file():
-        raise SuiteError(f"suite file '{p}' does not exist; suites live in suites/ (smoke, quick, paper)")
-    try:
-        raw = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise SuiteError(f"suite file '{p}' is not valid TOML: {e}") from None
+    raw = config_mod.read_toml(p, "suite file", "; suites live in suites/ (smoke, quick, paper)", SuiteError)
     _check_keys(raw, _TOP, "top level")
     s = raw.get("suite", {})
     _check_keys(s, {"name", "description", "tasks", "seeds", "budgets", "table_budget"}, "suite")
