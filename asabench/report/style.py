@@ -97,7 +97,8 @@ def placeholder(path: Path, figure: str, task: str | None, title: str, caption: 
 
 def empty_panel(ax, text: str = "no data"):
     ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", color="#a00000")
-    ax.set_xticks([]), ax.set_yticks([])
+    # Per-axis: clearing the ticks themselves would also clear them on panels sharing this y axis.
+    ax.tick_params(left=False, bottom=False, labelleft=False, labelbottom=False)
     ax.grid(False)
 
 
