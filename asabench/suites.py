@@ -18,7 +18,7 @@ from asabench.attacks import get_attack
 from asabench.config import ConfigError
 from asabench.evaluation import EvalCell, evaluate_cells
 from asabench.methods import get_method
-from asabench.registry import RunNotFoundError
+from asabench.registry import RunBusyError, RunNotFoundError
 
 STAGES = ("train", "attack", "eval")
 PAPER_TABLE_BUDGET = {"PendulumSwingup": 0.05, "FingerSpin": 0.05, "CheetahRun": 0.10}
@@ -269,7 +269,11 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
             if out_of_time():
                 break
             log(f"train {t} {m} eta={e:g} kappa={k:g}")
-            runner.train(cfg, list(suite.seeds), registry, resume=True, progress=progress, log=log, time_limit_s=left())
+            try:
+                runner.train(cfg, list(suite.seeds), registry, resume=True, progress=progress, log=log,
+                             time_limit_s=left())
+            except RunBusyError as err:  # another sweep on this registry holds it: take the next cell
+                log(f"  skipped, held by another process ({err})")
 
     # Stage 2: attackers.
     jobs = attacker_jobs(suite, prot)
@@ -286,8 +290,11 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
                 log(f"attack {kind} eta={eta:g} kappa={kappa:g}: victims not trained yet, skipped")
                 continue
             log(f"attack {kind} eta={eta:g} kappa={kappa:g} against {ids[0].rsplit('-s', 1)[0]} ({len(ids)} seeds)")
-            train_attackers(registry, ids, kind, eta, kappa, suite.attack_steps, suite.attack_train,
-                            progress=progress, log=log, time_limit_s=left())
+            try:
+                train_attackers(registry, ids, kind, eta, kappa, suite.attack_steps, suite.attack_train,
+                                progress=progress, log=log, time_limit_s=left())
+            except RunBusyError as err:
+                log(f"  skipped, held by another process ({err})")
 
     # Stage 3: evaluations.
     cells, waiting = eval_cells(suite, prot, registry)

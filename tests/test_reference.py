@@ -17,7 +17,7 @@ def test_reference_report_regenerates(tmp_path):
 
     work = tmp_path / "ref"
     shutil.copytree(REF, work, ignore=shutil.ignore_patterns("report"))  # never write into the repo
-    suite = load_suite(REF.parents[2] / "suites" / "quick.toml")
+    suite = load_suite(REF / "suite.toml")  # the suite as it was when the reference was run
     manifest = build_report(work, tmp_path / "report", suite.name, suite.table_budget)
     assert Path(manifest["index"]).is_file()
     for n in range(3, 9):

@@ -21,6 +21,13 @@
 #   BENCH_CACHE_DIR JAX persistent compilation cache (~/.cache/asabench/jax; 'off' to disable).
 #                   It survives between calls while the machine stays warm: a rerun then shows
 #                   cache hits in the `cache` column instead of cold compiles.
+#   BENCH_WARM_JOBS warm-up processes at a time (12; 0: no warm-up pass). The warm-up runs every
+#                   row once in its own process, in parallel, to fill the persistent cache: compiling
+#                   is CPU work and the machine has 16 cores, so the timed run then loads every
+#                   program instead of compiling it in series. The warm-up's cold compile times go to
+#                   <results>-compile.md beside the cache hits of the timed run (what the cache saves).
+#   BENCH_PROFILE   task[:method] to trace one iteration of with jax.profiler after the timed run
+#                   (PendulumSwingup:ppo; 'off' to skip); the trace and summary.md go to $OUT/profile
 #   BENCH_TAG       file-name suffix (default: derived from tasks/methods/parts when not the defaults)
 #   BENCH_SITE      install target (/tmp/site)
 #   BENCH_EXTRA     extra arguments for `python -m asabench.bench run`, e.g. "--set impl=warp"
@@ -120,6 +127,43 @@ for n in ("jaxlib", "mujoco", "mujoco-mjx", "playground", "brax", "flax", "optax
         print(f"  {n} missing")
 EOF
 
+# -- warm-up: every row in its own process, BENCH_WARM_JOBS at a time --------------------------------
+WARM_JOBS="${BENCH_WARM_JOBS:-12}"
+WARM_DIR="${OUT:-$RESULTS/logs}/warm"
+if [ "$WARM_JOBS" -gt 0 ] && [ "${CACHE_DIR}" != off ]; then
+  mkdir -p "$WARM_DIR"
+  jobs_file="$WARM_DIR/jobs.txt"; : > "$jobs_file"
+  # The slowest compiles first (CheetahRun's reset is 200 physics steps), so the pass ends together.
+  for task in $(echo "$TASKS" | tr ',' '\n' | sort); do
+    for m in $(echo "$METHODS" | tr ',' ' '); do echo "$task ours $m 1" >> "$jobs_file"; done
+    case ",$PARTS," in *,floor,*) echo "$task floor ppo 1" >> "$jobs_file";; esac
+    case ",$PARTS," in *,brax,*) echo "$task brax ppo 1" >> "$jobs_file";; esac
+    case ",$PARTS," in *,eval,*) echo "$task eval asa 1" >> "$jobs_file";; esac
+    case ",$PARTS," in *,seeds,*)
+      for k in $(echo "$SEEDS" | tr ',' ' '); do
+        [ "$k" != 1 ] && for m in $(echo "$SEEDS_METHODS" | tr ',' ' '); do echo "$task seeds $m $k" >> "$jobs_file"; done
+      done;;
+    esac
+  done
+  # Keep only the parts this run times.
+  grep -E " ($(echo "$PARTS" | tr ',' '|')) " "$jobs_file" > "$jobs_file.tmp"; mv "$jobs_file.tmp" "$jobs_file"
+  stamp "warm-up: $(wc -l < "$jobs_file") row(s), $WARM_JOBS at a time, cache $CACHE_DIR"
+  warm_one() {  # task part method seeds
+    local name="$1-$2-$3-$4"
+    "$PY" -m asabench.bench run --tasks "$1" --methods "$3" --parts "$2" --seeds "$4" \
+      --seeds-methods "$3" --scale "$SCALE" --out-dir "$WARM_DIR/$name" --cache-dir "$CACHE_DIR" \
+      --tag "warm-$name" ${BENCH_EXTRA:-} > "$WARM_DIR/$name.log" 2>&1
+    echo "  warm $name rc=$? $(grep -h -o 'compile [0-9.]*s[^|]*' "$WARM_DIR/$name.log" | tail -1)"
+  }
+  export -f warm_one
+  export PY SCALE WARM_DIR CACHE_DIR BENCH_EXTRA
+  warm_budget=$(( BUDGET * 45 / 100 ))
+  timeout --kill-after=10 "$warm_budget" xargs -P "$WARM_JOBS" -L 1 bash -c 'warm_one "$@"' _ < "$jobs_file"
+  rc_warm=$?
+  pkill -f -- "--tag warm-" 2>/dev/null; sleep 1  # xargs' children outlive its timeout
+  stamp "warm-up done (rc $rc_warm; budget ${warm_budget}s)"
+fi
+
 # -- bench -------------------------------------------------------------------------------------------
 elapsed=$(( $(date +%s) - T0 ))
 hard=$(( BUDGET - elapsed - 10 ))        # kill the bench after this many seconds
@@ -135,6 +179,25 @@ timeout --signal=INT --kill-after=15 "$hard" \
 rc=$?
 if [ "$rc" -eq 124 ] || [ "$rc" -eq 130 ] || [ "$rc" -eq 137 ]; then
   stamp "bench stopped at the hard limit (rc $rc); the results files hold every row finished before it"
+fi
+
+# -- cold compiles against cache hits ---------------------------------------------------------------
+main_csv="$(ls -t "$RESULTS"/*.csv 2>/dev/null | grep -v -- '-compile.csv' | head -1)"
+warm_csvs="$(find "$WARM_DIR" -name '*.csv' 2>/dev/null | sort)"
+if [ -n "$main_csv" ] && [ -n "$warm_csvs" ] && [ "$main_csv" -nt "$MARK" ]; then
+  # shellcheck disable=SC2086
+  "$PY" -m asabench.bench_compile --warm $warm_csvs --main "$main_csv" --jobs "$WARM_JOBS" \
+    --out "${main_csv%.csv}-compile.md" | tail -40 || stamp "compile table failed"
+fi
+
+# -- profile ---------------------------------------------------------------------------------------
+PROFILE="${BENCH_PROFILE:-PendulumSwingup:ppo}"
+if [ "$PROFILE" != off ] && [ -n "${OUT:-}" ]; then
+  ptask="${PROFILE%%:*}"; pmethod="${PROFILE#*:}"; [ "$pmethod" = "$PROFILE" ] && pmethod=ppo
+  stamp "profile: $ptask $pmethod"
+  timeout 120 "$PY" -m asabench.profiling --task "$ptask" --method "$pmethod" --out "$OUT/profile" \
+    --cache-dir "$CACHE_DIR" 2>&1 | tail -30 || stamp "profile failed"
+  find "$OUT/profile" -name '*.xplane.pb' -delete 2>/dev/null  # the Perfetto JSON is enough here
 fi
 
 stamp "GPU memory after the run"

@@ -2,7 +2,7 @@
 # Run (or continue) suites/quick.toml on an offline GPU machine, within one command's time limit.
 #
 #   carry: ["wheelhouse", "results/quick-carry"]       (the second folder only when continuing on a cold machine)
-#   QUICK_MINUTES=7.5 bash tools/gpu_quick.sh
+#   QUICK_MINUTES=7.5 QUICK_JOBS=3 bash tools/gpu_quick.sh
 #
 # Installs the wheelhouse, unpacks a carried registry (results/quick-carry/registry.tar.gz) if
 # there is one, sweeps for QUICK_MINUTES (runs pause cleanly at a checkpoint), and packs the
@@ -45,10 +45,23 @@ fi
 left() { python3 -c "import time; print(max(0.2, ($T0 + 60 * $MINUTES - time.time()) / 60))"; }
 sweep() { python3 -m asabench.cli sweep "$SUITE" --results "$RES" --no-progress "$@"; }
 stamp "sweep $SUITE for $MINUTES minutes in all"
-sweep --only train --time-limit "$(python3 -c "print(min(4.5, $(left)))")"; rc=$?
-stamp "train rc=$rc"
+# QUICK_JOBS sweeps share the registry: each takes the next cell no other one holds, so one
+# process compiles (CPU) while another trains (GPU). Evaluations run in one process.
+JOBS="${QUICK_JOBS:-3}"
+parallel_sweep() {  # stage, minutes
+  local i pids=()
+  for i in $(seq 1 "$JOBS"); do
+    sweep --only "$1" --time-limit "$2" > "$OUTDIR/$1-$i.log" 2>&1 &
+    pids+=($!); sleep 5
+  done
+  wait "${pids[@]}"
+  for i in $(seq 1 "$JOBS"); do echo "--- $1 worker $i"; grep -E "completed|paused|skipped|steps/s|Error|error" "$OUTDIR/$1-$i.log" | tail -8; done
+}
+parallel_sweep train "$(python3 -c "print(min(${QUICK_TRAIN_MINUTES:-6.5}, $(left) - 1.5))")"; rc=0
+stamp "train done"
 sweep --only eval; stamp "eval rc=$?"
-sweep --only attack --time-limit "$(python3 -c "print(max(0.2, $(left) - 1.0))")"; stamp "attack rc=$?"
+parallel_sweep attack "$(python3 -c "print(max(0.2, $(left) - 1.0))")"
+stamp "attack done"
 # A killed evaluation loses only the cells in flight (rows are written per batch).
 timeout "$(python3 -c "print(int(max(5, 60 * $(left) - 25)))")" python3 -m asabench.cli sweep "$SUITE" \
   --results "$RES" --no-progress --only eval; stamp "eval rc=$?"
@@ -63,10 +76,13 @@ done = {r[0] for r in con.execute("select run_id from runs where status='complet
 con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
 con.close()
 for run in (root / "runs").iterdir():
+    if not (run / "checkpoints").is_dir():
+        continue
+    # Only the latest checkpoint of any run is needed to resume (or to evaluate, when completed).
+    ckpts = sorted(p for p in (run / "checkpoints").iterdir() if (p / "description.json").is_file())
+    for old in ckpts[:-1]:
+        shutil.rmtree(old)
     if run.name in done:
-        ckpts = sorted(p for p in (run / "checkpoints").iterdir() if (p / "description.json").is_file())
-        for old in ckpts[:-1]:
-            shutil.rmtree(old)
         for state in run.glob("checkpoints/*/state"):
             shutil.rmtree(state)
 PY
