@@ -2,7 +2,7 @@
 
     python -m asabench.profiling --task PendulumSwingup --method ppo --out prof/ [--cache-dir DIR]
 
-Compiles `Trainer.iterate` at the benchmark's paper scale, runs it twice untraced, then traces
+Compiles `Trainer.iterate` at the benchmark's paper scale, runs it once untraced, then traces
 `--iterations` more and writes the Perfetto trace under `--out`. The summary (also `summary.md`)
 gives the wall time per iteration, the time the GPU streams were busy (union of kernel
 intervals), and the kernels that took the most device time, grouped by name. A busy fraction far
@@ -84,8 +84,7 @@ def profile_iterate(task: str, method: str, out: Path, iterations: int = 1, seed
     jax.config.update("jax_default_matmul_precision", cfg.matmul_precision)
     trainer = make_train(cfg)
     state = bench._block(trainer.init_seeds(seed_keys(range(seeds))))
-    for i in range(2):
-        state, _ = bench._block(trainer.iterate(state, trainer.phase(i)))
+    state, _ = bench._block(trainer.iterate(state, trainer.phase(0)))  # compiles
     t0 = time.perf_counter()
     for i in range(iterations):
         state, _ = bench._block(trainer.iterate(state, trainer.phase(i)))

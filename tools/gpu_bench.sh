@@ -21,7 +21,8 @@
 #   BENCH_CACHE_DIR JAX persistent compilation cache (~/.cache/asabench/jax; 'off' to disable).
 #                   It survives between calls while the machine stays warm: a rerun then shows
 #                   cache hits in the `cache` column instead of cold compiles.
-#   BENCH_WARM_JOBS warm-up processes at a time (12; 0: no warm-up pass). The warm-up runs every
+#   BENCH_WARM_JOBS warm-up processes at a time (default 0: no warm-up pass; see benchmarks/README.md:
+#                   12 at a time on the H100 machine made each compile ~4x slower, no gain). The warm-up runs every
 #                   row once in its own process, in parallel, to fill the persistent cache: compiling
 #                   is CPU work and the machine has 16 cores, so the timed run then loads every
 #                   program instead of compiling it in series. The warm-up's cold compile times go to
@@ -128,7 +129,7 @@ for n in ("jaxlib", "mujoco", "mujoco-mjx", "playground", "brax", "flax", "optax
 EOF
 
 # -- warm-up: every row in its own process, BENCH_WARM_JOBS at a time --------------------------------
-WARM_JOBS="${BENCH_WARM_JOBS:-12}"
+WARM_JOBS="${BENCH_WARM_JOBS:-0}"
 WARM_DIR="${OUT:-$RESULTS/logs}/warm"
 if [ "$WARM_JOBS" -gt 0 ] && [ "${CACHE_DIR}" != off ]; then
   mkdir -p "$WARM_DIR"
@@ -195,7 +196,7 @@ PROFILE="${BENCH_PROFILE:-PendulumSwingup:ppo}"
 if [ "$PROFILE" != off ] && [ -n "${OUT:-}" ]; then
   ptask="${PROFILE%%:*}"; pmethod="${PROFILE#*:}"; [ "$pmethod" = "$PROFILE" ] && pmethod=ppo
   stamp "profile: $ptask $pmethod"
-  timeout 120 "$PY" -m asabench.profiling --task "$ptask" --method "$pmethod" --out "$OUT/profile" \
+  timeout "${BENCH_PROFILE_TIMEOUT:-150}" "$PY" -m asabench.profiling --task "$ptask" --method "$pmethod" --out "$OUT/profile" \
     --cache-dir "$CACHE_DIR" 2>&1 | tail -30 || stamp "profile failed"
   find "$OUT/profile" -name '*.xplane.pb' -delete 2>/dev/null  # the Perfetto JSON is enough here
 fi
