@@ -447,7 +447,11 @@ def measure_ours(programs: _Programs, cfg, seeds: int, effort: dict[str, Any]) -
     def step(s, i):
         return trainer.iterate(s, trainer.phase(i))[0]
 
-    state, times = _timed_loop(step, state, effort["min_iters"], effort["min_seconds"], effort["max_iters"], start=1)
+    with CompileMonitor() as timed:  # a compile here would be counted as training time
+        state, times = _timed_loop(step, state, effort["min_iters"], effort["min_seconds"], effort["max_iters"], start=1)
+    if timed.programs:
+        raise RuntimeError(f"{timed.programs} program(s) compiled during the timed iterations "
+                           f"({timed.backend_s:.1f}s): the carried state changes type between calls")
     steps = cfg.env_steps_per_iteration * seeds * len(times)
     del state
     per_iter = float(np.median(times))

@@ -42,7 +42,10 @@ class TaskEnv:
         return int(self.env.action_size)
 
     def reset(self, key) -> EnvState:
-        inner = self.env.reset(key)
+        # Playground's CheetahRun reset leaves `data.time` weakly typed while `step` returns it
+        # strongly typed; a carried state whose types change makes every jitted program that
+        # takes it compile a second time (once per run, ~17 s on an H100). Strong types throughout.
+        inner = strong_types(self.env.reset(key))
         return EnvState(inner=inner, t=jnp.zeros((), jnp.int32), ep_return=jnp.zeros((), jnp.float32))
 
     def step(self, state: EnvState, action):
@@ -63,6 +66,17 @@ class TaskEnv:
         trunc = (t >= self.episode_steps) & ~term
         nxt = EnvState(inner=inner, t=t, ep_return=state.ep_return + reward)
         return nxt, reward, term.astype(jnp.float32), trunc.astype(jnp.float32)
+
+
+def strong_types(tree):
+    """The same leaves as arrays with no weak types (a Python float leaf is weak inside jit)."""
+    def strong(x):
+        if isinstance(x, (bool, int, float)) or hasattr(x, "dtype"):
+            x = jnp.asarray(x)
+            return jax.lax.convert_element_type(x, x.dtype)
+        return x
+
+    return jax.tree_util.tree_map(strong, tree)
 
 
 def select(done, on_done, otherwise):
