@@ -168,7 +168,7 @@ fi
 # -- bench -------------------------------------------------------------------------------------------
 elapsed=$(( $(date +%s) - T0 ))
 hard=$(( BUDGET - elapsed - 10 ))        # kill the bench after this many seconds
-deadline=$(( hard - 150 ))               # no new row starts after this (a row can take ~2 min)
+deadline=$(( hard - ${BENCH_ROW_MARGIN_S:-150} ))  # no new row starts after this (a row can take ~2 min)
 [ "$deadline" -lt 30 ] && deadline=30
 stamp "bench: hard limit ${hard}s, no new row after ${deadline}s"
 # shellcheck disable=SC2086
