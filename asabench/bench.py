@@ -574,6 +574,10 @@ def _versions() -> dict[str, str]:
 
 
 def _git_commit() -> str:
+    # An explicit ASABENCH_COMMIT wins: a copied working tree can carry a stale .git (the GPU
+    # machine's copy reported the previous session's HEAD).
+    if os.environ.get("ASABENCH_COMMIT"):
+        return os.environ["ASABENCH_COMMIT"] + " (ASABENCH_COMMIT)"
     root = Path(__file__).resolve().parents[1]
     try:
         r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
@@ -585,8 +589,6 @@ def _git_commit() -> str:
             return commit + ("+dirty" if d.returncode == 0 and d.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         pass
-    if os.environ.get("ASABENCH_COMMIT"):
-        return os.environ["ASABENCH_COMMIT"]
     f = root / "wheelhouse" / "COMMIT"
     if f.is_file():
         return f.read_text().strip() + " (wheelhouse/COMMIT)"

@@ -13,10 +13,12 @@ PACKAGES = ("asabench", "jax", "jaxlib", "mujoco", "mujoco-mjx", "playground", "
 
 @functools.cache
 def code_version() -> str:
-    """`git describe --always --dirty` of the source tree, else $ASABENCH_COMMIT (set where the
-    tree was copied without .git, e.g. a GPU machine), else the package version."""
+    """$ASABENCH_COMMIT when set (a copied tree, e.g. on a GPU machine, may hold no .git or a
+    stale one), else `git describe --always --dirty` of the source tree, else the package version."""
     import os
 
+    if os.environ.get("ASABENCH_COMMIT"):
+        return os.environ["ASABENCH_COMMIT"]
     here = Path(__file__).resolve().parent
     try:
         out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=10"], cwd=here,
@@ -25,8 +27,6 @@ def code_version() -> str:
             return out.stdout.strip()
     except (OSError, subprocess.SubprocessError):
         pass
-    if os.environ.get("ASABENCH_COMMIT"):
-        return os.environ["ASABENCH_COMMIT"]
     return "v" + package_versions().get("asabench", "unknown")
 
 
