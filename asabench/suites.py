@@ -190,16 +190,20 @@ def attacker_jobs(suite: Suite, prot: Protagonists) -> list[tuple[list[str], str
 
 
 def eval_cells(suite: Suite, prot: Protagonists, registry) -> tuple[list[EvalCell], int]:
-    """Every evaluation cell whose inputs exist, and how many cells still wait for attackers."""
-    cells, waiting = [], 0
+    """Every evaluation cell whose inputs exist, and how many more cells still wait for their
+    protagonist or attacker to be trained (so a dry run before training counts the whole plan)."""
+    cells, pending = [], set()  # pending: cells a missing protagonist or attacker still blocks
     n = suite.episodes
+    ready = False
+
+    def add(*new):
+        (cells.extend if ready else pending.update)(new)
 
     def learned(run_id, kind, eta, kappa, attacker_budget=None):
-        nonlocal waiting
         ae, ak = attacker_budget or (eta, kappa)
-        who = grids.find_attacker(registry, run_id, kind, ae, ak)
+        who = grids.find_attacker(registry, run_id, kind, ae, ak) if ready else None
         if who is None:
-            waiting += 1
+            pending.add((run_id, kind, eta, kappa))
         else:
             cells.append(EvalCell(run_id, kind, eta, kappa, who, episodes=n))
 
@@ -207,24 +211,23 @@ def eval_cells(suite: Suite, prot: Protagonists, registry) -> tuple[list[EvalCel
         tb = suite.table_budget[task]
         table = at_table_budget(suite, task, method, eta, kappa)
         for run_id in runner.run_ids(cfg, suite.seeds):
-            if not _all_completed(registry, [run_id]):
-                continue
+            ready = _all_completed(registry, [run_id])
             if table:
-                cells.append(EvalCell(run_id, "none", episodes=n))
-                cells += [EvalCell(run_id, "none", mass_scale=float(m), episodes=n) for m in suite.mass_scales if m != 1]
-                cells += [EvalCell(run_id, "none", damping_scale=float(d), episodes=n) for d in suite.damping_scales if d != 1]
+                add(EvalCell(run_id, "none", episodes=n))
+                add(*(EvalCell(run_id, "none", mass_scale=float(m), episodes=n) for m in suite.mass_scales if m != 1))
+                add(*(EvalCell(run_id, "none", damping_scale=float(d), episodes=n) for d in suite.damping_scales if d != 1))
                 for kind in table_kinds_for(suite, method):
                     e, k = grids.budget_pair(kind, method, tb)
                     learned(run_id, kind, e, k)
                 for kind in suite.whitebox:
                     e, k = grids.budget_pair(kind, method, tb)
-                    cells.append(EvalCell(run_id, kind, e, k, episodes=n))
+                    add(EvalCell(run_id, kind, e, k, episodes=n))
                 if suite.dm_control:
-                    cells.append(EvalCell(run_id, "none", episodes=n, backend="dm_control"))
+                    add(EvalCell(run_id, "none", episodes=n, backend="dm_control"))
             if method in ("nr", "atla") and suite.cotrained:
                 for b in suite.budgets:
                     e, k = grids.budget_pair("co-trained", method, b)
-                    cells.append(EvalCell(run_id, "co-trained", e, k, episodes=n))
+                    add(EvalCell(run_id, "co-trained", e, k, episodes=n))
             if method in ("nr", "atla") and suite.fig5:
                 other = "obs" if method == "nr" else "action"
                 trained_at = grids.budget_pair(other, method, eta or kappa)
@@ -238,9 +241,9 @@ def eval_cells(suite: Suite, prot: Protagonists, registry) -> tuple[list[EvalCel
                         if get_attack(kind).family == "learned":
                             learned(run_id, kind, e, k)
                         else:
-                            cells.append(EvalCell(run_id, kind, e, k, episodes=n))
+                            add(EvalCell(run_id, kind, e, k, episodes=n))
     unique = list({c: None for c in cells})
-    return unique, waiting
+    return unique, len(pending)
 
 
 # -- the sweep -----------------------------------------------------------------------------------
@@ -299,7 +302,7 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
     # Stage 3: evaluations.
     cells, waiting = eval_cells(suite, prot, registry)
     missing = [c for c in cells if not registry.has_evaluation(c.spec())]
-    log(f"eval: {len(cells) - len(missing)}/{len(cells)} cells done, {waiting} waiting for attackers")
+    log(f"eval: {len(cells) - len(missing)}/{len(cells)} cells done, {waiting} more waiting for protagonists or attackers")
     summary["eval"] = {"cells": len(cells), "todo": len(missing), "waiting": waiting}
     if not dry_run and only in (None, "eval") and not out_of_time():
         mjx = [c for c in missing if c.backend == "mjx"]

@@ -23,3 +23,39 @@ def test_sweep_skips_a_cell_another_process_holds(monkeypatch, tmp_path):
     suites.sweep(suite, Registry(tmp_path / "results"), only="train", progress=False, log=lines.append)
     assert len(calls) == len(cells)  # the busy first cell did not stop the others
     assert sum("held by another process" in str(ln) for ln in lines) == 1
+
+
+PLAN = """
+[suite]
+name = "plan"
+tasks = ["PendulumSwingup"]
+seeds = "0-1"
+budgets = [0.1]
+table_budget = { PendulumSwingup = 0.1 }
+[train]
+num_timesteps = 1000
+[methods]
+ppo = "clean"
+[attack]
+steps = 1000
+kinds = ["hybrid"]
+fig6 = ["random-hybrid", "hybrid"]
+fig5 = false
+[eval]
+episodes = 2
+mass_scales = [0.5]
+damping_scales = []
+cotrained = false
+whitebox = []
+dm_control = false
+"""
+
+
+def test_dry_run_before_training_counts_the_whole_evaluation_plan(tmp_path):
+    path = tmp_path / "plan.toml"
+    path.write_text(PLAN)
+    suite = suites.load_suite(path)
+    summary = suites.sweep(suite, Registry(tmp_path / "results"), dry_run=True, progress=False, log=lambda *_: None)
+    # Per seed: clean, mass 0.5, random-hybrid at 0.1, and one learned hybrid attacker cell that
+    # Table 3 and Figure 6 share (counted once): 4 cells x 2 seeds, none of them ready yet.
+    assert summary["eval"] == {"cells": 0, "todo": 0, "waiting": 8}

@@ -275,7 +275,7 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
                "eval": {"cells": len(cells), "todo": len(eval_todo), "waiting": waiting}}
     log(f"[bold]{suite.name}[/bold] (ray): train {len(prot.cells) - len(train_todo)}/{len(prot.cells)} cells done "
         f"({len(suite.seeds)} seeds each); attack {len(jobs) - len(attack_todo)}/{len(jobs)} groups done; "
-        f"eval {len(cells) - len(eval_todo)}/{len(cells)} cells done, {waiting} waiting for attackers")
+        f"eval {len(cells) - len(eval_todo)}/{len(cells)} cells done, {waiting} more waiting for protagonists or attackers")
     if dry_run:
         return summary
 

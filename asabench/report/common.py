@@ -111,6 +111,22 @@ def fmt_budget(eta: float, kappa: float) -> str:
     return f"η = {eta:g}, κ = {kappa:g}"
 
 
+def max_return(runs: pd.DataFrame | None, task: str) -> float:
+    """The largest possible episode return of `task`'s protagonists: DM Control rewards are in
+    [0, 1] per control step, so it is the episode length in env steps (MAX_RETURN when unknown)."""
+    import json
+
+    if runs is None or runs.empty or "config_json" not in runs:
+        return MAX_RETURN
+    lengths = []
+    for text in runs.loc[(runs["kind"] == "train") & (runs["task"] == task), "config_json"].dropna():
+        try:
+            lengths.append(float(json.loads(text)["episode_length"]))
+        except (ValueError, KeyError, TypeError):
+            continue
+    return max(lengths) if lengths else MAX_RETURN
+
+
 def _not_completed(runs: pd.DataFrame | None) -> set[str]:
     if runs is None or runs.empty:
         return set()

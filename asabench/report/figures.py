@@ -15,8 +15,8 @@ import matplotlib.colors as mcolors
 import numpy as np
 import pandas as pd
 
-from asabench.report.common import (as_cells, fmt_budget, label, order_tasks, prepare_curves,
-                                    resolve_table_budget)
+from asabench.report.common import (_not_completed, as_cells, fmt_budget, label, max_return, order_tasks,
+                                    prepare_curves, resolve_table_budget)
 from asabench.report.series import (CROSS_TYPE, PPO_ATTACKS, SAME_TYPE, cross_type_grid, curve_kind,
                                     curve_mean_std, model_change_points, ppo_attack_points, same_type_grid)
 from asabench.report.style import (ATTACK_STYLE, FigureFile, empty_panel, fig_name, heatmap, method_color,
@@ -51,13 +51,15 @@ def _per_task(prefix: str, out_dir: Path, tasks: list[str], draw) -> list[Figure
 
 def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[FigureFile]:
     df = prepare_curves(curves, runs)
+    # A paused or failed run's curve ends early; draw it dashed so nobody reads it as final.
+    unfinished = _not_completed(runs)
 
     def draw(task, path):
         sub_t = df[df["task"] == task] if not df.empty else df
         if sub_t.empty or not sub_t["method"].isin(methods).any():
             return None
         fig, axes = new_figure(len(methods), width=3.3, height=2.8, sharey=True)
-        kinds = {}
+        kinds, dashed = {}, False
         for ax, method in zip(axes, methods):
             sub = sub_t[sub_t["method"] == method]
             kind = curve_kind(sub) if not sub.empty else "eval"
@@ -69,8 +71,12 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[Figure
             kinds[method] = kind
             budgets = sorted({(e, k) for e, k in zip(sub["eta"], sub["kappa"])}, key=lambda b: (max(b), b))
             for color, (eta, kappa) in zip(shades(method_color(method), len(budgets)), budgets):
-                x, m, s, n = curve_mean_std(sub[(sub["eta"] == eta) & (sub["kappa"] == kappa)])
-                ax.plot(x, m, color=color, lw=1.4, label=f"{fmt_budget(eta, kappa)} (n={n})")
+                pts = sub[(sub["eta"] == eta) & (sub["kappa"] == kappa)]
+                x, m, s, n = curve_mean_std(pts)
+                open_ = bool(unfinished & set(pts["run_id"].astype(str)))
+                dashed |= open_
+                ax.plot(x, m, color=color, lw=1.4, ls="--" if open_ else "-",
+                        label=f"{fmt_budget(eta, kappa)} (n={n}{', unfinished' if open_ else ''})")
                 ax.fill_between(x, m - s, m + s, color=color, alpha=0.18, lw=0)
             ax.set_xlabel("environment steps")
             ax.set_ylabel("episode return" + (" (clean eval)" if kind == "eval" else " (training, attacked)"))
@@ -83,6 +89,8 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[Figure
                    "(n in the legend) of clean deterministic evaluation returns")
         caption += (f"; {', '.join(train_only)}: no evaluation points, so training-episode returns under the "
                     "training adversary are shown." if train_only else ".")
+        if dashed:
+            caption += " Dashed: runs not completed (paused or failed), whose curves stop early."
         return save(fig, path, prefix, task, caption)
 
     return _per_task(prefix, out_dir, _tasks(df, tasks), draw)
@@ -109,7 +117,7 @@ def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None) -> list[FigureFil
         if not any(np.isfinite(g[3]).any() for g in grids.values()):
             return None
         fig, axes = new_figure(2, width=3.4, height=3.0)
-        norm = mcolors.Normalize(0, 1000)
+        norm = mcolors.Normalize(0, max_return(runs, task))  # CartpoleBalance's 200, not 1000
         im = None
         for ax, (method, (src, rows, cols, vals)) in zip(axes, grids.items()):
             sym = SAME_TYPE[method][1]
