@@ -908,12 +908,17 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
 
     old_precision = jax.config.jax_default_matmul_precision
     try:
-        for _, _, (task, row, part, method, k, n, fn) in jobs:
+        for i, (_, _, (task, row, part, method, k, n, fn)) in enumerate(jobs):
             try:
                 _set_precision(cfg_of(task, "ppo"))
             except Exception:  # noqa: BLE001 - the row itself reports the config error
                 pass
             record(task, row, part, method, k, n, fn)
+            if order == "task" and (i + 1 == len(jobs) or jobs[i + 1][2][0] != task):
+                # A task's programs are done with: free them. On the CPU, some 30 programs in one
+                # process exhausted XLA's JIT code memory ("LLVM ERROR: Unable to allocate section memory").
+                programs[task].trainers.clear()
+                jax.clear_caches()
     finally:
         jax.config.update("jax_default_matmul_precision", old_precision)
         programs.clear()

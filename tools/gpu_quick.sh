@@ -26,8 +26,12 @@ export ASABENCH_JAX_CACHE=/tmp/jax-cache
 # Compilation dominates a short suite; cuBLAS autotuning is most of it on a fresh machine.
 export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=${QUICK_AUTOTUNE:-0}"
 
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$SITE" --upgrade wheelhouse/*.whl \
-  || { stamp "wheel install failed"; exit 3; }
+if ls wheelhouse/*.whl >/dev/null 2>&1; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$SITE" --upgrade wheelhouse/*.whl \
+    || { stamp "wheel install failed"; exit 3; }
+else
+  stamp "no wheelhouse/*.whl: using the packages already installed"
+fi
 export PYTHONPATH="$REPO:$SITE"
 [ -z "${ASABENCH_COMMIT:-}" ] && [ -f wheelhouse/COMMIT ] && export ASABENCH_COMMIT="$(cat wheelhouse/COMMIT) (wheelhouse)"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv || true
