@@ -689,7 +689,8 @@ def _add_ratios(df) -> None:
             if part == "cache":
                 cold = df[t & (df["part"] == "ours") & (df["method"] == method) & (df["seeds"] == 1)]["compile_s"]
                 if len(cold) and not math.isnan(float(cold.iloc[0])) and df.at[i, "compile_s"] > 0:
-                    df.at[i, "notes"] = (f"{df.at[i, 'notes']}; in-process compile {float(cold.iloc[0]):.1f}s "
+                    base = str(df.at[i, "notes"]).split("; in-process compile")[0]  # merge recomputes it
+                    df.at[i, "notes"] = (f"{base}; in-process compile {float(cold.iloc[0]):.1f}s "
                                          f"-> saves {float(cold.iloc[0]) - df.at[i, 'compile_s']:.1f}s")
 
 
