@@ -4,11 +4,19 @@
 #   carry: ["wheelhouse", "results/quick-carry"]       (the second folder only when continuing on a cold machine)
 #   QUICK_MINUTES=7.5 QUICK_JOBS=3 bash tools/gpu_quick.sh
 #
-# Installs the wheelhouse, unpacks a carried registry (results/quick-carry/registry.tar.gz) if
-# there is one, sweeps for QUICK_MINUTES (runs pause cleanly at a checkpoint), and packs the
-# registry into $OUT/registry.tar.gz. Training state (needed only to resume) is kept for runs
-# that are not completed; completed runs keep their policy checkpoints, which is all that
-# evaluation and the report need, so the tarball stays small.
+# Installs the wheelhouse (if any), unpacks a carried registry (results/quick-carry/
+# registry.tar.gz.part*) unless a warm machine still has results/quick-gpu, then runs the stages
+# train (QUICK_JOBS sweeps in parallel, at most QUICK_TRAIN_MINUTES), eval, attack (QUICK_JOBS in
+# parallel) and eval again, each stopping cleanly at its deadline (runs pause at a checkpoint).
+# Last it packs the registry into $OUT/registry.tar.gz.part* (15 MB pieces): the latest checkpoint
+# of every run, with training state only for runs not completed (needed to resume; ~15 MB per
+# 3-seed PendulumSwingup group). Copy those parts into results/quick-carry/ (git-ignored) here and
+# carry that folder on the next call.
+#
+# Environment: QUICK_MINUTES (7.5), QUICK_JOBS (3), QUICK_TRAIN_MINUTES (6.5), QUICK_SUITE
+# (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_AUTOTUNE (0: XLA autotuning off,
+# compilation dominates short calls), ASABENCH_COMMIT (the commit to record; the machine's copy
+# of .git may be stale).
 set -uo pipefail
 T0=$(date +%s)
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
