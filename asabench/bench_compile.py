@@ -1,12 +1,12 @@
 """What the persistent compilation cache saves: cold compiles (warm-up pass) against cache hits.
 
-`tools/gpu_bench.sh` first runs every row of the benchmark as its own process, several at a time,
-to fill JAX's persistent cache (compilation is CPU work and the GPU machine has 16 cores); the
-timed run that follows then loads each program from the cache. This module puts the two side by
-side: the warm-up's compile time is the cold cost a fresh machine pays for that program (measured
-while other compiles ran beside it, so it is an upper bound), the timed run's is what a second
-command with the same shapes pays. The warm-up's steps/s are not reported: its rows shared the
-GPU with each other.
+With `BENCH_WARM_JOBS` > 0, `tools/gpu_bench.sh` first runs every row of the benchmark as its own
+process, several at a time, to fill JAX's persistent cache; the timed run that follows then loads
+each program from the cache. (Off by default: on the H100 machine 12 parallel compiles were each
+~4x slower, see benchmarks/README.md.) This module puts the two passes side by side: the warm-up's
+compile time is the cold cost a fresh machine pays for that program (an upper bound, as other
+compiles ran beside it), the timed run's is what a second command with the same shapes pays. The
+warm-up's steps/s are not reported: its rows shared the GPU with each other.
 
     python -m asabench.bench_compile --warm out/warm/*.csv --main results/<date>-<card>.csv --out <md>
 """

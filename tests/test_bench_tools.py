@@ -41,3 +41,16 @@ def test_summarize_trace_unions_overlapping_kernels_on_device_only():
     assert s["span_us"] == pytest.approx(140)
     assert s["top"][0] == ("gemm", 50.0, 1)
     assert s["top"][1] == ("fusion", 20.0, 2)
+
+
+def test_max_return_is_the_episode_length_of_the_task():
+    import json
+
+    from asabench.report.common import MAX_RETURN, max_return
+
+    runs = pd.DataFrame({"kind": ["train", "train", "attack"], "task": ["CartpoleBalance", "Other", "CartpoleBalance"],
+                         "config_json": [json.dumps({"episode_length": 200}), json.dumps({"episode_length": 1000}),
+                                         json.dumps({"episode_length": 5000})]})
+    assert max_return(runs, "CartpoleBalance") == 200.0  # attack runs do not count
+    assert max_return(runs, "Missing") == MAX_RETURN
+    assert max_return(None, "CartpoleBalance") == MAX_RETURN
