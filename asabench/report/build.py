@@ -130,7 +130,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
 
     # figures
     ftasks = tasks or None
-    fig_files = (figs.fig3_learning_curves(curves, out, ftasks, runs) + figs.fig4_heatmaps(cells, out, ftasks)
+    fig_files = (figs.fig3_learning_curves(curves, out, ftasks, runs) + figs.fig4_heatmaps(cells, out, ftasks, runs)
                  + figs.fig5_transfer(cells, out, ftasks) + figs.fig6_vulnerability(cells, out, ftasks)
                  + figs.fig7_hybrid_curves(curves, out, ftasks, runs)
                  + figs.fig8_model_change(cells, out, ftasks, table_budget=tbud))
