@@ -12,6 +12,7 @@ below 1 means the iteration is bound by launch latency or host gaps, not by GPU 
 from __future__ import annotations
 
 import argparse
+import sys
 import gzip
 import json
 import re
@@ -114,9 +115,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--cache-dir", default=None)
     a = p.parse_args(argv)
-    md = profile_iterate(a.task, a.method, Path(a.out), a.iterations, a.seeds, a.cache_dir)
-    print(md.read_text())
-    return 0
+    try:
+        md = profile_iterate(a.task, a.method, Path(a.out), a.iterations, a.seeds, a.cache_dir)
+        print(md.read_text())
+        return 0
+    except (OSError, ValueError, KeyError, RuntimeError) as e:  # ConfigError is a ValueError
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -54,3 +54,13 @@ def test_max_return_is_the_episode_length_of_the_task():
     assert max_return(runs, "CartpoleBalance") == 200.0  # attack runs do not count
     assert max_return(runs, "Missing") == MAX_RETURN
     assert max_return(None, "CartpoleBalance") == MAX_RETURN
+
+
+def test_tools_answer_bad_input_with_one_line_and_exit_2(tmp_path, capsys):
+    from asabench import bench_compile, profiling
+
+    assert bench_compile.main(["--warm", str(tmp_path / "none.csv"), "--main", str(tmp_path / "m.csv"),
+                               "--out", str(tmp_path / "o.md")]) == 2
+    assert profiling.main(["--task", "NoSuchTask", "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "none.csv" in err[0] and "NoSuchTask" in err[1]
