@@ -127,7 +127,7 @@ def max_return(runs: pd.DataFrame | None, task: str) -> float:
     return max(lengths) if lengths else MAX_RETURN
 
 
-def _not_completed(runs: pd.DataFrame | None) -> set[str]:
+def unfinished_runs(runs: pd.DataFrame | None) -> set[str]:
     if runs is None or runs.empty:
         return set()
     return set(runs.loc[runs["status"] != "completed", "run_id"].astype(str))
@@ -143,7 +143,7 @@ def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = N
         df[col] = df[col].fillna(0.0).astype(float).round(DECIMALS) + 0.0
     for col in ("mass_scale", "damping_scale"):
         df[col] = df[col].fillna(1.0).astype(float).round(DECIMALS) + 0.0
-    bad = _not_completed(runs)
+    bad = unfinished_runs(runs)
     drop = df["run_id"].astype(str).isin(bad) | df["attacker"].astype(str).isin(bad)
     notes["incomplete_run"] = int(drop.sum())
     df = df[~drop]

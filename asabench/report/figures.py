@@ -15,8 +15,8 @@ import matplotlib.colors as mcolors
 import numpy as np
 import pandas as pd
 
-from asabench.report.common import (_not_completed, as_cells, fmt_budget, label, max_return, order_tasks,
-                                    prepare_curves, resolve_table_budget)
+from asabench.report.common import (as_cells, fmt_budget, label, max_return, order_tasks, prepare_curves,
+                                    resolve_table_budget, unfinished_runs)
 from asabench.report.series import (CROSS_TYPE, PPO_ATTACKS, SAME_TYPE, cross_type_grid, curve_kind,
                                     curve_mean_std, model_change_points, ppo_attack_points, same_type_grid)
 from asabench.report.style import (ATTACK_STYLE, FigureFile, empty_panel, fig_name, heatmap, method_color,
@@ -52,7 +52,7 @@ def _per_task(prefix: str, out_dir: Path, tasks: list[str], draw) -> list[Figure
 def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[FigureFile]:
     df = prepare_curves(curves, runs)
     # A paused or failed run's curve ends early; draw it dashed so nobody reads it as final.
-    unfinished = _not_completed(runs)
+    unfinished = unfinished_runs(runs)
 
     def draw(task, path):
         sub_t = df[df["task"] == task] if not df.empty else df
