@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from asabench import dmc_backend as D
+from asabench import dmc_checks as C
 from asabench import tasks
 from asabench.evaluation import EvalCell
 from asabench.networks import Adversary, Protagonist
@@ -48,7 +49,7 @@ def test_task_table_names_real_tasks_in_both_suites():
 @pytest.mark.parametrize("task", PAPER)
 def test_adapter_matches_playground_observation(task):
     """Same random qpos/qvel/ctrl in Playground (mjx.forward) and dm_control (physics.forward())."""
-    r = D.check_adapter(task, n_states=32, seed=0)
+    r = C.check_adapter(task, n_states=32, seed=0)
     err = r["obs_err"]
     assert r["dm_obs"].shape == (32, tasks.dims(task)[0])
     solver_dims = [7, 8] if task == "FingerSpin" else []  # touch: contact forces (MJX vs C solver)
@@ -57,10 +58,10 @@ def test_adapter_matches_playground_observation(task):
     assert np.all(err[solver_dims] <= 1e-3), err
     assert r["reward_err"] <= 1e-5
     # dm_control's own model: identical kinematics, so the same mapping holds there too.
-    native = D.check_adapter(task, n_states=32, seed=0, settings=D.DMCSettings())
+    native = C.check_adapter(task, n_states=32, seed=0, settings=D.DMCSettings())
     assert np.delete(native["obs_err"], solver_dims).max() <= 1e-5, native["obs_err"]
     if task == "FingerSpin":  # the mapping alone, touch included: C forward read by Playground's code
-        c = D.check_adapter(task, n_states=32, seed=0, forward="c")
+        c = C.check_adapter(task, n_states=32, seed=0, forward="c")
         assert c["obs_err"].max() <= 1e-5, c["obs_err"]
         assert np.any(c["pg_obs"][:, 7:] > 0), "no random state touched the spinner"
 
@@ -93,10 +94,10 @@ def test_pendulum_initial_states_rewards_and_dynamics_agree():
         np.testing.assert_allclose(dm_obs, pg_obs, atol=1e-6)
     # Dynamics and rewards from one state under constant actions.
     actions = np.full((20, 1), 0.7)
-    same = D.compare_trajectory(task, actions, settings=D.DMCSettings(pgmodel=True), seed=3)
+    same = C.compare_trajectory(task, actions, settings=D.DMCSettings(pgmodel=True), seed=3)
     np.testing.assert_allclose(same["dm_obs"], same["pg_obs"], atol=1e-5)
     np.testing.assert_allclose(same["dm_reward"], same["pg_reward"], atol=1e-5)
-    own = D.compare_trajectory(task, actions, settings=D.DMCSettings(), seed=3)
+    own = C.compare_trajectory(task, actions, settings=D.DMCSettings(), seed=3)
     assert np.abs(own["dm_obs"] - own["pg_obs"]).max() < 0.1  # observed ~2e-2: dm_control's own model
     assert abs(own["dm_reward"].sum() - own["pg_reward"].sum()) <= 2.0  # 0/1 rewards near the bound
 
