@@ -8,13 +8,14 @@
 # registry.tar.gz.part*) unless a warm machine still has results/quick-gpu, then runs the stages
 # train (QUICK_JOBS sweeps in parallel, at most QUICK_TRAIN_MINUTES), eval, attack (QUICK_JOBS in
 # parallel) and eval again, each stopping cleanly at its deadline (runs pause at a checkpoint).
-# Last it packs the registry into $OUT/registry.tar.gz.part* (15 MB pieces): the latest checkpoint
-# of every run, with training state only for runs not completed (needed to resume; ~15 MB per
-# 3-seed PendulumSwingup group). Copy those parts into results/quick-carry/ (git-ignored) here and
-# carry that folder on the next call.
+# Last it packs the registry into $OUT/registry.tar.gz.part* (15 MB pieces, QUICK_CARRY_MB in all,
+# by tools/pack_registry.py): the latest checkpoint of every run, with training state only for runs
+# not completed (needed to resume; ~15 MB per 3-seed PendulumSwingup group; the least advanced
+# restart from 0 when over the limit). Copy those parts into results/quick-carry/ (git-ignored)
+# here and carry that folder on the next call.
 #
 # Environment: QUICK_MINUTES (7.5), QUICK_JOBS (3), QUICK_TRAIN_MINUTES (6.5), QUICK_SUITE
-# (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_AUTOTUNE (0: XLA autotuning off,
+# (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_CARRY_MB (36), QUICK_AUTOTUNE (0: XLA autotuning off,
 # compilation dominates short calls), ASABENCH_COMMIT (the commit to record; the machine's copy
 # of .git may be stale).
 set -uo pipefail
@@ -79,26 +80,8 @@ timeout "$(python3 -c "print(int(max(5, 60 * $(left) - 25)))")" python3 -m asabe
   --results "$RES" --no-progress --only eval; stamp "eval rc=$?"
 timeout 20 python3 -m asabench.cli sweep "$SUITE" --results "$RES" --no-progress --dry-run | tail -4
 stamp "packing the registry"
-python3 - "$RES" <<'PY'
-import shutil, sqlite3, sys
-from pathlib import Path
-root = Path(sys.argv[1])
-con = sqlite3.connect(root / "registry.sqlite")
-done = {r[0] for r in con.execute("select run_id from runs where status='completed'")}
-con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-con.close()
-for run in (root / "runs").iterdir():
-    if not (run / "checkpoints").is_dir():
-        continue
-    # Only the latest checkpoint of any run is needed to resume (or to evaluate, when completed).
-    ckpts = sorted(p for p in (run / "checkpoints").iterdir() if (p / "description.json").is_file())
-    for old in ckpts[:-1]:
-        shutil.rmtree(old)
-    if run.name in done:
-        for state in run.glob("checkpoints/*/state"):
-            shutil.rmtree(state)
-PY
-tar -czf - -C "$RES" registry.sqlite runs | split -b 15m -d - "$OUTDIR/registry.tar.gz.part"
+# Within the 64 MiB carry beside the 26 MB wheelhouse: the least-advanced unfinished runs restart.
+python3 tools/pack_registry.py "$RES" "$OUTDIR" --limit-mb "${QUICK_CARRY_MB:-36}"
 ls -la "$OUTDIR"
 stamp "done"
 exit $rc
