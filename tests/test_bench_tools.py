@@ -64,3 +64,60 @@ def test_tools_answer_bad_input_with_one_line_and_exit_2(tmp_path, capsys):
     assert profiling.main(["--task", "NoSuchTask", "--out", str(tmp_path / "p")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "none.csv" in err[0] and "NoSuchTask" in err[1]
+
+
+def _fake_run(reg, run_id, seed, steps, completed, state_bytes, policy_bytes=100):
+    import numpy as np
+
+    reg.claim_run(run_id, kind="train", task="T", method="ppo", eta=0.0, kappa=0.0, seed=seed, config={},
+                  code_version=None, packages=None, device=None, num_timesteps=100)
+    ck = reg.run_dir(run_id) / "checkpoints"
+    for it in (1, 2):  # only the latest checkpoint is kept
+        d = ck / f"{it:08d}"
+        (d / "policy").mkdir(parents=True)
+        (d / "policy" / "p.bin").write_bytes(np.random.default_rng(seed).bytes(policy_bytes))
+        (d / "state").mkdir()
+        # incompressible, so the packed size tracks it
+        (d / "state" / "s.bin").write_bytes(np.random.default_rng(seed + it).bytes(state_bytes))
+        (d / "description.json").write_text("{}")
+    if completed:
+        reg.complete_run(run_id, 100)
+    else:
+        reg.heartbeat(run_id, steps)
+        reg.fail_run(run_id, "paused at a checkpoint; continue with --resume")
+
+
+def test_pack_registry_restarts_the_least_advanced_unfinished_group_to_fit(tmp_path):
+    import sqlite3
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from asabench.registry import Registry
+
+    res, out = tmp_path / "res", tmp_path / "out"
+    reg = Registry(res)
+    _fake_run(reg, "done-s0", 0, 100, True, 400_000, policy_bytes=100_000)
+    for s in (0, 1):
+        _fake_run(reg, f"early-s{s}", s, 10, False, 700_000)
+        _fake_run(reg, f"late-s{s}", s, 60, False, 700_000)
+    tool = Path(__file__).parents[1] / "tools" / "pack_registry.py"
+    r = subprocess.run([sys.executable, str(tool), str(res), str(out), "--limit-mb", "2.0", "--part-mb", "1"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    # 4 unfinished states of 0.7 MB: over 2 MB, so the group at step 10 restarts; the one at 60 is kept
+    assert "early-s0, early-s1" in r.stdout and "late" not in r.stdout.split("packed")[0]
+    assert not (res / "runs" / "early-s0" / "checkpoints").exists()
+    assert [p.name for p in (res / "runs" / "late-s0" / "checkpoints").iterdir()] == ["00000002"]
+    assert (res / "runs" / "late-s0" / "checkpoints" / "00000002" / "state").is_dir()
+    assert not (res / "runs" / "done-s0" / "checkpoints" / "00000002" / "state").exists()  # completed: policy only
+    con = sqlite3.connect(res / "registry.sqlite")
+    assert dict(con.execute("select run_id, steps_done from runs"))["early-s1"] == 0
+    parts = sorted(out.glob("registry.tar.gz.part*"))
+    assert len(parts) == 2 and sum(p.stat().st_size for p in parts) <= 2.0e6
+    subprocess.run(f"cat {' '.join(map(str, parts))} | tar -xzf - -C {tmp_path}", shell=True, check=True)
+    assert (tmp_path / "registry.sqlite").is_file() and (tmp_path / "runs" / "late-s1").is_dir()
+    # completed runs alone over the limit: a clear failure (after every unfinished run restarts)
+    r = subprocess.run([sys.executable, str(tool), str(res), str(out), "--limit-mb", "0.05"], capture_output=True, text=True)
+    assert r.returncode == 1 and "completed runs alone" in r.stderr
+    assert (res / "runs" / "done-s0" / "checkpoints" / "00000002" / "policy").is_dir()
