@@ -100,21 +100,26 @@ def test_pack_registry_restarts_the_least_advanced_unfinished_group_to_fit(tmp_p
     _fake_run(reg, "done-s0", 0, 100, True, 400_000, policy_bytes=100_000)
     for s in (0, 1):
         _fake_run(reg, f"early-s{s}", s, 10, False, 700_000)
+        _fake_run(reg, f"other-s{s}", s, 10, False, 700_000)  # as far as 'early', but another group
         _fake_run(reg, f"late-s{s}", s, 60, False, 700_000)
+        reg.add_curve(f"early-s{s}", "train", [(10, 1.0)])
     tool = Path(__file__).parents[1] / "tools" / "pack_registry.py"
-    r = subprocess.run([sys.executable, str(tool), str(res), str(out), "--limit-mb", "2.0", "--part-mb", "1"],
+    r = subprocess.run([sys.executable, str(tool), str(res), str(out), "--limit-mb", "3.0", "--part-mb", "1"],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    # 4 unfinished states of 0.7 MB: over 2 MB, so the group at step 10 restarts; the one at 60 is kept
-    assert "early-s0, early-s1" in r.stdout and "late" not in r.stdout.split("packed")[0]
+    # 6 unfinished states of 0.7 MB: over 3 MB, so one group at step 10 restarts, and only that one
+    dropped = r.stdout.split("packed")[0]
+    assert "early-s0, early-s1" in dropped and "other" not in dropped and "late" not in dropped
+    assert (res / "runs" / "other-s0" / "checkpoints").is_dir()
     assert not (res / "runs" / "early-s0" / "checkpoints").exists()
     assert [p.name for p in (res / "runs" / "late-s0" / "checkpoints").iterdir()] == ["00000002"]
     assert (res / "runs" / "late-s0" / "checkpoints" / "00000002" / "state").is_dir()
     assert not (res / "runs" / "done-s0" / "checkpoints" / "00000002" / "state").exists()  # completed: policy only
     con = sqlite3.connect(res / "registry.sqlite")
     assert dict(con.execute("select run_id, steps_done from runs"))["early-s1"] == 0
+    assert not con.execute("select * from curves where run_id like 'early%'").fetchall()  # retrained from 0
     parts = sorted(out.glob("registry.tar.gz.part*"))
-    assert len(parts) == 2 and sum(p.stat().st_size for p in parts) <= 2.0e6
+    assert len(parts) == 3 and sum(p.stat().st_size for p in parts) <= 3.0e6
     subprocess.run(f"cat {' '.join(map(str, parts))} | tar -xzf - -C {tmp_path}", shell=True, check=True)
     assert (tmp_path / "registry.sqlite").is_file() and (tmp_path / "runs" / "late-s1").is_dir()
     # completed runs alone over the limit: a clear failure (after every unfinished run restarts)

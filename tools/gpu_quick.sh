@@ -2,7 +2,7 @@
 # Run (or continue) suites/quick.toml on an offline GPU machine, within one command's time limit.
 #
 #   carry: ["wheelhouse", "results/quick-carry"]       (the second folder only when continuing on a cold machine)
-#   QUICK_MINUTES=7.5 QUICK_JOBS=3 bash tools/gpu_quick.sh
+#   QUICK_MINUTES=9 ASABENCH_COMMIT=$(git rev-parse HEAD) bash tools/gpu_quick.sh
 #
 # Installs the wheelhouse (if any), unpacks a carried registry (results/quick-carry/
 # registry.tar.gz.part*) unless a warm machine still has results/quick-gpu, then runs the stages
@@ -14,7 +14,7 @@
 # restart from 0 when over the limit). Copy those parts into results/quick-carry/ (git-ignored)
 # here and carry that folder on the next call.
 #
-# Environment: QUICK_MINUTES (7.5), QUICK_JOBS (3), QUICK_TRAIN_MINUTES (6.5), QUICK_SUITE
+# Environment: QUICK_MINUTES (7.5), QUICK_JOBS (1), QUICK_TRAIN_MINUTES (6.5), QUICK_SUITE
 # (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_CARRY_MB (36), QUICK_AUTOTUNE (0: XLA autotuning off,
 # compilation dominates short calls), ASABENCH_COMMIT (the commit to record; the machine's copy
 # of .git may be stale).
@@ -58,9 +58,12 @@ fi
 left() { python3 -c "import time; print(max(0.2, ($T0 + 60 * $MINUTES - time.time()) / 60))"; }
 sweep() { python3 -m asabench.cli sweep "$SUITE" --results "$RES" --no-progress "$@"; }
 stamp "sweep $SUITE for $MINUTES minutes in all"
-# QUICK_JOBS sweeps share the registry: each takes the next cell no other one holds, so one
-# process compiles (CPU) while another trains (GPU). Evaluations run in one process.
-JOBS="${QUICK_JOBS:-3}"
+# QUICK_JOBS sweeps can share the registry (each takes the next cell no other one holds), so that
+# one compiles while another trains. Default 1: on an H100 (session 3), three workers training at
+# once made ~1.0M env steps/s each, 3.0M in all, where one 3-seed PendulumSwingup group alone makes
+# ~8M (benchmarks/results/): the processes time-slice the GPU instead of sharing it, and with
+# ~226k small kernels per iteration that costs more than the compiles it hides.
+JOBS="${QUICK_JOBS:-1}"
 parallel_sweep() {  # stage, minutes
   local i pids=()
   for i in $(seq 1 "$JOBS"); do

@@ -5,7 +5,7 @@
 Keeps the latest checkpoint of every run, and training state only for runs not completed (a
 completed run needs its policy alone). A device call carries at most 64 MiB, and the wheelhouse
 takes 26 of it, so when the packed registry is over the limit the least-advanced unfinished
-runs lose their checkpoints: they are marked in the registry as restarting from step 0, so the
+run groups lose their checkpoints and curves: they are marked in the registry as restarting from step 0, so the
 next sweep trains them again from scratch rather than resuming a state it cannot find. Completed
 runs, curves and evaluations are never dropped; if they alone exceed the limit, this fails.
 """
@@ -13,6 +13,7 @@ runs, curves and evaluations are never dropped; if they alone exceed the limit, 
 from __future__ import annotations
 
 import argparse
+import re
 import shutil
 import sqlite3
 import subprocess
@@ -60,22 +61,28 @@ def main(argv=None) -> int:
     done = {r[0] for r in con.execute("select run_id from runs where status='completed'")}
     con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
     _prune(a.results, done)
-    # Unfinished runs holding a checkpoint, least advanced first: the cheapest to train again.
-    candidates = [r for r in con.execute("select run_id, coalesce(steps_done, 0) from runs where status != 'completed' "
-                                         "order by coalesce(steps_done, 0), run_id")
-                  if (a.results / "runs" / r[0] / "checkpoints").is_dir()]
+    # Unfinished run groups (the seeds of one cell restart together) holding a checkpoint, least
+    # advanced first: the cheapest to train again.
+    groups: dict[str, list[str]] = {}
+    progress: dict[str, int] = {}
+    for run_id, steps in con.execute("select run_id, coalesce(steps_done, 0) from runs where status != 'completed'"):
+        if (a.results / "runs" / run_id / "checkpoints").is_dir():
+            g = re.sub(r"-s\d+$", "", run_id)
+            groups.setdefault(g, []).append(run_id)
+            progress[g] = max(progress.get(g, 0), int(steps))
+    order = sorted(groups, key=lambda g: (progress[g], g))
     size = _pack(a.results, a.out, a.part_mb)
-    while size > a.limit_mb * 1e6 and candidates:
-        steps = candidates[0][1]
-        group = [r for r, s in candidates if s == steps]  # seeds of one group restart together
-        candidates = [c for c in candidates if c[1] != steps]
-        for run_id in group:
+    while size > a.limit_mb * 1e6 and order:
+        g = order.pop(0)
+        for run_id in sorted(groups[g]):
             shutil.rmtree(a.results / "runs" / run_id / "checkpoints")
+            # Its curves go too: a retrained run must not show points of the one dropped.
+            con.execute("delete from curves where run_id=?", (run_id,))
             con.execute("update runs set steps_done=0, message=?, updated=? where run_id=?", (RESTARTED, time.time(), run_id))
         con.commit()
         con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-        print(f"over {a.limit_mb:g} MB ({size / 1e6:.1f}): dropped the checkpoints of {', '.join(group)} "
-              f"(at step {steps:,}); they restart from 0")
+        print(f"over {a.limit_mb:g} MB ({size / 1e6:.1f}): dropped the checkpoints and curves of {', '.join(sorted(groups[g]))} "
+              f"(at step {progress[g]:,}); they restart from 0")
         size = _pack(a.results, a.out, a.part_mb)
     con.close()
     print(f"packed {a.results} into {a.out}/registry.tar.gz.part* ({size / 1e6:.1f} MB)")
