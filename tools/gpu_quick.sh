@@ -60,8 +60,9 @@ sweep() { python3 -m asabench.cli sweep "$SUITE" --results "$RES" --no-progress 
 stamp "sweep $SUITE for $MINUTES minutes in all"
 # QUICK_JOBS sweeps can share the registry (each takes the next cell no other one holds), so that
 # one compiles while another trains. Default 1: on an H100 (session 3), three workers training at
-# once made ~1.0M env steps/s each, 3.0M in all, where one 3-seed PendulumSwingup group alone makes
-# ~8M (benchmarks/results/): the processes time-slice the GPU instead of sharing it, and with
+# once made ~1.0M env steps/s each, 3.0M in all (their logs, including evaluations), where one
+# group alone should make ~8M (between the bench's 2- and 5-seed ASA-PPO rows, 6.7M and 10.0M; not
+# yet measured inside a sweep): the processes time-slice the GPU rather than share it, and with
 # ~226k small kernels per iteration that costs more than the compiles it hides.
 JOBS="${QUICK_JOBS:-1}"
 parallel_sweep() {  # stage, minutes
