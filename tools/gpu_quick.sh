@@ -14,9 +14,9 @@
 # restart from 0 when over the limit). Copy those parts into results/quick-carry/ (git-ignored)
 # here and carry that folder on the next call.
 #
-# Environment: QUICK_MINUTES (7.5), QUICK_JOBS (1), QUICK_TRAIN_MINUTES (6.5), QUICK_SUITE
-# (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_CARRY_MB (36), QUICK_AUTOTUNE (0: XLA autotuning off,
-# compilation dominates short calls), ASABENCH_COMMIT (the commit to record; the machine's copy
+# Environment: QUICK_MINUTES (7.5), QUICK_JOBS (2), QUICK_TRAIN_MINUTES (6.5), QUICK_SUITE
+# (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_CARRY_MB (36), QUICK_AUTOTUNE (0: XLA autotuning
+# off, see below), ASABENCH_COMMIT (the commit to record; the machine's copy
 # of .git may be stale).
 set -uo pipefail
 T0=$(date +%s)
@@ -32,7 +32,9 @@ exec > >(tee -a "$OUTDIR/quick.log") 2>&1
 stamp() { echo "[$(date +%H:%M:%S) +$(( $(date +%s) - T0 ))s] $*"; }
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export ASABENCH_JAX_CACHE=/tmp/jax-cache
-# Compilation dominates a short suite; cuBLAS autotuning is most of it on a fresh machine.
+# Autotuning off shortens each compile, but it may be why the sweep trains at ~2.9M env steps/s
+# where the bench's iteration loop (autotuning on) reaches ~8M for the same configuration: not yet
+# measured apart. QUICK_AUTOTUNE=4 is XLA's default; compare the sweep logs' steps/s.
 export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=${QUICK_AUTOTUNE:-0}"
 
 if ls wheelhouse/*.whl >/dev/null 2>&1; then
@@ -59,12 +61,12 @@ left() { python3 -c "import time; print(max(0.2, ($T0 + 60 * $MINUTES - time.tim
 sweep() { python3 -m asabench.cli sweep "$SUITE" --results "$RES" --no-progress "$@"; }
 stamp "sweep $SUITE for $MINUTES minutes in all"
 # QUICK_JOBS sweeps can share the registry (each takes the next cell no other one holds), so that
-# one compiles while another trains. Default 1: on an H100 (session 3), three workers training at
-# once made ~1.0M env steps/s each, 3.0M in all (their logs, including evaluations), where one
-# group alone should make ~8M (between the bench's 2- and 5-seed ASA-PPO rows, 6.7M and 10.0M; not
-# yet measured inside a sweep): the processes time-slice the GPU rather than share it, and with
-# ~226k small kernels per iteration that costs more than the compiles it hides.
-JOBS="${QUICK_JOBS:-1}"
+# one compiles while another trains. They do not add throughput: on an H100 with autotuning off,
+# three workers made 0.90-0.99M env steps/s each (session 3), 2.8M in all, as one worker alone
+# did in session 1 (PPO 2.88M; benchmarks/README.md): the GPU is time-sliced between processes.
+# More workers also leave more runs unfinished at a call's end, each carrying ~9-15 MB of state
+# to the next call, hence 2: compiles hidden, at most two groups in flight.
+JOBS="${QUICK_JOBS:-2}"
 parallel_sweep() {  # stage, minutes
   local i pids=()
   for i in $(seq 1 "$JOBS"); do
