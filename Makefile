@@ -11,7 +11,7 @@ help:
 	@echo "make install     create $(VENV) and install asabench with its pinned dependencies"
 	@echo "make test        run the test suite (CPU, tiny configurations)"
 	@echo "make smoke       sweep + report on suites/smoke.toml (CPU, a few minutes)"
-	@echo "make quick       sweep + report on suites/quick.toml (one GPU, ~30 min)"
+	@echo "make quick       sweep + report on suites/quick.toml (one GPU, 15-30 min)"
 	@echo "make paper       sweep + report on suites/paper.toml (the paper's full protocol)"
 	@echo "make report      regenerate the report from the registry in RESULTS=$(RESULTS)"
 	@echo "make wheelhouse  wheels for an offline GPU machine, into ./wheelhouse"
