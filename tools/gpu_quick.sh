@@ -15,8 +15,8 @@
 # here and carry that folder on the next call.
 #
 # Environment: QUICK_MINUTES (7.5), QUICK_JOBS (2), QUICK_TRAIN_MINUTES (6.5), QUICK_SUITE
-# (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_CARRY_MB (36), QUICK_AUTOTUNE (0: XLA autotuning
-# off, see below), ASABENCH_COMMIT (the commit to record; the machine's copy
+# (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_CARRY_MB (36), QUICK_AUTOTUNE (unset: XLA's
+# autotuning; 0 turns it off, see below), ASABENCH_COMMIT (the commit to record; the machine's copy
 # of .git may be stale).
 set -uo pipefail
 T0=$(date +%s)
@@ -32,10 +32,14 @@ exec > >(tee -a "$OUTDIR/quick.log") 2>&1
 stamp() { echo "[$(date +%H:%M:%S) +$(( $(date +%s) - T0 ))s] $*"; }
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export ASABENCH_JAX_CACHE=/tmp/jax-cache
-# Autotuning off shortens each compile, but it may be why the sweep trains at ~2.9M env steps/s
-# where the bench's iteration loop (autotuning on) reaches ~8M for the same configuration: not yet
-# measured apart. QUICK_AUTOTUNE=4 is XLA's default; compare the sweep logs' steps/s.
-export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=${QUICK_AUTOTUNE:-0}"
+# XLA's autotuning is on unless QUICK_AUTOTUNE names a level (0 = off). Sessions 1 and 3 ran
+# with it off, to shorten compiles, and the sweep trained at ~2.9M env steps/s where the bench's
+# iteration loop (autotuning on, cold compiles of 28-43 s) reaches ~8M for the same configuration.
+# Whether autotuning is the difference is not yet measured apart: compare the logged steps/s.
+if [ -n "${QUICK_AUTOTUNE:-}" ]; then
+  export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=$QUICK_AUTOTUNE"
+fi
+stamp "XLA_FLAGS=${XLA_FLAGS:-}"
 
 if ls wheelhouse/*.whl >/dev/null 2>&1; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$SITE" --upgrade wheelhouse/*.whl \
