@@ -66,13 +66,13 @@ def test_tools_answer_bad_input_with_one_line_and_exit_2(tmp_path, capsys):
     assert len(err) == 2 and "none.csv" in err[0] and "NoSuchTask" in err[1]
 
 
-def _fake_run(reg, run_id, seed, steps, completed, state_bytes, policy_bytes=100):
+def _fake_run(reg, run_id, seed, steps, completed, state_bytes, policy_bytes=100, iterations=(1, 2)):
     import numpy as np
 
     reg.claim_run(run_id, kind="train", task="T", method="ppo", eta=0.0, kappa=0.0, seed=seed, config={},
                   code_version=None, packages=None, device=None, num_timesteps=100)
     ck = reg.run_dir(run_id) / "checkpoints"
-    for it in (1, 2):  # only the latest checkpoint is kept
+    for it in iterations:
         d = ck / f"{it:08d}"
         (d / "policy").mkdir(parents=True)
         (d / "policy" / "p.bin").write_bytes(np.random.default_rng(seed).bytes(policy_bytes))
@@ -80,6 +80,7 @@ def _fake_run(reg, run_id, seed, steps, completed, state_bytes, policy_bytes=100
         # incompressible, so the packed size tracks it
         (d / "state" / "s.bin").write_bytes(np.random.default_rng(seed + it).bytes(state_bytes))
         (d / "description.json").write_text("{}")
+    (ck / "00000099").mkdir()  # half-written: no description.json
     if completed:
         reg.complete_run(run_id, 100)
     else:
@@ -87,11 +88,26 @@ def _fake_run(reg, run_id, seed, steps, completed, state_bytes, policy_bytes=100
         reg.fail_run(run_id, "paused at a checkpoint; continue with --resume")
 
 
-def test_pack_registry_restarts_the_least_advanced_unfinished_group_to_fit(tmp_path):
-    import sqlite3
+def _unpack(out, where):
+    import subprocess
+
+    parts = sorted(out.glob("registry.tar.gz.part*"))
+    where.mkdir()
+    subprocess.run(f"cat {' '.join(map(str, parts))} | tar -xzf - -C {where}", shell=True, check=True)
+    return parts
+
+
+def _pack_tool(*args):
     import subprocess
     import sys
     from pathlib import Path
+
+    tool = Path(__file__).parents[1] / "tools" / "pack_registry.py"
+    return subprocess.run([sys.executable, str(tool), *map(str, args)], capture_output=True, text=True)
+
+
+def test_pack_registry_restarts_the_least_advanced_unfinished_group_to_fit(tmp_path):
+    import sqlite3
 
     from asabench.registry import Registry
 
@@ -103,26 +119,61 @@ def test_pack_registry_restarts_the_least_advanced_unfinished_group_to_fit(tmp_p
         _fake_run(reg, f"other-s{s}", s, 10, False, 700_000)  # as far as 'early', but another group
         _fake_run(reg, f"late-s{s}", s, 60, False, 700_000)
         reg.add_curve(f"early-s{s}", "train", [(10, 1.0)])
-    tool = Path(__file__).parents[1] / "tools" / "pack_registry.py"
-    r = subprocess.run([sys.executable, str(tool), str(res), str(out), "--limit-mb", "3.0", "--part-mb", "1"],
-                       capture_output=True, text=True)
+    r = _pack_tool(res, out, "--limit-mb", "3.0", "--part-mb", "1")
     assert r.returncode == 0, r.stderr
     # 6 unfinished states of 0.7 MB: over 3 MB, so one group at step 10 restarts, and only that one
     dropped = r.stdout.split("packed")[0]
     assert "early-s0, early-s1" in dropped and "other" not in dropped and "late" not in dropped
-    assert (res / "runs" / "other-s0" / "checkpoints").is_dir()
-    assert not (res / "runs" / "early-s0" / "checkpoints").exists()
-    assert [p.name for p in (res / "runs" / "late-s0" / "checkpoints").iterdir()] == ["00000002"]
-    assert (res / "runs" / "late-s0" / "checkpoints" / "00000002" / "state").is_dir()
-    assert not (res / "runs" / "done-s0" / "checkpoints" / "00000002" / "state").exists()  # completed: policy only
-    con = sqlite3.connect(res / "registry.sqlite")
-    assert dict(con.execute("select run_id, steps_done from runs"))["early-s1"] == 0
-    assert not con.execute("select * from curves where run_id like 'early%'").fetchall()  # retrained from 0
-    parts = sorted(out.glob("registry.tar.gz.part*"))
+    # the registry packed is a copy: a warm machine goes on from the original, untouched
+    assert (res / "runs" / "early-s0" / "checkpoints" / "00000001" / "state").is_dir()
+    assert dict(sqlite3.connect(res / "registry.sqlite").execute("select run_id, steps_done from runs"))["early-s0"] == 10
+    parts = _unpack(out, tmp_path / "got")
     assert len(parts) == 3 and sum(p.stat().st_size for p in parts) <= 3.0e6
-    subprocess.run(f"cat {' '.join(map(str, parts))} | tar -xzf - -C {tmp_path}", shell=True, check=True)
-    assert (tmp_path / "registry.sqlite").is_file() and (tmp_path / "runs" / "late-s1").is_dir()
-    # completed runs alone over the limit: a clear failure (after every unfinished run restarts)
-    r = subprocess.run([sys.executable, str(tool), str(res), str(out), "--limit-mb", "0.05"], capture_output=True, text=True)
-    assert r.returncode == 1 and "completed runs alone" in r.stderr
-    assert (res / "runs" / "done-s0" / "checkpoints" / "00000002" / "policy").is_dir()
+    got = tmp_path / "got"
+    assert not (got / "runs" / "early-s0" / "checkpoints").exists()
+    assert [p.name for p in (got / "runs" / "late-s0" / "checkpoints").iterdir()] == ["00000002"]
+    assert (got / "runs" / "late-s0" / "checkpoints" / "00000002" / "state").is_dir()
+    assert (got / "runs" / "other-s1" / "checkpoints" / "00000002" / "state").is_dir()
+    done = got / "runs" / "done-s0" / "checkpoints"
+    assert [p.name for p in done.iterdir()] == ["00000002"] and not (done / "00000002" / "state").exists()
+    con = sqlite3.connect(got / "registry.sqlite")
+    steps = dict(con.execute("select run_id, steps_done from runs"))
+    assert steps["early-s1"] == 0 and steps["late-s1"] == 60 and steps["done-s0"] == 100
+    assert not con.execute("select * from curves where run_id like 'early%'").fetchall()  # retrained from 0
+    # completed runs alone over the limit: a clear failure, with their policies still packed
+    r = _pack_tool(res, tmp_path / "out2", "--limit-mb", "0.05")
+    assert r.returncode == 1 and "no unfinished run left to drop" in r.stderr
+    _unpack(tmp_path / "out2", tmp_path / "got2")
+    assert (tmp_path / "got2" / "runs" / "done-s0" / "checkpoints" / "00000002" / "policy").is_dir()
+
+
+def test_pack_registry_keeps_the_iteration_all_seeds_share(tmp_path):
+    """A run killed between seeds' checkpoints: s0 saved iteration 3, s1 only 2. Resume needs 2."""
+    import sqlite3
+
+    from asabench.registry import Registry
+
+    res, out = tmp_path / "res", tmp_path / "out"
+    reg = Registry(res)
+    _fake_run(reg, "g-s0", 0, 30, False, 1000, iterations=(2, 3))
+    _fake_run(reg, "g-s1", 1, 20, False, 1000, iterations=(1, 2))
+    _fake_run(reg, "lone-s0", 0, 30, False, 1000, iterations=(3,))
+    _fake_run(reg, "lone-s1", 1, 20, False, 1000, iterations=(1,))  # nothing shared: cannot resume
+    reg.claim_run("live-s0", kind="train", task="T", method="ppo", eta=0.0, kappa=0.0, seed=0, config={},
+                  code_version=None, packages=None, device=None, num_timesteps=100)  # a killed process's row
+    r = _pack_tool(res, out)
+    assert r.returncode == 0, r.stderr
+    _unpack(out, tmp_path / "got")
+    got = tmp_path / "got" / "runs"
+    assert [p.name for p in (got / "g-s0" / "checkpoints").iterdir()] == ["00000002"]
+    assert [p.name for p in (got / "g-s1" / "checkpoints").iterdir()] == ["00000002"]
+    assert not (got / "lone-s0" / "checkpoints").exists() and "lone-s0, lone-s1" in r.stdout
+    rows = {r[0]: r[1:] for r in sqlite3.connect(tmp_path / "got" / "registry.sqlite").execute(
+        "select run_id, status, steps_done from runs")}
+    assert rows["lone-s0"] == ("failed", 0) and rows["g-s0"] == ("failed", 30)
+    assert rows["live-s0"][0] == "failed"  # not 'running': the next machine need not wait for it
+
+
+def test_pack_registry_refuses_a_missing_registry(tmp_path):
+    r = _pack_tool(tmp_path / "nope", tmp_path / "out")
+    assert r.returncode == 2 and "no registry" in r.stderr and "Traceback" not in r.stderr

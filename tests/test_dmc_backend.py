@@ -1,6 +1,6 @@
 """The dm_control (C MuJoCo) evaluation backend: observation adapters, timing, rewards, evaluation.
 
-Observed sim-to-sim agreement (asabench.dmc_backend.check_adapter / compare_trajectory):
+Observed sim-to-sim agreement (asabench.dmc_checks.check_adapter / compare_trajectory):
 - Same state, mjx.forward vs physics.forward(): every observation dimension and reward of the
   three paper tasks within 1.2e-7 (float32 rounding), except FingerSpin's two touch sensors
   (log1p of contact forces, which depend on the constraint solver): 6e-5 with Playground's

@@ -20,9 +20,26 @@ def test_reference_ships_again_and_regenerates_its_report(tmp_path):
                         "--suite", str(REF / "suite.toml"), "--max-mb", "10"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "median seed of each group only" in r.stdout
-    kept = sorted(p.name for p in (work / "runs").iterdir())
-    assert 0 < len(kept) < len(list((REF / "runs").iterdir()))
+    # The shipped protagonists are the seeds the report's Table 2 (clean cell) names, found here
+    # through the report's own median-seed code; the attackers shipped are those trained on them.
+    cells = pd.read_csv(REF / "report" / "cells.csv")
+    clean = cells[(cells.attack == "none") & (cells.eta == 0) & (cells.kappa == 0)
+                  & (cells.mass_scale == 1) & (cells.damping_scale == 1)]
+    import sqlite3
+
+    con = sqlite3.connect(f"file:{REF / 'registry.sqlite'}?mode=ro&immutable=1", uri=True)
+    runs = {r[0]: r[1:] for r in con.execute("select run_id, kind, parent, status from runs")}
+    victims = {r for r in clean.run_id if runs[r][2] == "completed"}
+    attackers = {r for r, (kind, parent, status) in runs.items()
+                 if kind == "attack" and parent in victims and status == "completed"}
+    kept = {p.name for p in (work / "runs").iterdir()}
+    assert victims and kept == victims | attackers
     assert not list((work / "runs").glob("*/checkpoints/*/state"))  # policies only
+    from asabench.registry import Registry
+    from asabench.runner import load_policy
+
+    cfg, policy, _ = load_policy(Registry(work), sorted(victims)[0])  # a shipped policy loads
+    assert cfg.env == "PendulumSwingup" and policy["protagonist"]["params"]
     assert (work / "suite.toml").read_text() == (REF / "suite.toml").read_text()
     report = work / "report"
     assert (report / "index.html").is_file()
@@ -41,3 +58,14 @@ def test_ship_reference_refuses_a_missing_registry(tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 2 and "no registry" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "dest").exists()
+
+
+@pytest.mark.skipif(not (REF / "registry.sqlite").is_file(), reason="no reference registry shipped")
+def test_ship_reference_will_not_replace_a_folder_that_is_not_a_reference(tmp_path):
+    other = tmp_path / "reference"  # e.g. the parent folder of all references, named by mistake
+    (other / "quick-x").mkdir(parents=True)
+    (other / "README.md").write_text("keep me")
+    r = subprocess.run([sys.executable, str(ROOT / "tools" / "ship_reference.py"), str(REF), str(other),
+                        "--suite", str(REF / "suite.toml")], capture_output=True, text=True)
+    assert r.returncode == 2 and "not a shipped reference" in r.stderr
+    assert (other / "README.md").read_text() == "keep me" and (other / "quick-x").is_dir()

@@ -8,11 +8,11 @@
 # registry.tar.gz.part*) unless a warm machine still has results/quick-gpu, then runs the stages
 # train (QUICK_JOBS sweeps in parallel, at most QUICK_TRAIN_MINUTES), eval, attack (QUICK_JOBS in
 # parallel) and eval again, each stopping cleanly at its deadline (runs pause at a checkpoint).
-# Last it packs the registry into $OUT/registry.tar.gz.part* (15 MB pieces, QUICK_CARRY_MB in all,
-# by tools/pack_registry.py): the latest checkpoint of every run, with training state only for runs
-# not completed (needed to resume; ~15 MB per 3-seed PendulumSwingup group; the least advanced
-# restart from 0 when over the limit). Copy those parts into results/quick-carry/ (git-ignored)
-# here and carry that folder on the next call.
+# Last it packs a copy of the registry (the one here stays whole) into $OUT/registry.tar.gz.part*
+# (15 MB pieces, QUICK_CARRY_MB in all, by tools/pack_registry.py): one checkpoint per run, with
+# training state only for runs not completed (needed to resume; ~9-15 MB per 3-seed
+# PendulumSwingup group; the least advanced restart from 0 when over the limit). Copy those parts
+# into results/quick-carry/ (git-ignored) here and carry that folder on the next call.
 #
 # Environment: QUICK_MINUTES (7.5), QUICK_JOBS (2), QUICK_TRAIN_MINUTES (6.5), QUICK_SUITE
 # (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_CARRY_MB (36), QUICK_AUTOTUNE (unset: XLA's
@@ -66,7 +66,7 @@ sweep() { python3 -m asabench.cli sweep "$SUITE" --results "$RES" --no-progress 
 stamp "sweep $SUITE for $MINUTES minutes in all"
 # QUICK_JOBS sweeps can share the registry (each takes the next cell no other one holds), so that
 # one compiles while another trains. They do not add throughput: on an H100 with autotuning off,
-# three workers made 0.90-0.99M env steps/s each (session 3), 2.8M in all, as one worker alone
+# three workers made 0.90-1.04M env steps/s each (session 3), 2.8M in all, as one worker alone
 # did in session 1 (PPO 2.88M; benchmarks/README.md): the GPU is time-sliced between processes.
 # More workers also leave more runs unfinished at a call's end, each carrying ~9-15 MB of state
 # to the next call, hence 2: compiles hidden, at most two groups in flight.
@@ -91,7 +91,7 @@ timeout "$(python3 -c "print(int(max(5, 60 * $(left) - 25)))")" python3 -m asabe
 timeout 20 python3 -m asabench.cli sweep "$SUITE" --results "$RES" --no-progress --dry-run | tail -4
 stamp "packing the registry"
 # Within the 64 MiB carry beside the 26 MB wheelhouse: the least-advanced unfinished runs restart.
-python3 tools/pack_registry.py "$RES" "$OUTDIR" --limit-mb "${QUICK_CARRY_MB:-36}"
+python3 tools/pack_registry.py "$RES" "$OUTDIR" --limit-mb "${QUICK_CARRY_MB:-36}" || rc=$?
 ls -la "$OUTDIR"
 stamp "done"
 exit $rc

@@ -2,12 +2,16 @@
 
     python tools/pack_registry.py RESULTS OUTDIR [--limit-mb 36] [--part-mb 15]
 
-Keeps the latest checkpoint of every run, and training state only for runs not completed (a
-completed run needs its policy alone). A device call carries at most 64 MiB, and the wheelhouse
-takes 26 of it, so when the packed registry is over the limit the least-advanced unfinished
-run groups lose their checkpoints and curves: they are marked in the registry as restarting from step 0, so the
-next sweep trains them again from scratch rather than resuming a state it cannot find. Completed
-runs, curves and evaluations are never dropped; if they alone exceed the limit, this fails.
+RESULTS itself is left as it is (a warm machine goes on from it); a copy is pruned and packed.
+The copy keeps, per run, one checkpoint: for a completed run its latest policy (no training
+state), and for an unfinished run group (the seeds of one cell, which resume together from an
+iteration they all hold) the latest iteration every seed holds, with its training state. A
+device call carries at most 64 MiB and the wheelhouse takes 26 of it, so when the pack is over
+the limit the least-advanced unfinished groups lose their checkpoints and curves, and are marked
+to restart from step 0 (a group with no common iteration goes first: it could not resume anyway).
+Unfinished rows are marked not running, so the next machine does not wait for a dead process's
+heartbeat to go stale. Completed runs, their curves and all evaluations are never dropped; if
+they alone exceed the limit, this fails.
 """
 
 from __future__ import annotations
@@ -18,20 +22,96 @@ import shutil
 import sqlite3
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 RESTARTED = "checkpoint dropped to fit the device carry; the next sweep trains it from step 0"
+INTERRUPTED = "interrupted (packed for the next call); resumes from its last checkpoint"
 
 
-def _prune(root: Path, done: set[str]) -> None:
+def _complete(run_dir: Path) -> dict[int, Path]:
+    root = run_dir / "checkpoints"
+    return {int(p.name): p for p in root.glob("*") if p.name.isdigit() and (p / "description.json").is_file()}
+
+
+def _group(run_id: str) -> str:
+    return re.sub(r"-s\d+$", "", run_id)
+
+
+def _copy(src: Path, dst: Path) -> sqlite3.Connection:
+    """dst/registry.sqlite (a consistent backup, journal in the file) and dst/runs."""
+    dst.mkdir(parents=True)
+    con = sqlite3.connect(dst / "registry.sqlite")
+    with sqlite3.connect(src / "registry.sqlite") as s:
+        s.backup(con)
+    con.execute("PRAGMA journal_mode=DELETE")
+    if (src / "runs").is_dir():
+        shutil.copytree(src / "runs", dst / "runs")
+    else:
+        (dst / "runs").mkdir()
+    return con
+
+
+def _reset(con: sqlite3.Connection, root: Path, run_ids: list[str], message: str) -> None:
+    # The registry first: a failure here leaves the checkpoints, and the runs still resumable.
+    now = time.time()
+    for run_id in run_ids:
+        con.execute("delete from curves where run_id=?", (run_id,))  # a retrained run must not show old points
+        con.execute("update runs set status='failed', steps_done=0, message=?, updated=? where run_id=?",
+                    (message, now, run_id))
+    con.commit()
+    for run_id in run_ids:
+        shutil.rmtree(root / "runs" / run_id / "checkpoints", ignore_errors=True)
+
+
+def _prune(con: sqlite3.Connection, root: Path) -> tuple[dict[str, list[str]], dict[str, int]]:
+    """Keep one checkpoint per run; -> unfinished groups holding one, and their steps done."""
+    rows = con.execute("select run_id, status, coalesce(steps_done, 0) from runs").fetchall()
+    done = {r for r, status, _ in rows if status == "completed"}
+    groups: dict[str, list[str]] = {}
+    steps: dict[str, int] = {}
+    for run_id, status, s in rows:
+        if status != "completed":
+            groups.setdefault(_group(run_id), []).append(run_id)
+            steps[_group(run_id)] = max(steps.get(_group(run_id), 0), int(s))
     for run in sorted((root / "runs").glob("*")):
-        ckpts = sorted(p for p in (run / "checkpoints").glob("*") if (p / "description.json").is_file())
-        for old in ckpts[:-1]:
-            shutil.rmtree(old)
+        ckpts = (run / "checkpoints")
+        if not ckpts.is_dir():
+            continue
+        for p in ckpts.iterdir():  # half-written checkpoints resume nothing
+            if not (p / "description.json").is_file():
+                shutil.rmtree(p, ignore_errors=True)
         if run.name in done:
+            found = _complete(run)
+            for it, p in found.items():
+                if it != max(found):
+                    shutil.rmtree(p)
             for state in run.glob("checkpoints/*/state"):
                 shutil.rmtree(state)
+    holding: dict[str, list[str]] = {}
+    orphans: list[str] = []
+    for g, run_ids in groups.items():
+        found = {r: _complete(root / "runs" / r) for r in run_ids}
+        if not any(found.values()):
+            continue
+        shared = set.intersection(*(set(f) for f in found.values()))
+        if not shared:
+            orphans += run_ids
+            continue
+        keep = max(shared)
+        for f in found.values():
+            for it, p in f.items():
+                if it != keep:
+                    shutil.rmtree(p)
+        holding[g] = run_ids
+    if orphans:
+        _reset(con, root, orphans, RESTARTED)
+        print(f"no iteration common to all seeds of {', '.join(sorted(orphans))}: they restart from 0")
+    now = time.time()
+    con.execute("update runs set status='failed', message=?, updated=? where status='running'", (INTERRUPTED, now))
+    con.commit()
+    return holding, steps
 
 
 def _pack(root: Path, out: Path, part_mb: int) -> int:
@@ -45,6 +125,29 @@ def _pack(root: Path, out: Path, part_mb: int) -> int:
     return sum(p.stat().st_size for p in out.glob("registry.tar.gz.part*"))
 
 
+def pack(results: Path, out: Path, limit_mb: float = 36.0, part_mb: int = 15) -> int:
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="pack-", dir=out) as tmp:
+        root = Path(tmp) / "registry"
+        con = _copy(results, root)
+        holding, steps = _prune(con, root)
+        order = sorted(holding, key=lambda g: (steps[g], g))
+        size = _pack(root, out, part_mb)
+        while size > limit_mb * 1e6 and order:
+            g = order.pop(0)
+            _reset(con, root, sorted(holding[g]), RESTARTED)
+            print(f"over {limit_mb:g} MB ({size / 1e6:.1f}): dropped the checkpoints and curves of "
+                  f"{', '.join(sorted(holding[g]))} (at step {steps[g]:,}); they restart from 0")
+            size = _pack(root, out, part_mb)
+        con.close()
+    print(f"packed {results} into {out}/registry.tar.gz.part* ({size / 1e6:.1f} MB)")
+    if size > limit_mb * 1e6:
+        print(f"error: {size / 1e6:.1f} MB with no unfinished run left to drop, over the {limit_mb:g} MB limit",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", type=Path)
@@ -52,44 +155,10 @@ def main(argv=None) -> int:
     ap.add_argument("--limit-mb", type=float, default=36.0)
     ap.add_argument("--part-mb", type=int, default=15)
     a = ap.parse_args(argv)
-    db = a.results / "registry.sqlite"
-    if not db.is_file():
-        print(f"error: no registry at {db}", file=sys.stderr)
+    if not (a.results / "registry.sqlite").is_file():
+        print(f"error: no registry at {a.results / 'registry.sqlite'}", file=sys.stderr)
         return 2
-    a.out.mkdir(parents=True, exist_ok=True)
-    con = sqlite3.connect(db)
-    done = {r[0] for r in con.execute("select run_id from runs where status='completed'")}
-    con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-    _prune(a.results, done)
-    # Unfinished run groups (the seeds of one cell restart together) holding a checkpoint, least
-    # advanced first: the cheapest to train again.
-    groups: dict[str, list[str]] = {}
-    progress: dict[str, int] = {}
-    for run_id, steps in con.execute("select run_id, coalesce(steps_done, 0) from runs where status != 'completed'"):
-        if (a.results / "runs" / run_id / "checkpoints").is_dir():
-            g = re.sub(r"-s\d+$", "", run_id)
-            groups.setdefault(g, []).append(run_id)
-            progress[g] = max(progress.get(g, 0), int(steps))
-    order = sorted(groups, key=lambda g: (progress[g], g))
-    size = _pack(a.results, a.out, a.part_mb)
-    while size > a.limit_mb * 1e6 and order:
-        g = order.pop(0)
-        for run_id in sorted(groups[g]):
-            shutil.rmtree(a.results / "runs" / run_id / "checkpoints")
-            # Its curves go too: a retrained run must not show points of the one dropped.
-            con.execute("delete from curves where run_id=?", (run_id,))
-            con.execute("update runs set steps_done=0, message=?, updated=? where run_id=?", (RESTARTED, time.time(), run_id))
-        con.commit()
-        con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-        print(f"over {a.limit_mb:g} MB ({size / 1e6:.1f}): dropped the checkpoints and curves of {', '.join(sorted(groups[g]))} "
-              f"(at step {progress[g]:,}); they restart from 0")
-        size = _pack(a.results, a.out, a.part_mb)
-    con.close()
-    print(f"packed {a.results} into {a.out}/registry.tar.gz.part* ({size / 1e6:.1f} MB)")
-    if size > a.limit_mb * 1e6:
-        print(f"error: completed runs alone take {size / 1e6:.1f} MB, over the {a.limit_mb:g} MB limit", file=sys.stderr)
-        return 1
-    return 0
+    return pack(a.results, a.out, a.limit_mb, a.part_mb)
 
 
 if __name__ == "__main__":

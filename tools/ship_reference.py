@@ -3,11 +3,14 @@
     python tools/ship_reference.py RESULTS DEST --suite suites/quick.toml [--max-mb 30]
 
 What is shipped: the whole registry database (every run, curve and evaluation: the report needs
-nothing else) and the policy of the latest checkpoint of each completed run, so that anyone can
-evaluate the shipped agents again. Training state and the checkpoints of unfinished runs are
-left behind. If the policies exceed --max-mb, only each group's median seed (by its last clean
-evaluation, the seed the paper reports) keeps its policy. The suite file goes in as
-DEST/suite.toml, so the folder regenerates with the suite it was run with. DEST is replaced.
+nothing else), its report, the suite file as DEST/suite.toml (so the folder regenerates with
+the suite it was run with), and the policy of the latest checkpoint of each completed run, so
+that anyone can evaluate the shipped agents again. Training state and the checkpoints of
+unfinished runs stay behind. If everything exceeds --max-mb, only the median seed of each
+protagonist group keeps its policy (median of the clean evaluation, the seed Table 2 reports;
+other cells may report another seed, whose numbers are in the database all the same), together
+with the attackers trained against it. DEST, if it exists, must be a shipped reference; it is
+replaced only once the new one is complete.
 """
 
 from __future__ import annotations
@@ -29,23 +32,35 @@ def _size(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
+def _group(run_id: str) -> str:
+    return re.sub(r"-s\d+$", "", run_id)
+
+
 def _median_seeds(con: sqlite3.Connection, run_ids: list[str]) -> set[str]:
+    """Per protagonist group the median seed by clean return; attackers follow their victim."""
     from asabench.stats import median_seed
 
+    rows = {r[0]: r[1:] for r in con.execute("select run_id, kind, seed, parent from runs")}
     groups: dict[str, dict[int, str]] = {}
     for run_id in run_ids:
-        m = re.fullmatch(r"(.*)-s(\d+)", run_id)
-        group, seed = (m.group(1), int(m.group(2))) if m else (run_id, 0)
-        groups.setdefault(group, {})[seed] = run_id
+        if rows[run_id][0] != "attack":
+            groups.setdefault(_group(run_id), {})[int(rows[run_id][1])] = run_id
     keep = set()
     for by_seed in groups.values():
-        last = {}
+        clean = {}
         for seed, run_id in by_seed.items():
-            row = con.execute("select value from curves where run_id=? and kind='eval' order by step desc limit 1",
-                              (run_id,)).fetchone()
-            last[seed] = np.array([row[0] if row else np.nan])
-        ok = {s: v for s, v in last.items() if np.isfinite(v).all()}
+            # The clean cell as the report reads it: nominal dynamics, MJX, deterministic first.
+            got = con.execute("select mean from evaluations where run_id=? and attack='none' and mean is not null "
+                              "and coalesce(eta, 0)=0 and coalesce(kappa, 0)=0 and coalesce(mass_scale, 1)=1 "
+                              "and coalesce(damping_scale, 1)=1 and coalesce(backend, 'mjx')='mjx' "
+                              "order by deterministic desc, episodes desc limit 1", (run_id,)).fetchall()
+            if not got:  # no clean evaluation: the last point of the training-time evaluation curve
+                got = con.execute("select value from curves where run_id=? and kind='eval' and value is not null "
+                                  "order by step desc limit 1", (run_id,)).fetchall()
+            clean[seed] = np.array([g[0] for g in got], dtype=float)
+        ok = {s: v for s, v in clean.items() if np.isfinite(v).any()}
         keep.add(by_seed[median_seed(ok)] if ok else by_seed[min(by_seed)])
+    keep |= {r for r in run_ids if rows[r][0] == "attack" and rows[r][2] in keep}
     return keep
 
 
@@ -67,42 +82,60 @@ def main(argv=None) -> int:
     from asabench.suites import load_suite
 
     suite = load_suite(a.suite)
-    tmp = a.dest.with_name(a.dest.name + ".tmp")
+    dest = a.dest
+    if dest.exists() and not ((dest / "registry.sqlite").is_file() and (dest / "suite.toml").is_file()):
+        print(f"error: {dest} exists and is not a shipped reference (no registry.sqlite and suite.toml); "
+              "name a new folder", file=sys.stderr)
+        return 2
+    tmp = dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        return _ship(a.results, tmp, dest, a.suite, suite, a.max_mb, build_report)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _ship(results: Path, tmp: Path, dest: Path, suite_file: Path, suite, max_mb: float, build_report) -> int:
     (tmp / "runs").mkdir(parents=True)
-    # sqlite's backup API gives a consistent copy even with the WAL of a live registry.
-    src, dst = sqlite3.connect(src_db), sqlite3.connect(tmp / "registry.sqlite")
-    src.backup(dst)
-    src.close()
+    # sqlite's backup API gives a consistent copy even beside a live registry's WAL. The copy stays
+    # in WAL mode, as `Registry` sets it: opening the shipped file then changes none of its bytes.
+    dst = sqlite3.connect(tmp / "registry.sqlite")
+    with sqlite3.connect(results / "registry.sqlite") as src:
+        src.backup(dst)
+    shutil.copy2(suite_file, tmp / "suite.toml")
+    build_report(tmp, tmp / "report", suite.name, suite.table_budget)
     done = [r[0] for r in dst.execute("select run_id from runs where status='completed' order by run_id")]
     policies = {}
     for run_id in done:
-        ckpts = sorted(p for p in (a.results / "runs" / run_id / "checkpoints").glob("*")
+        ckpts = sorted(p for p in (results / "runs" / run_id / "checkpoints").glob("*")
                        if (p / "description.json").is_file())
         if ckpts:
             policies[run_id] = ckpts[-1]
+    room = max_mb * 1e6 - _size(tmp)  # what the database, the report and the suite leave
     total = sum(_size(p / "policy") for p in policies.values())
     keep = set(policies)
-    if total > a.max_mb * 1e6:
+    if total > room:
         keep = _median_seeds(dst, list(policies))
-        print(f"policies take {total / 1e6:.1f} MB, over {a.max_mb:g}: shipping the median seed of each group only")
+        print(f"policies take {total / 1e6:.1f} MB, {room / 1e6:.1f} MB left beside the database and report: "
+              "shipping the median seed of each group only")
     dst.close()
     for run_id in sorted(keep):
         ck = policies[run_id]
         out = tmp / "runs" / run_id / "checkpoints" / ck.name
         shutil.copytree(ck / "policy", out / "policy")
         shutil.copy2(ck / "description.json", out / "description.json")
-    shutil.copy2(a.suite, tmp / "suite.toml")
     size = _size(tmp)
-    if size > a.max_mb * 1e6:
-        shutil.rmtree(tmp)
-        print(f"error: {size / 1e6:.1f} MB even with median seeds only, over --max-mb {a.max_mb:g}", file=sys.stderr)
+    if size > max_mb * 1e6:
+        print(f"error: {size / 1e6:.1f} MB with median seeds only, over --max-mb {max_mb:g}", file=sys.stderr)
         return 1
-    build_report(tmp, tmp / "report", suite.name, suite.table_budget)
-    shutil.rmtree(a.dest, ignore_errors=True)
-    tmp.rename(a.dest)
-    print(f"shipped {len(done)} completed runs ({len(keep)} with their policy), {_size(a.dest) / 1e6:.1f} MB "
-          f"with the report, into {a.dest}")
+    old = dest.with_name(dest.name + ".old")
+    shutil.rmtree(old, ignore_errors=True)
+    if dest.exists():
+        dest.rename(old)
+    tmp.rename(dest)
+    shutil.rmtree(old, ignore_errors=True)
+    print(f"shipped {len(done)} completed runs ({len(keep)} with their policy), {size / 1e6:.1f} MB "
+          f"with the report, into {dest}")
     return 0
 
 
