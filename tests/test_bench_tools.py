@@ -177,3 +177,5 @@ def test_pack_registry_keeps_the_iteration_all_seeds_share(tmp_path):
 def test_pack_registry_refuses_a_missing_registry(tmp_path):
     r = _pack_tool(tmp_path / "nope", tmp_path / "out")
     assert r.returncode == 2 and "no registry" in r.stderr and "Traceback" not in r.stderr
+    r = _pack_tool(tmp_path / "nope", tmp_path / "out", "--limit-mb", "-1")
+    assert r.returncode == 2 and "--limit-mb must be positive" in r.stderr and "Traceback" not in r.stderr

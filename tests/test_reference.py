@@ -69,3 +69,13 @@ def test_ship_reference_will_not_replace_a_folder_that_is_not_a_reference(tmp_pa
                         "--suite", str(REF / "suite.toml")], capture_output=True, text=True)
     assert r.returncode == 2 and "not a shipped reference" in r.stderr
     assert (other / "README.md").read_text() == "keep me" and (other / "quick-x").is_dir()
+
+
+def test_ship_reference_rejects_a_bad_suite_file_and_size_in_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[suite\n")
+    tool = str(ROOT / "tools" / "ship_reference.py")
+    for extra in (["--suite", str(bad)], ["--suite", str(ROOT / "suites" / "quick.toml"), "--max-mb", "-3"]):
+        r = subprocess.run([sys.executable, tool, str(REF), str(tmp_path / "dest"), *extra], capture_output=True, text=True)
+        assert r.returncode == 2 and r.stderr.startswith("error: ") and "Traceback" not in r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "dest").exists()

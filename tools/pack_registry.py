@@ -155,6 +155,10 @@ def main(argv=None) -> int:
     ap.add_argument("--limit-mb", type=float, default=36.0)
     ap.add_argument("--part-mb", type=int, default=15)
     a = ap.parse_args(argv)
+    if a.limit_mb <= 0 or a.part_mb < 1:
+        print(f"error: --limit-mb must be positive and --part-mb at least 1 (got {a.limit_mb:g}, {a.part_mb})",
+              file=sys.stderr)
+        return 2
     if not (a.results / "registry.sqlite").is_file():
         print(f"error: no registry at {a.results / 'registry.sqlite'}", file=sys.stderr)
         return 2

@@ -81,7 +81,14 @@ def main(argv=None) -> int:
     from asabench.report.build import build_report
     from asabench.suites import load_suite
 
-    suite = load_suite(a.suite)
+    if a.max_mb <= 0:
+        print(f"error: --max-mb must be positive (got {a.max_mb:g})", file=sys.stderr)
+        return 2
+    try:
+        suite = load_suite(a.suite)
+    except ValueError as e:  # SuiteError: a one-line message naming the file and what is wrong
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     dest = a.dest
     if dest.exists() and not ((dest / "registry.sqlite").is_file() and (dest / "suite.toml").is_file()):
         print(f"error: {dest} exists and is not a shipped reference (no registry.sqlite and suite.toml); "
