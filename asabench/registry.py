@@ -246,6 +246,11 @@ def _name_of(value: Any) -> Any:
     return value
 
 
+def group_of(run_id: str) -> str:
+    """The prefix the seeds of one cell share: a run id without its ``-s<seed>`` suffix."""
+    return run_id.rsplit("-s", 1)[0]
+
+
 def make_run_id(kind: str, resolved_config: dict, seed: int) -> str:
     """A stable run id ``<task>-<method>-<hash10>-s<seed>`` (lowercase, ``[a-z0-9-]`` only).
 
@@ -639,7 +644,7 @@ class Registry:
             with self._connect() as conn:
                 rows = [r[0] for r in conn.execute("SELECT run_id FROM runs WHERE run_id LIKE ? ORDER BY run_id",
                                                    (prefix.replace("%", "") + "-s%",)).fetchall()]
-            if rows and all(r.rsplit("-s", 1)[0] == prefix for r in rows):
+            if rows and all(group_of(r) == prefix for r in rows):
                 return rows
             raise
 

@@ -17,7 +17,6 @@ they alone exceed the limit, this fails.
 from __future__ import annotations
 
 import argparse
-import re
 import shutil
 import sqlite3
 import subprocess
@@ -26,6 +25,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from asabench.registry import group_of  # noqa: E402  (this script runs from a checkout)
+
 RESTARTED = "checkpoint dropped to fit the device carry; the next sweep trains it from step 0"
 INTERRUPTED = "interrupted (packed for the next call); resumes from its last checkpoint"
 
@@ -33,10 +35,6 @@ INTERRUPTED = "interrupted (packed for the next call); resumes from its last che
 def _complete(run_dir: Path) -> dict[int, Path]:
     root = run_dir / "checkpoints"
     return {int(p.name): p for p in root.glob("*") if p.name.isdigit() and (p / "description.json").is_file()}
-
-
-def _group(run_id: str) -> str:
-    return re.sub(r"-s\d+$", "", run_id)
 
 
 def _copy(src: Path, dst: Path) -> sqlite3.Connection:
@@ -73,8 +71,9 @@ def _prune(con: sqlite3.Connection, root: Path) -> tuple[dict[str, list[str]], d
     steps: dict[str, int] = {}
     for run_id, status, s in rows:
         if status != "completed":
-            groups.setdefault(_group(run_id), []).append(run_id)
-            steps[_group(run_id)] = max(steps.get(_group(run_id), 0), int(s))
+            g = group_of(run_id)
+            groups.setdefault(g, []).append(run_id)
+            steps[g] = max(steps.get(g, 0), int(s))
     for run in sorted((root / "runs").glob("*")):
         ckpts = (run / "checkpoints")
         if not ckpts.is_dir():

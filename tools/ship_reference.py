@@ -16,7 +16,6 @@ replaced only once the new one is complete.
 from __future__ import annotations
 
 import argparse
-import re
 import shutil
 import sqlite3
 import sys
@@ -32,19 +31,16 @@ def _size(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
-def _group(run_id: str) -> str:
-    return re.sub(r"-s\d+$", "", run_id)
-
-
 def _median_seeds(con: sqlite3.Connection, run_ids: list[str]) -> set[str]:
     """Per protagonist group the median seed by clean return; attackers follow their victim."""
+    from asabench.registry import group_of
     from asabench.stats import median_seed
 
     rows = {r[0]: r[1:] for r in con.execute("select run_id, kind, seed, parent from runs")}
     groups: dict[str, dict[int, str]] = {}
     for run_id in run_ids:
         if rows[run_id][0] != "attack":
-            groups.setdefault(_group(run_id), {})[int(rows[run_id][1])] = run_id
+            groups.setdefault(group_of(run_id), {})[int(rows[run_id][1])] = run_id
     keep = set()
     for by_seed in groups.values():
         clean = {}
