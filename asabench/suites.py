@@ -246,6 +246,22 @@ def eval_cells(suite: Suite, prot: Protagonists, registry) -> tuple[list[EvalCel
     return unique, len(pending)
 
 
+def runs_still_needed(suite: Suite, registry) -> set[str]:
+    """Run ids whose checkpoints the suite's remaining work will load: protagonists not completed,
+    victims of attackers not trained yet, and the run and attacker of every evaluation cell not
+    stored yet. A completed run outside this set is needed again only to re-evaluate it."""
+    prot = protagonists(suite)
+    need = {r for *_, cfg in prot.cells for r in runner.run_ids(cfg, suite.seeds) if not _all_completed(registry, [r])}
+    for ids, kind, eta, kappa in attacker_jobs(suite, prot):
+        if not _attackers_done(registry, ids, kind, eta, kappa):
+            need.update(ids)
+    cells, _ = eval_cells(suite, prot, registry)
+    for c in cells:
+        if not registry.has_evaluation(c.spec()):
+            need.update(r for r in (c.run_id, c.attacker) if r)
+    return need
+
+
 # -- the sweep -----------------------------------------------------------------------------------
 
 def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, launcher="local",

@@ -179,3 +179,89 @@ def test_pack_registry_refuses_a_missing_registry(tmp_path):
     assert r.returncode == 2 and "no registry" in r.stderr and "Traceback" not in r.stderr
     r = _pack_tool(tmp_path / "nope", tmp_path / "out", "--limit-mb", "-1")
     assert r.returncode == 2 and "--limit-mb must be positive" in r.stderr and "Traceback" not in r.stderr
+
+
+PLAN3 = """
+[suite]
+name = "carry"
+tasks = ["PendulumSwingup"]
+seeds = "0-2"
+budgets = [0.1]
+table_budget = { PendulumSwingup = 0.1 }
+[train]
+num_timesteps = 1000
+[methods]
+ppo = "clean"
+[attack]
+steps = 1000
+kinds = ["hybrid"]
+fig6 = ["random-hybrid", "hybrid"]
+fig5 = false
+[eval]
+episodes = 2
+mass_scales = [0.5]
+damping_scales = []
+cotrained = false
+whitebox = []
+dm_control = false
+"""
+
+
+def test_pack_registry_leaves_behind_policies_the_suite_no_longer_needs(tmp_path):
+    """Over the limit, completed runs whose every evaluation is stored lose their weights first,
+    except the median seed and its attacker (what ship_reference ships); still-needed ones stay."""
+    import sqlite3
+
+    import numpy as np
+
+    from asabench import suites
+    from asabench.attacks import get_attack
+    from asabench.registry import Registry
+
+    (tmp_path / "carry.toml").write_text(PLAN3)
+    suite = suites.load_suite(tmp_path / "carry.toml")
+    res, reg = tmp_path / "res", Registry(tmp_path / "res")
+    prot = suites.protagonists(suite)
+    victims = prot.ids(suite)
+
+    def finished(run_id, seed, **kw):
+        reg.claim_run(run_id, task="PendulumSwingup", seed=seed, config={}, code_version=None, packages=None,
+                      device=None, num_timesteps=1000, **kw)
+        d = reg.run_dir(run_id) / "checkpoints" / "00000001"
+        (d / "policy").mkdir(parents=True)
+        (d / "policy" / "p.bin").write_bytes(np.random.default_rng(seed).bytes(300_000))
+        (d / "description.json").write_text("{}")
+        reg.complete_run(run_id, 1000)
+
+    for s, v in enumerate(victims):
+        finished(v, s, kind="train", method="ppo", eta=0.0, kappa=0.0)
+    [(ids, kind, eta, kappa)] = suites.attacker_jobs(suite, prot)
+    attackers = [f"attacker-s{s}" for s in range(3)]
+    for s, (v, a) in enumerate(zip(ids, attackers)):
+        finished(a, s, kind="attack", method=get_attack(kind).method, eta=eta, kappa=kappa, parent=v)
+    cells, waiting = suites.eval_cells(suite, prot, reg)
+    assert waiting == 0 and len(cells) == 12
+    clean = {victims[0]: 100.0, victims[1]: 300.0, victims[2]: 200.0}  # median: seed 2
+    open_cell = next(c for c in cells if c.run_id == victims[0] and c.mass_scale == 0.5)
+    for c in cells:
+        if c != open_cell:
+            value = clean[c.run_id] if c.attack == "none" and c.mass_scale == 1 else 50.0
+            reg.put_evaluation({**c.spec(), "returns": [value, value]})
+    assert suites.runs_still_needed(suite, reg) == {victims[0]}
+
+    r = _pack_tool(res, tmp_path / "out", "--limit-mb", "1.4", "--suite", tmp_path / "carry.toml")
+    assert r.returncode == 0, r.stdout + r.stderr
+    _unpack(tmp_path / "out", tmp_path / "got")
+    got = tmp_path / "got"
+    kept = {run for run in victims + attackers if (got / "runs" / run / "checkpoints" / "00000001" / "policy").is_dir()}
+    # seed 0 still owes an evaluation; seed 2 is the median seed, shipped with its attacker
+    assert kept == {victims[0], victims[2], attackers[2]}
+    rows = dict(sqlite3.connect(got / "registry.sqlite").execute("select run_id, status from runs"))
+    assert set(rows.values()) == {"completed"}  # only weights stay behind: rows, curves, evaluations go on
+    assert (res / "runs" / attackers[0] / "checkpoints" / "00000001" / "policy").is_dir()  # original untouched
+    # under the limit nothing is left behind
+    r = _pack_tool(res, tmp_path / "out2", "--limit-mb", "20", "--suite", tmp_path / "carry.toml")
+    assert r.returncode == 0 and "left behind" not in r.stdout
+    _unpack(tmp_path / "out2", tmp_path / "got2")
+    assert all((tmp_path / "got2" / "runs" / run / "checkpoints").is_dir() for run in victims + attackers)
+    assert _pack_tool(res, tmp_path / "out3", "--suite", tmp_path / "nope.toml").returncode == 2

@@ -15,7 +15,8 @@
 # into results/quick-carry/ (git-ignored) here and carry that folder on the next call.
 #
 # Environment: QUICK_MINUTES (7.5), QUICK_JOBS (2), QUICK_TRAIN_MINUTES (6.5), QUICK_SUITE
-# (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_CARRY_MB (36), QUICK_AUTOTUNE (unset: XLA's
+# (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_CARRY_MB (what the
+# checkout and wheelhouse leave of the 64 MiB a call carries), QUICK_AUTOTUNE (unset: XLA's
 # autotuning; 0 turns it off, see below), ASABENCH_COMMIT (the commit to record; the machine's copy
 # of .git may be stale).
 set -uo pipefail
@@ -90,8 +91,25 @@ timeout "$(python3 -c "print(int(max(5, 60 * $(left) - 25)))")" python3 -m asabe
   --results "$RES" --no-progress --only eval; stamp "eval rc=$?"
 timeout 20 python3 -m asabench.cli sweep "$SUITE" --results "$RES" --no-progress --dry-run | tail -4
 stamp "packing the registry"
-# Within the 64 MiB carry beside the 26 MB wheelhouse: the least-advanced unfinished runs restart.
-python3 tools/pack_registry.py "$RES" "$OUTDIR" --limit-mb "${QUICK_CARRY_MB:-36}" || rc=$?
+# The next call's working tree may hold 64 MiB in all: the checkout's files that git does not
+# ignore (results/reference included) and the wheelhouse travel too, so the registry gets what they
+# leave, less a 2 MB margin. Over it, the least-advanced unfinished groups restart.
+carry_mb() {
+  python3 - <<'PY'
+import os, subprocess
+try:
+    out = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], capture_output=True, check=True).stdout
+    files = [f for f in out.decode().split("\0") if f and not f.startswith("results/quick-carry/")]
+except (OSError, subprocess.CalledProcessError):
+    print(20); raise SystemExit  # no git here: a limit that has fitted beside this checkout so far
+files += [os.path.join("wheelhouse", f) for f in (os.listdir("wheelhouse") if os.path.isdir("wheelhouse") else [])]
+used = sum(os.path.getsize(f) for f in files if os.path.isfile(f))
+print(f"{max(1.0, (64 * 2**20 - used) / 1e6 - 2):.1f}")
+PY
+}
+LIMIT="${QUICK_CARRY_MB:-$(carry_mb)}"
+stamp "carry limit for the registry: $LIMIT MB"
+python3 tools/pack_registry.py "$RES" "$OUTDIR" --limit-mb "$LIMIT" --suite "$SUITE" || rc=$?
 ls -la "$OUTDIR"
 stamp "done"
 exit $rc

@@ -1,17 +1,23 @@
 """Pack a registry for carrying to the next GPU call: registry.tar.gz.part* of at most LIMIT MB in all.
 
-    python tools/pack_registry.py RESULTS OUTDIR [--limit-mb 36] [--part-mb 15]
+    python tools/pack_registry.py RESULTS OUTDIR [--limit-mb 20] [--part-mb 15] [--suite FILE]
 
 RESULTS itself is left as it is (a warm machine goes on from it); a copy is pruned and packed.
 The copy keeps, per run, one checkpoint: for a completed run its latest policy (no training
 state), and for an unfinished run group (the seeds of one cell, which resume together from an
-iteration they all hold) the latest iteration every seed holds, with its training state. A
-device call carries at most 64 MiB and the wheelhouse takes 26 of it, so when the pack is over
-the limit the least-advanced unfinished groups lose their checkpoints and curves, and are marked
-to restart from step 0 (a group with no common iteration goes first: it could not resume anyway).
+iteration they all hold) the latest iteration every seed holds, with its training state.
+
+A device call carries at most 64 MiB, the checkout and the wheelhouse included, so when the pack
+is over the limit it sheds, in this order:
+1. with --suite, the policies of completed runs that nothing left in the suite loads (no attacker
+   still to train against them, no evaluation cell still to fill) and that tools/ship_reference.py
+   would not ship either (not a protagonist group's median seed, nor an attacker of one). The run
+   stays completed with all its curves and evaluations; only its weights stay behind;
+2. the checkpoints and curves of the least-advanced unfinished groups, which are marked to
+   restart from step 0 (a group with no common iteration goes first: it could not resume anyway).
 Unfinished rows are marked not running, so the next machine does not wait for a dead process's
-heartbeat to go stale. Completed runs, their curves and all evaluations are never dropped; if
-they alone exceed the limit, this fails.
+heartbeat to go stale. Completed runs' rows, curves and all evaluations are never dropped; if
+what is left still exceeds the limit, this fails.
 """
 
 from __future__ import annotations
@@ -26,8 +32,11 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # ship_reference's median-seed rule
 from asabench.registry import group_of  # noqa: E402  (this script runs from a checkout)
 
+NOT_CARRIED = ("policy not carried between GPU calls: nothing left in the suite loads it, "
+               "and the median seed's is kept")
 RESTARTED = "checkpoint dropped to fit the device carry; the next sweep trains it from step 0"
 INTERRUPTED = "interrupted (packed for the next call); resumes from its last checkpoint"
 
@@ -113,6 +122,29 @@ def _prune(con: sqlite3.Connection, root: Path) -> tuple[dict[str, list[str]], d
     return holding, steps
 
 
+def _spare_policies(con: sqlite3.Connection, root: Path, results: Path, suite_file: Path) -> list[str]:
+    """Completed runs whose policy neither the suite's remaining work nor a shipped reference needs."""
+    from asabench.registry import Registry
+    from asabench.suites import load_suite, runs_still_needed
+    from ship_reference import median_seed_runs
+
+    done = [r for (r,) in con.execute("select run_id from runs where status='completed' order by run_id")
+            if _complete(root / "runs" / r)]
+    if not done:
+        return []
+    need = runs_still_needed(load_suite(suite_file), Registry(results))
+    return sorted(set(done) - need - median_seed_runs(con, done))
+
+
+def _drop_policies(con: sqlite3.Connection, root: Path, run_ids: list[str]) -> None:
+    now = time.time()
+    for run_id in run_ids:
+        con.execute("update runs set message=?, updated=? where run_id=?", (NOT_CARRIED, now, run_id))
+    con.commit()
+    for run_id in run_ids:
+        shutil.rmtree(root / "runs" / run_id / "checkpoints", ignore_errors=True)
+
+
 def _pack(root: Path, out: Path, part_mb: int) -> int:
     for old in out.glob("registry.tar.gz.part*"):
         old.unlink()
@@ -124,7 +156,7 @@ def _pack(root: Path, out: Path, part_mb: int) -> int:
     return sum(p.stat().st_size for p in out.glob("registry.tar.gz.part*"))
 
 
-def pack(results: Path, out: Path, limit_mb: float = 36.0, part_mb: int = 15) -> int:
+def pack(results: Path, out: Path, limit_mb: float = 20.0, part_mb: int = 15, suite: Path | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="pack-", dir=out) as tmp:
         root = Path(tmp) / "registry"
@@ -132,6 +164,13 @@ def pack(results: Path, out: Path, limit_mb: float = 36.0, part_mb: int = 15) ->
         holding, steps = _prune(con, root)
         order = sorted(holding, key=lambda g: (steps[g], g))
         size = _pack(root, out, part_mb)
+        if size > limit_mb * 1e6 and suite is not None:
+            spare = _spare_policies(con, root, results, suite)
+            if spare:
+                _drop_policies(con, root, spare)
+                print(f"over {limit_mb:g} MB ({size / 1e6:.1f}): left behind the policies of {len(spare)} completed "
+                      f"runs nothing left in the suite loads: {', '.join(spare)}")
+                size = _pack(root, out, part_mb)
         while size > limit_mb * 1e6 and order:
             g = order.pop(0)
             _reset(con, root, sorted(holding[g]), RESTARTED)
@@ -151,8 +190,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", type=Path)
     ap.add_argument("out", type=Path)
-    ap.add_argument("--limit-mb", type=float, default=36.0)
+    ap.add_argument("--limit-mb", type=float, default=20.0)
     ap.add_argument("--part-mb", type=int, default=15)
+    ap.add_argument("--suite", type=Path, default=None,
+                    help="the suite being run: lets completed runs it no longer needs leave their policy behind")
     a = ap.parse_args(argv)
     if a.limit_mb <= 0 or a.part_mb < 1:
         print(f"error: --limit-mb must be positive and --part-mb at least 1 (got {a.limit_mb:g}, {a.part_mb})",
@@ -161,7 +202,15 @@ def main(argv=None) -> int:
     if not (a.results / "registry.sqlite").is_file():
         print(f"error: no registry at {a.results / 'registry.sqlite'}", file=sys.stderr)
         return 2
-    return pack(a.results, a.out, a.limit_mb, a.part_mb)
+    if a.suite is not None:
+        from asabench.suites import load_suite
+
+        try:
+            load_suite(a.suite)
+        except (OSError, ValueError) as e:  # SuiteError is a ValueError
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    return pack(a.results, a.out, a.limit_mb, a.part_mb, a.suite)
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ def _size(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
-def _median_seeds(con: sqlite3.Connection, run_ids: list[str]) -> set[str]:
+def median_seed_runs(con: sqlite3.Connection, run_ids: list[str]) -> set[str]:
     """Per protagonist group the median seed by clean return; attackers follow their victim."""
     from asabench.registry import group_of
     from asabench.stats import median_seed
@@ -118,7 +118,7 @@ def _ship(results: Path, tmp: Path, dest: Path, suite_file: Path, suite, max_mb:
     total = sum(_size(p / "policy") for p in policies.values())
     keep = set(policies)
     if total > room:
-        keep = _median_seeds(dst, list(policies))
+        keep = median_seed_runs(dst, list(policies))
         print(f"policies take {total / 1e6:.1f} MB, {room / 1e6:.1f} MB left beside the database and report: "
               "shipping the median seed of each group only")
     dst.close()
