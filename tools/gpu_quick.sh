@@ -12,7 +12,8 @@
 # (15 MB pieces, QUICK_CARRY_MB in all, by tools/pack_registry.py): one checkpoint per run, with
 # training state only for runs not completed (needed to resume; ~9-15 MB per 3-seed
 # PendulumSwingup group; the least advanced restart from 0 when over the limit). Copy those parts
-# into results/quick-carry/ (git-ignored) here and carry that folder on the next call.
+# into results/quick-carry/ (git-ignored) here, with $OUT/jax-cache.tar (the newest compile-cache
+# entries, in what the registry leaves of the limit), and carry that folder on the next call.
 #
 # Environment: QUICK_MINUTES (7.5), QUICK_JOBS (2), QUICK_TRAIN_MINUTES (6.5), QUICK_SUITE
 # (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_CARRY_MB (what the
@@ -32,7 +33,7 @@ mkdir -p "$OUTDIR" "$RES"
 exec > >(tee -a "$OUTDIR/quick.log") 2>&1
 stamp() { echo "[$(date +%H:%M:%S) +$(( $(date +%s) - T0 ))s] $*"; }
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
-export ASABENCH_JAX_CACHE=/tmp/jax-cache
+export ASABENCH_JAX_CACHE="${ASABENCH_JAX_CACHE:-/tmp/jax-cache}"
 # XLA's autotuning is on unless QUICK_AUTOTUNE names a level (0 = off). Sessions 1 and 3 ran
 # with it off, to shorten compiles, and the sweep trained at ~2.9M env steps/s where the bench's
 # iteration loop (autotuning on, cold compiles of 28-43 s) reaches ~8M for the same configuration.
@@ -52,6 +53,13 @@ export PYTHONPATH="$REPO:$SITE"
 [ -z "${ASABENCH_COMMIT:-}" ] && [ -f wheelhouse/COMMIT ] && export ASABENCH_COMMIT="$(cat wheelhouse/COMMIT) (wheelhouse)"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv || true
 
+# The compile cache of earlier calls, if carried: a resumed group, its evaluations and any program
+# compiled before on this kind of card load instead of compiling (~30-40 s each). Entries of
+# another card kind or XLA flags are simply never hit.
+if [ -f results/quick-carry/jax-cache.tar ] && [ -z "$(ls -A "$ASABENCH_JAX_CACHE" 2>/dev/null)" ]; then
+  mkdir -p "$ASABENCH_JAX_CACHE" && tar -xf results/quick-carry/jax-cache.tar -C "$ASABENCH_JAX_CACHE" \
+    && stamp "unpacked $(ls "$ASABENCH_JAX_CACHE" | wc -l) carried compile-cache files"
+fi
 if [ -f "$RES/registry.sqlite" ]; then
   stamp "continuing the registry left on this (warm) machine"
 elif ls results/quick-carry/registry.tar.gz.part* >/dev/null 2>&1; then
@@ -110,6 +118,24 @@ PY
 LIMIT="${QUICK_CARRY_MB:-$(carry_mb)}"
 stamp "carry limit for the registry: $LIMIT MB"
 python3 tools/pack_registry.py "$RES" "$OUTDIR" --limit-mb "$LIMIT" --suite "$SUITE" || rc=$?
+# What the registry leaves of the limit carries the newest compile-cache entries (one file each,
+# already compressed by JAX), so that the next cold machine need not compile them again.
+python3 - "$ASABENCH_JAX_CACHE" "$OUTDIR" "$LIMIT" <<'PY' || true
+import sys, tarfile
+from pathlib import Path
+cache, out, limit = Path(sys.argv[1]), Path(sys.argv[2]), float(sys.argv[3]) * 1e6
+room = limit - sum(p.stat().st_size for p in out.glob("registry.tar.gz.part*")) - 1e6
+files = sorted((p for p in cache.glob("*") if p.is_file()), key=lambda p: -p.stat().st_mtime)
+keep, used = [], 0
+for p in files:
+    if used + p.stat().st_size <= min(room, 15e6):
+        keep.append(p); used += p.stat().st_size
+if keep:
+    with tarfile.open(out / "jax-cache.tar", "w") as tar:
+        for p in keep:
+            tar.add(p, arcname=p.name)
+print(f"compile cache: {len(keep)} of {len(files)} files ({used / 1e6:.1f} MB) packed into {out}/jax-cache.tar")
+PY
 ls -la "$OUTDIR"
 stamp "done"
 exit $rc
