@@ -88,6 +88,9 @@ parallel_sweep() {  # stage, minutes
   done
   wait "${pids[@]}"
   for i in $(seq 1 "$JOBS"); do echo "--- $1 worker $i"; grep -E "completed|paused|skipped|steps/s|Error|error" "$OUTDIR/$1-$i.log" | tail -8; done
+  # One file for all workers' logs: at most 8 files come back from $OUT, and the packed
+  # registry and compile cache take up to three.
+  for i in $(seq 1 "$JOBS"); do echo "=== $1 worker $i"; cat "$OUTDIR/$1-$i.log"; rm -f "$OUTDIR/$1-$i.log"; done >> "$OUTDIR/workers.log"
 }
 parallel_sweep train "$(python3 -c "print(min(${QUICK_TRAIN_MINUTES:-6.5}, $(left) - 1.5))")"; rc=0
 stamp "train done"
