@@ -187,10 +187,55 @@ def test_gae_truncation_is_not_termination():
     # bug 2: do not cut the recursion at a time limit
     adv_no_cut, _ = _run_gae(rewards, values, next_values, term, term, 0.99, 0.95)
     assert np.max(np.abs(adv_no_cut - ref_adv)) > 1e-2
-    # and where neither flag is set anywhere in a column's future the columns agree
-    clean = (dones.sum(0) == 0)
-    if clean.any():
-        np.testing.assert_allclose(adv_as_term[:, clean], ref_adv[:, clean], atol=1e-5)
+    # a column with no flag at all: both mistakes leave it alone, so they differ only where flags are
+    term[:, -1] = trunc[:, -1] = 0.0
+    dones = np.maximum(term, trunc)
+    ref_adv, _ = ref_gae(rewards, values, next_values, term, trunc, 0.99, 0.95)
+    adv_as_term, _ = _run_gae(rewards, values, next_values, dones, dones, 0.99, 0.95)
+    np.testing.assert_allclose(adv_as_term[:, -1], ref_adv[:, -1], rtol=1e-5, atol=1e-5)
+    assert np.max(np.abs(adv_as_term[:, :-1] - ref_adv[:, :-1])) > 1e-2
+
+
+def test_trainer_feeds_gae_the_true_final_state_and_the_sign_of_each_player():
+    """Trainer._advantages on a hand-built trajectory, with V(o) = o . w as the value function.
+
+    Steps (one env): 0 plain, 1 time limit (the next seen observation is a reset one), 2 plain,
+    3 termination. The protagonist bootstraps from the next observation it sees, or from the true
+    final state at an episode end; the adversary, which sees true states, from the final state at
+    every step, and plays for -r."""
+    from asabench import trainer
+    from conftest import tiny_config
+
+    cfg = tiny_config(method="asa", eta=0.05, kappa=0.05, normalize_observations=False, reward_scaling=2.0)
+    tr = trainer.make_train(cfg)
+    rng = np.random.default_rng(3)
+    w = np.array([0.7, -1.3, 0.4])
+    V = lambda o: np.asarray(o) @ w  # noqa: E731
+    obs = rng.normal(size=(4, 1, 3)).astype(np.float32)        # what the player saw at each step
+    final_obs = rng.normal(size=(4, 1, 3)).astype(np.float32)  # the true state each step reached
+    boot_obs = rng.normal(size=(1, 3)).astype(np.float32)      # what it sees after the last step
+    reward = rng.normal(size=(4, 1)).astype(np.float32)
+    done = np.array([[0.0], [1.0], [0.0], [1.0]], np.float32)
+    term = np.array([[0.0], [0.0], [0.0], [1.0]], np.float32)
+    traj = {"reward": jnp.asarray(reward), "done": jnp.asarray(done), "termination": jnp.asarray(term)}
+    player = type("P", (), {"params": jnp.asarray(w, jnp.float32), "stats": None})()
+    value_fn = lambda params, o: o @ params  # noqa: E731
+    trunc = done * (1 - term)
+
+    adv, targets = tr._advantages(player, value_fn, jnp.asarray(obs), jnp.asarray(final_obs), jnp.asarray(boot_obs),
+                                  traj, 1.0)
+    seen_next = np.concatenate([obs[1:], boot_obs[None]], 0)
+    next_v = np.where(done > 0, V(final_obs), V(seen_next))
+    ref_adv, ref_t = ref_gae(2.0 * reward, V(obs), next_v, term, trunc, cfg.discounting, cfg.gae_lambda)
+    np.testing.assert_allclose(np.asarray(adv), ref_adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(targets), ref_t, rtol=1e-5, atol=1e-5)
+    # bootstrapping the time limit from the reset observation would be a different answer
+    wrong, _ = ref_gae(2.0 * reward, V(obs), V(seen_next), term, trunc, cfg.discounting, cfg.gae_lambda)
+    assert abs(wrong[1, 0] - ref_adv[1, 0]) > 1e-2
+
+    adv_a, _ = tr._advantages(player, value_fn, jnp.asarray(obs), jnp.asarray(final_obs), None, traj, -1.0)
+    ref_a, _ = ref_gae(-2.0 * reward, V(obs), V(final_obs), term, trunc, cfg.discounting, cfg.gae_lambda)
+    np.testing.assert_allclose(np.asarray(adv_a), ref_a, rtol=1e-5, atol=1e-5)
 
 
 # ------------------------------------------------------------------------ 2. clipped surrogate
@@ -481,9 +526,9 @@ def test_two_head_action_head_depends_on_state_perturbation(two_head):
     raw_s1 = jnp.asarray(rng.normal(size=(6, OBS)), jnp.float32)
     raw_s2 = raw_s1 + 0.7
     raw_a = jnp.asarray(rng.normal(size=(6, ACT)), jnp.float32)
-    f, logits_s = adv._two.apply(params["policy"], obs, method=TwoHeadPolicy.state_head)
-    la1 = adv._two.apply(params["policy"], f, jnp.tanh(raw_s1), method=TwoHeadPolicy.action_head)
-    la2 = adv._two.apply(params["policy"], f, jnp.tanh(raw_s2), method=TwoHeadPolicy.action_head)
+    # the heads from the independent numpy forward pass, not from the module under test
+    _, logits_s, la1 = ref_two_head(params, np_(obs), np.tanh(np_(raw_s1)))
+    _, _, la2 = ref_two_head(params, np_(obs), np.tanh(np_(raw_s2)))
     assert np.all(np.abs(np_(la1) - np_(la2)).max(-1) > 1e-3)
     # the action part of the log-prob changes ...
     lpa1, lpa2 = ref_normal_log_prob(la1, raw_a), ref_normal_log_prob(la2, raw_a)
@@ -530,9 +575,7 @@ def test_two_head_sample_consistent_and_bounded(two_head):
         lp, _ = adv.log_prob_entropy(params, o, raw)
         np.testing.assert_allclose(np_(logp), np_(lp), rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(np_(a_s), np.tanh(np_(raw[:, :OBS])), atol=1e-6)
-        np.testing.assert_allclose(np_(a_a), np.tanh(np_(raw[:, OBS:])), atol=1e-6)
-        for x in (a_s, a_a):
-            assert np.all(np.abs(np.asarray(x)) <= 1.0)
+        np.testing.assert_allclose(np_(a_a), np.tanh(np_(raw[:, OBS:])), atol=1e-6)  # so within [-1, 1]
     # the mode is the tanh of the means, the action mean conditioned on the state mode
     a_s, a_a = adv.mode(params, obs)
     _, ls, _ = ref_two_head(params, np_(obs), np.zeros((6, OBS)))

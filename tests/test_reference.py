@@ -49,7 +49,22 @@ def test_reference_ships_again_and_regenerates_its_report(tmp_path):
         pd.testing.assert_frame_equal(pd.read_csv(report / f"table{n}.csv"), pd.read_csv(REF / "report" / f"table{n}.csv"))
     cells = pd.read_csv(report / "cells.csv")
     ppo = cells[(cells.method == "ppo") & (cells.attack == "none") & (cells.mass_scale == 1) & (cells.damping_scale == 1)]
-    assert round(float(ppo["mean"].iloc[0]), 2) == 481.25  # the number quoted in results/reference/README.md
+    # Table 2's PPO cell, recomputed from the stored per-episode returns: the median seed by mean
+    # clean return (lower middle of an even count), then that seed's mean and population std
+    import json
+
+    import numpy as np
+
+    per_seed = sorted((float(np.mean(json.loads(ret))), float(np.std(json.loads(ret))), seed)
+                      for ret, seed in con.execute(
+                          "select e.returns_json, r.seed from evaluations e join runs r using (run_id) "
+                          "where r.method='ppo' and r.kind='train' and e.attack='none' and coalesce(e.eta, 0)=0 "
+                          "and coalesce(e.kappa, 0)=0 and e.mass_scale=1 and e.damping_scale=1"))
+    mean, sd, _ = per_seed[(len(per_seed) - 1) // 2]
+    assert len(per_seed) == 3 and float(ppo["mean"].iloc[0]) == pytest.approx(mean, abs=1e-6)
+    # and the figure the READMEs quote is that number
+    quoted = f"{mean:.1f} ± {sd:.1f}"
+    assert quoted in (REF.parent / "README.md").read_text() and quoted in (ROOT / "README.md").read_text()
 
 
 def test_ship_reference_refuses_a_missing_registry(tmp_path):

@@ -74,6 +74,26 @@ def test_bootstrap_point_and_ordering():
     assert lo < hi
 
 
+def test_bootstrap_interval_matches_a_brute_force_stratified_resampler():
+    """Endpoints against an independent loop: per task, resample its runs with replacement, pool
+    them, take scipy's 25% trimmed mean (the IQM); percentiles of 4000 replicates each."""
+    from scipy.stats import trim_mean
+
+    rng = np.random.default_rng(4)
+    scores = np.concatenate([rng.normal(10, 3, size=(8, 1)), rng.exponential(5, size=(8, 1)),
+                             rng.normal(-2, 1, size=(8, 1))], axis=1)
+    _, lo, hi = stratified_bootstrap_ci(scores, reps=4000, seed=11)
+    ref_rng = np.random.default_rng(99)
+    reps = [trim_mean(np.concatenate([col[ref_rng.integers(0, len(col), len(col))] for col in scores.T]), 0.25)
+            for _ in range(4000)]
+    ref_lo, ref_hi = np.percentile(reps, [2.5, 97.5])
+    # Monte Carlo error of a 2.5% percentile of 4000 draws is ~0.05 here; the interval is ~2.5 wide
+    assert lo == pytest.approx(ref_lo, abs=0.15) and hi == pytest.approx(ref_hi, abs=0.15)
+    # pooling all runs without strata gives a visibly different (wider) interval
+    pooled = [trim_mean(scores.ravel()[ref_rng.integers(0, scores.size, scores.size)], 0.25) for _ in range(4000)]
+    assert np.ptp(np.percentile(pooled, [2.5, 97.5])) > (ref_hi - ref_lo) + 0.3
+
+
 def test_bootstrap_1d_equals_single_task():
     rng = np.random.default_rng(1)
     x = rng.normal(size=20)

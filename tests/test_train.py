@@ -65,10 +65,16 @@ def test_alternating_schedule_freezes_the_other_player():
     same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))  # noqa: E731
     assert same(before.adversary.params, after.adversary.params)
     assert not same(before.protagonist.params, after.protagonist.params)
+    # the frozen player's observation statistics stay too; the learner's count every step it saw
+    seen = cfg.unroll_length * cfg.num_unrolls * cfg.num_envs
+    assert same(before.adversary.stats, after.adversary.stats)
+    np.testing.assert_array_equal(after.protagonist.stats.count - before.protagonist.stats.count, [seen])
     state, _ = tr.iterate(state, trainer.ADVERSARY)
     again = jax.device_get(state)
     assert same(after.protagonist.params, again.protagonist.params)
     assert not same(after.adversary.params, again.adversary.params)
+    assert same(after.protagonist.stats, again.protagonist.stats)
+    np.testing.assert_array_equal(again.adversary.stats.count - after.adversary.stats.count, [seen])
 
 
 def test_resume_equals_unbroken_run(tmp_path):
