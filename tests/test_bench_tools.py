@@ -253,15 +253,27 @@ def test_pack_registry_leaves_behind_policies_the_suite_no_longer_needs(tmp_path
     assert r.returncode == 0, r.stdout + r.stderr
     _unpack(tmp_path / "out", tmp_path / "got")
     got = tmp_path / "got"
-    kept = {run for run in victims + attackers if (got / "runs" / run / "checkpoints" / "00000001" / "policy").is_dir()}
-    # seed 0 still owes an evaluation; seed 2 is the median seed, shipped with its attacker
-    assert kept == {victims[0], victims[2], attackers[2]}
+
+    def kept(where):
+        return {run for run in victims + attackers
+                if (where / "runs" / run / "checkpoints" / "00000001" / "policy").is_dir()}
+
+    # 1.8 MB of weights over a 1.4 MB limit: two of the spare ones go (seed 0 still owes an
+    # evaluation; seed 2 is the median seed, shipped with its attacker), no more than that
+    assert kept(got) == {victims[0], victims[1], victims[2], attackers[2]}
     rows = dict(sqlite3.connect(got / "registry.sqlite").execute("select run_id, status from runs"))
     assert set(rows.values()) == {"completed"}  # only weights stay behind: rows, curves, evaluations go on
     assert (res / "runs" / attackers[0] / "checkpoints" / "00000001" / "policy").is_dir()  # original untouched
+    # The next machine fills seed 0's cell and packs tighter: the median is still seed 2, although
+    # seed 1's attacker left its weights behind, so seed 2 and its attacker keep theirs.
+    Registry(got).put_evaluation({**open_cell.spec(), "returns": [50.0, 50.0]})
+    r = _pack_tool(got, tmp_path / "out1", "--limit-mb", "1.0", "--suite", tmp_path / "carry.toml")
+    assert r.returncode == 0, r.stdout + r.stderr
+    _unpack(tmp_path / "out1", tmp_path / "got1")
+    assert kept(tmp_path / "got1") == {victims[1], victims[2], attackers[2]}
     # under the limit nothing is left behind
     r = _pack_tool(res, tmp_path / "out2", "--limit-mb", "20", "--suite", tmp_path / "carry.toml")
     assert r.returncode == 0 and "left behind" not in r.stdout
     _unpack(tmp_path / "out2", tmp_path / "got2")
-    assert all((tmp_path / "got2" / "runs" / run / "checkpoints").is_dir() for run in victims + attackers)
+    assert kept(tmp_path / "got2") == set(victims + attackers)
     assert _pack_tool(res, tmp_path / "out3", "--suite", tmp_path / "nope.toml").returncode == 2

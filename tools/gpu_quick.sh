@@ -110,19 +110,21 @@ carry_mb() {
 import os, subprocess
 try:
     out = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], capture_output=True, check=True).stdout
-    files = [f for f in out.decode().split("\0") if f and not f.startswith("results/quick-carry/")]
-except (OSError, subprocess.CalledProcessError):
-    print(20); raise SystemExit  # no git here: a limit that has fitted beside this checkout so far
-files += [os.path.join("wheelhouse", f) for f in (os.listdir("wheelhouse") if os.path.isdir("wheelhouse") else [])]
-used = sum(os.path.getsize(f) for f in files if os.path.isfile(f))
-print(f"{max(1.0, (64 * 2**20 - used) / 1e6 - 2):.1f}")
+    files = [f for f in out.decode(errors="surrogateescape").split("\0") if f and not f.startswith("results/quick-carry/")]
+    files += [os.path.join("wheelhouse", f) for f in (os.listdir("wheelhouse") if os.path.isdir("wheelhouse") else [])]
+    used = sum(os.path.getsize(f) for f in files if os.path.isfile(f))
+    print(f"{max(1.0, (64 * 2**20 - used) / 1e6 - 2):.1f}")
+except Exception:  # no usable git here: a limit that has fitted beside this checkout so far
+    print(20)
 PY
 }
 LIMIT="${QUICK_CARRY_MB:-$(carry_mb)}"
+[[ "$LIMIT" =~ ^[0-9]+([.][0-9]+)?$ ]] || LIMIT=20
 stamp "carry limit for the registry: $LIMIT MB"
 python3 tools/pack_registry.py "$RES" "$OUTDIR" --limit-mb "$LIMIT" --suite "$SUITE" || rc=$?
 # What the registry leaves of the limit carries the newest compile-cache entries (one file each,
 # already compressed by JAX), so that the next cold machine need not compile them again.
+rm -f "$OUTDIR/jax-cache.tar"   # a tar of an earlier pass would travel beside the new parts
 python3 - "$ASABENCH_JAX_CACHE" "$OUTDIR" "$LIMIT" <<'PY' || true
 import sys, tarfile
 from pathlib import Path
@@ -137,7 +139,10 @@ if keep:
     with tarfile.open(out / "jax-cache.tar", "w") as tar:
         for p in keep:
             tar.add(p, arcname=p.name)
-print(f"compile cache: {len(keep)} of {len(files)} files ({used / 1e6:.1f} MB) packed into {out}/jax-cache.tar")
+    if (out / "jax-cache.tar").stat().st_size > min(room, 15e6):  # tar's headers on top of the files
+        (out / "jax-cache.tar").unlink(); keep, used = [], 0
+print(f"compile cache: {len(keep)} of {len(files)} files ({used / 1e6:.1f} MB) packed into {out}/jax-cache.tar"
+      if keep else f"compile cache: no room beside the registry for any of its {len(files)} files")
 PY
 ls -la "$OUTDIR"
 stamp "done"

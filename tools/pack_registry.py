@@ -123,17 +123,37 @@ def _prune(con: sqlite3.Connection, root: Path) -> tuple[dict[str, list[str]], d
 
 
 def _spare_policies(con: sqlite3.Connection, root: Path, results: Path, suite_file: Path) -> list[str]:
-    """Completed runs whose policy neither the suite's remaining work nor a shipped reference needs."""
+    """Completed runs whose policy neither the suite's remaining work nor a shipped reference
+    needs, largest first. The median is taken over every completed run, with or without weights
+    here, so that weights left behind by an earlier call do not move it; and a protagonist group
+    whose median could still move (a seed not completed, or some seeds with a clean evaluation and
+    some without) keeps every seed's policy, and so do the attackers trained on it."""
     from asabench.registry import Registry
     from asabench.suites import load_suite, runs_still_needed
-    from ship_reference import median_seed_runs
+    from ship_reference import clean_evaluation, median_seed_runs
 
-    done = [r for (r,) in con.execute("select run_id from runs where status='completed' order by run_id")
-            if _complete(root / "runs" / r)]
-    if not done:
+    runs = {r: (status, kind, parent) for r, status, kind, parent in
+            con.execute("select run_id, status, kind, parent from runs")}
+    done = sorted(r for r, (status, _, _) in runs.items() if status == "completed")
+    holding = [r for r in done if _complete(root / "runs" / r)]
+    if not holding:
         return []
     need = runs_still_needed(load_suite(suite_file), Registry(results))
-    return sorted(set(done) - need - median_seed_runs(con, done))
+    groups: dict[str, list[str]] = {}
+    for r, (_, kind, _) in runs.items():
+        if kind != "attack":
+            groups.setdefault(group_of(r), []).append(r)
+    unsettled = {g for g, seeds in groups.items()
+                 if any(runs[r][0] != "completed" for r in seeds)
+                 or len({bool(clean_evaluation(con, r)) for r in seeds}) > 1}
+    protected = {r for r, (_, kind, parent) in runs.items()
+                 if group_of(parent if kind == "attack" and parent else r) in unsettled}
+    spare = set(holding) - need - protected - median_seed_runs(con, done)
+    return sorted(spare, key=lambda r: (-_size(root / "runs" / r), r))
+
+
+def _size(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
 def _drop_policies(con: sqlite3.Connection, root: Path, run_ids: list[str]) -> None:
@@ -166,10 +186,16 @@ def pack(results: Path, out: Path, limit_mb: float = 20.0, part_mb: int = 15, su
         size = _pack(root, out, part_mb)
         if size > limit_mb * 1e6 and suite is not None:
             spare = _spare_policies(con, root, results, suite)
-            if spare:
-                _drop_policies(con, root, spare)
-                print(f"over {limit_mb:g} MB ({size / 1e6:.1f}): left behind the policies of {len(spare)} completed "
-                      f"runs nothing left in the suite loads: {', '.join(spare)}")
+            while size > limit_mb * 1e6 and spare:
+                # Largest first, and only as many as the excess (weights hardly compress): the
+                # fewer left behind, the fewer a later edit of the suite could find missing.
+                drop, freed = [], 0
+                while spare and size - freed > limit_mb * 1e6:
+                    drop.append(spare.pop(0))
+                    freed += _size(root / "runs" / drop[-1] / "checkpoints")
+                _drop_policies(con, root, drop)
+                print(f"over {limit_mb:g} MB ({size / 1e6:.1f}): left behind the policies of {len(drop)} completed "
+                      f"runs nothing left in the suite loads: {', '.join(drop)}")
                 size = _pack(root, out, part_mb)
         while size > limit_mb * 1e6 and order:
             g = order.pop(0)

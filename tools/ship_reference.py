@@ -31,6 +31,14 @@ def _size(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
+def clean_evaluation(con: sqlite3.Connection, run_id: str) -> list[tuple[float]]:
+    """The clean cell's mean as the report reads it (nominal dynamics, MJX, deterministic first), or []."""
+    return con.execute("select mean from evaluations where run_id=? and attack='none' and mean is not null "
+                       "and coalesce(eta, 0)=0 and coalesce(kappa, 0)=0 and coalesce(mass_scale, 1)=1 "
+                       "and coalesce(damping_scale, 1)=1 and coalesce(backend, 'mjx')='mjx' "
+                       "order by deterministic desc, episodes desc limit 1", (run_id,)).fetchall()
+
+
 def median_seed_runs(con: sqlite3.Connection, run_ids: list[str]) -> set[str]:
     """Per protagonist group the median seed by clean return; attackers follow their victim."""
     from asabench.registry import group_of
@@ -45,11 +53,7 @@ def median_seed_runs(con: sqlite3.Connection, run_ids: list[str]) -> set[str]:
     for by_seed in groups.values():
         clean = {}
         for seed, run_id in by_seed.items():
-            # The clean cell as the report reads it: nominal dynamics, MJX, deterministic first.
-            got = con.execute("select mean from evaluations where run_id=? and attack='none' and mean is not null "
-                              "and coalesce(eta, 0)=0 and coalesce(kappa, 0)=0 and coalesce(mass_scale, 1)=1 "
-                              "and coalesce(damping_scale, 1)=1 and coalesce(backend, 'mjx')='mjx' "
-                              "order by deterministic desc, episodes desc limit 1", (run_id,)).fetchall()
+            got = clean_evaluation(con, run_id)
             if not got:  # no clean evaluation: the last point of the training-time evaluation curve
                 got = con.execute("select value from curves where run_id=? and kind='eval' and value is not null "
                                   "order by step desc limit 1", (run_id,)).fetchall()
@@ -118,7 +122,8 @@ def _ship(results: Path, tmp: Path, dest: Path, suite_file: Path, suite, max_mb:
     total = sum(_size(p / "policy") for p in policies.values())
     keep = set(policies)
     if total > room:
-        keep = median_seed_runs(dst, list(policies))
+        # the median over every completed run, not only those whose weights are here
+        keep = median_seed_runs(dst, done) & set(policies)
         print(f"policies take {total / 1e6:.1f} MB, {room / 1e6:.1f} MB left beside the database and report: "
               "shipping the median seed of each group only")
     dst.close()
