@@ -181,30 +181,12 @@ def test_pack_registry_refuses_a_missing_registry(tmp_path):
     assert r.returncode == 2 and "--limit-mb must be positive" in r.stderr and "Traceback" not in r.stderr
 
 
-PLAN3 = """
-[suite]
-name = "carry"
-tasks = ["PendulumSwingup"]
-seeds = "0-2"
-budgets = [0.1]
-table_budget = { PendulumSwingup = 0.1 }
-[train]
-num_timesteps = 1000
-[methods]
-ppo = "clean"
-[attack]
-steps = 1000
-kinds = ["hybrid"]
-fig6 = ["random-hybrid", "hybrid"]
-fig5 = false
-[eval]
-episodes = 2
-mass_scales = [0.5]
-damping_scales = []
-cotrained = false
-whitebox = []
-dm_control = false
-"""
+def _plan3() -> str:
+    """test_sweep's tiny plan (PPO, one hybrid attacker kind, budget 0.1) with three seeds."""
+    from test_sweep import PLAN
+
+    assert 'seeds = "0-1"' in PLAN
+    return PLAN.replace('seeds = "0-1"', 'seeds = "0-2"')
 
 
 def test_pack_registry_leaves_behind_policies_the_suite_no_longer_needs(tmp_path):
@@ -218,7 +200,7 @@ def test_pack_registry_leaves_behind_policies_the_suite_no_longer_needs(tmp_path
     from asabench.attacks import get_attack
     from asabench.registry import Registry
 
-    (tmp_path / "carry.toml").write_text(PLAN3)
+    (tmp_path / "carry.toml").write_text(_plan3())
     suite = suites.load_suite(tmp_path / "carry.toml")
     res, reg = tmp_path / "res", Registry(tmp_path / "res")
     prot = suites.protagonists(suite)
