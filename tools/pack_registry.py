@@ -34,6 +34,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # ship_reference's median-seed rule
 from asabench.registry import group_of  # noqa: E402  (this script runs from a checkout)
+from ship_reference import _size  # noqa: E402
 
 NOT_CARRIED = ("policy not carried between GPU calls: nothing left in the suite loads it, "
                "and the median seed's is kept")
@@ -150,10 +151,6 @@ def _spare_policies(con: sqlite3.Connection, root: Path, results: Path, suite_fi
                  if group_of(parent if kind == "attack" and parent else r) in unsettled}
     spare = set(holding) - need - protected - median_seed_runs(con, done)
     return sorted(spare, key=lambda r: (-_size(root / "runs" / r), r))
-
-
-def _size(path: Path) -> int:
-    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
 def _drop_policies(con: sqlite3.Connection, root: Path, run_ids: list[str]) -> None:
