@@ -104,7 +104,8 @@ timeout 20 python3 -m asabench.cli sweep "$SUITE" --results "$RES" --no-progress
 stamp "packing the registry"
 # The next call's working tree may hold 64 MiB in all: the checkout's files that git does not
 # ignore (results/reference included) and the wheelhouse travel too, so the registry gets what they
-# leave, less a 2 MB margin. Over it, the least-advanced unfinished groups restart.
+# leave, less a 2 MB margin. Over it, completed runs nothing left in the suite loads leave their
+# weights behind (median seeds kept), then the least-advanced unfinished groups restart.
 carry_mb() {
   python3 - <<'PY'
 import os, subprocess
