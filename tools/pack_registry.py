@@ -34,6 +34,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # ship_reference's median-seed rule
 from asabench.registry import group_of  # noqa: E402  (this script runs from a checkout)
+from asabench.checkpoint import DESCRIPTION, complete_checkpoints  # noqa: E402
 from ship_reference import _size  # noqa: E402
 
 NOT_CARRIED = ("policy not carried between GPU calls: nothing left in the suite loads it, "
@@ -43,8 +44,8 @@ INTERRUPTED = "interrupted (packed for the next call); resumes from its last che
 
 
 def _complete(run_dir: Path) -> dict[int, Path]:
-    root = run_dir / "checkpoints"
-    return {int(p.name): p for p in root.glob("*") if p.name.isdigit() and (p / "description.json").is_file()}
+    """Complete checkpoints by iteration (the folder name)."""
+    return {int(p.name): p for p in complete_checkpoints(run_dir) if p.name.isdigit()}
 
 
 def _copy(src: Path, dst: Path) -> sqlite3.Connection:
@@ -89,7 +90,7 @@ def _prune(con: sqlite3.Connection, root: Path) -> tuple[dict[str, list[str]], d
         if not ckpts.is_dir():
             continue
         for p in ckpts.iterdir():  # half-written checkpoints resume nothing
-            if not (p / "description.json").is_file():
+            if not (p / DESCRIPTION).is_file():
                 shutil.rmtree(p, ignore_errors=True)
         if run.name in done:
             found = _complete(run)

@@ -103,6 +103,8 @@ def main(argv=None) -> int:
 
 
 def _ship(results: Path, tmp: Path, dest: Path, suite_file: Path, suite, max_mb: float, build_report) -> int:
+    from asabench import checkpoint
+
     (tmp / "runs").mkdir(parents=True)
     # sqlite's backup API gives a consistent copy even beside a live registry's WAL. The copy stays
     # in WAL mode, as `Registry` sets it: opening the shipped file then changes none of its bytes.
@@ -114,10 +116,9 @@ def _ship(results: Path, tmp: Path, dest: Path, suite_file: Path, suite, max_mb:
     done = [r[0] for r in dst.execute("select run_id from runs where status='completed' order by run_id")]
     policies = {}
     for run_id in done:
-        ckpts = sorted(p for p in (results / "runs" / run_id / "checkpoints").glob("*")
-                       if (p / "description.json").is_file())
-        if ckpts:
-            policies[run_id] = ckpts[-1]
+        ck = checkpoint.latest(results / "runs" / run_id)
+        if ck is not None:
+            policies[run_id] = ck
     room = max_mb * 1e6 - _size(tmp)  # what the database, the report and the suite leave
     total = sum(_size(p / "policy") for p in policies.values())
     keep = set(policies)
