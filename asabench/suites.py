@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from asabench import config as config_mod
-from asabench import grids, runner, tasks
+from asabench import checkpoint, grids, runner, tasks
 from asabench.attacks import get_attack
 from asabench.config import ConfigError
 from asabench.evaluation import EvalCell, evaluate_cells
@@ -321,6 +321,13 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
     log(f"eval: {len(cells) - len(missing)}/{len(cells)} cells done, {waiting} more waiting for protagonists or attackers")
     summary["eval"] = {"cells": len(cells), "todo": len(missing), "waiting": waiting}
     if not dry_run and only in (None, "eval") and not out_of_time():
+        # A run whose weights were left behind (tools/pack_registry.py sheds those nothing in the
+        # suite needed then) cannot be evaluated here; one such cell must not stop all the others.
+        unloadable = sorted({r for c in missing for r in (c.run_id, c.attacker) if r and not _has_policy(registry, r)})
+        if unloadable:
+            log(f"eval: skipped the cells of {len(unloadable)} run(s) with no checkpoint here (weights not "
+                f"carried?): {', '.join(unloadable)}")
+            missing = [c for c in missing if not {c.run_id, c.attacker} & set(unloadable)]
         mjx = [c for c in missing if c.backend == "mjx"]
         evaluate_cells(registry, mjx, log=log)
         dmc = [c for c in missing if c.backend == "dm_control"]
@@ -337,6 +344,10 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
             f"evaluations {ev_done}/{len(cells)} (+{waiting} waiting)"
             + ("; stopped at the time limit, rerun to carry on" if out_of_time() else ""))
     return summary
+
+
+def _has_policy(registry, run_id: str) -> bool:
+    return checkpoint.latest(registry.run_dir(registry.get_run(run_id)["run_id"])) is not None
 
 
 def _all_completed(registry, ids) -> bool:

@@ -59,3 +59,27 @@ def test_dry_run_before_training_counts_the_whole_evaluation_plan(tmp_path):
     # Per seed: clean, mass 0.5, random-hybrid at 0.1, and one learned hybrid attacker cell that
     # Table 3 and Figure 6 share (counted once): 4 cells x 2 seeds, none of them ready yet.
     assert summary["eval"] == {"cells": 0, "todo": 0, "waiting": 8}
+
+
+def test_eval_stage_skips_runs_whose_weights_were_not_carried(monkeypatch, tmp_path):
+    """A run the packer left without weights costs only its own cells, named in the log."""
+    path = tmp_path / "plan.toml"
+    path.write_text(PLAN)
+    suite = suites.load_suite(path)
+    reg = Registry(tmp_path / "results")
+    victims = suites.protagonists(suite).ids(suite)
+    for seed, run_id in enumerate(victims):
+        reg.claim_run(run_id, kind="train", task="PendulumSwingup", method="ppo", eta=0.0, kappa=0.0, seed=seed,
+                      config={}, code_version=None, packages=None, device=None, num_timesteps=1000)
+        if seed == 0:  # only seed 0 keeps a checkpoint
+            d = reg.run_dir(run_id) / "checkpoints" / "00000001"
+            d.mkdir(parents=True)
+            (d / "description.json").write_text("{}")
+        reg.complete_run(run_id, 1000)
+    evaluated, lines = [], []
+    monkeypatch.setattr(suites, "evaluate_cells", lambda registry, cells, log: evaluated.extend(cells))
+    suites.sweep(suite, reg, only="eval", progress=False, log=lambda m: lines.append(str(m)))
+    assert evaluated and {c.run_id for c in evaluated} == {victims[0]}
+    assert len(evaluated) == 3  # clean, mass 0.5 and random-hybrid; the learned cell waits for its attacker
+    [skip] = [ln for ln in lines if "no checkpoint here" in ln]
+    assert victims[1] in skip and victims[0] not in skip
