@@ -14,7 +14,6 @@ warm-up's steps/s are not reported: its rows shared the GPU with each other.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Sequence
 
@@ -94,12 +93,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="the Markdown file to write (a CSV goes beside it)")
     p.add_argument("--jobs", type=int, default=None, help="how many warm-up processes ran at a time")
     a = p.parse_args(argv)
-    try:
-        print(Path(write_compile_report(a.warm, a.main, a.out, a.jobs)).read_text())
-        return 0
-    except (OSError, ValueError, KeyError, RuntimeError) as e:  # ConfigError is a ValueError
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    from asabench.profiling import print_written
+
+    return print_written(lambda: write_compile_report(a.warm, a.main, a.out, a.jobs))
 
 
 if __name__ == "__main__":

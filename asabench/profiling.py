@@ -115,9 +115,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--cache-dir", default=None)
     a = p.parse_args(argv)
+    return print_written(lambda: profile_iterate(a.task, a.method, Path(a.out), a.iterations, a.seeds, a.cache_dir))
+
+
+def print_written(write) -> int:
+    """A tool's exit code: print the Markdown file `write()` returns (0), or one error line (2)."""
     try:
-        md = profile_iterate(a.task, a.method, Path(a.out), a.iterations, a.seeds, a.cache_dir)
-        print(md.read_text())
+        print(Path(write()).read_text())
         return 0
     except (OSError, ValueError, KeyError, RuntimeError) as e:  # ConfigError is a ValueError
         print(f"error: {e}", file=sys.stderr)
