@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -46,9 +47,25 @@ def _named_leaves(tree) -> dict[str, Any]:
 
 def _save_tree(path: Path, tree) -> None:
     leaves = {k: v for k, v in _named_leaves(tree).items() if v.size > 0}
-    ckptr = _checkpointer()
-    ckptr.save(path.absolute(), leaves)
-    ckptr.wait_until_finished()
+    with _checkpointer() as ckptr:
+        ckptr.save(path.absolute(), leaves)
+        ckptr.wait_until_finished()
+
+
+def _quiet_stray_reads() -> None:
+    """When a restore fails, the reads of the other leaves still in flight finish on orbax's
+    closed event loop, and each reports "Event loop is closed" as an unraisable exception: a
+    screen of tracebacks after the one-line error. Drop exactly those; report the rest as before."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_asabench_quiet", False):
+        return
+
+    def hook(unraisable):
+        if not (isinstance(unraisable.exc_value, RuntimeError) and "Event loop is closed" in str(unraisable.exc_value)):
+            previous(unraisable)
+
+    hook._asabench_quiet = True
+    sys.unraisablehook = hook
 
 
 def _restore_tree(path: Path, template):
@@ -56,11 +73,16 @@ def _restore_tree(path: Path, template):
     flat, treedef = jax.tree_util.tree_flatten(template)
     names = list(_named_leaves(jax.tree_util.tree_map(lambda x: np.zeros((0,)), template)).keys())
     wanted = {n: jax.ShapeDtypeStruct(np.shape(x), x.dtype) for n, x in zip(names, flat) if np.prod(np.shape(x)) > 0}
+    _quiet_stray_reads()  # before the restore: stray reads can finish while it unwinds
     try:
-        got = _checkpointer().restore(path.absolute(), wanted)
+        with _checkpointer() as ckptr:
+            got = ckptr.restore(path.absolute(), wanted)
     except Exception as e:  # orbax raises many types; the user needs the path and the reason
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f"checkpoint {path} is unreadable or does not match this config: {reason[:200]}") from None
+        reason = reason if len(reason) <= 160 else reason[:160] + "..."
+        raise CheckpointError(f"checkpoint {path} is unreadable or does not match this config ({reason}); "
+                              f"remove {path.parent} to fall back to the run's previous checkpoint (if it has one), "
+                              "or retrain the run") from None
     leaves = [np.asarray(got[n]) if n in got else np.zeros(np.shape(x), x.dtype) for n, x in zip(names, flat)]
     for leaf, x in zip(leaves, flat):
         if leaf.shape != tuple(np.shape(x)):

@@ -1,5 +1,7 @@
 """Engine tests on a tiny Pendulum configuration: determinism, vmapped seeds, resume, checkpoints."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -125,12 +127,26 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    import subprocess
+    import sys
+
     from asabench.registry import Registry
 
     cfg = tiny_config(method="ppo")
     reg = Registry(tmp_path)
     (run_id,) = runner.train(cfg, [0], reg, progress=False, log=lambda *_: None)
     path = checkpoint.latest(reg.run_dir(run_id))
+    # Truncated array data, read from the command line: one line and nothing else, though orbax's
+    # other reads are still in flight when the restore fails (they used to print a screen of
+    # "Event loop is closed" tracebacks after the error).
+    for f in (path / "policy").rglob("d/*"):
+        with open(f, "r+b") as fh:
+            fh.truncate(100)
+    out = subprocess.run([sys.executable, "-m", "asabench.cli", "eval", "--results", str(tmp_path), "--run", run_id,
+                          "--episodes", "2"], capture_output=True, text=True, env={**os.environ, "COLUMNS": "400"})
+    lines = (out.stdout + out.stderr).strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: checkpoint"), lines
+    # Every file garbled, metadata included.
     for f in (path / "policy").rglob("*"):
         if f.is_file() and f.stat().st_size > 0 and "manifest" not in f.name:
             f.write_bytes(b"garbage" * 10)
