@@ -66,10 +66,15 @@ def setup_jax():
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def registry_for(results: Optional[Path]):
-    from asabench.registry import Registry, default_root
+def registry_for(results: Optional[Path], must_exist: bool = False):
+    """The registry at --results. Commands that only read it (or need runs already in it) pass
+    must_exist, so that a mistyped path is an error rather than a new, empty registry."""
+    from asabench.registry import Registry, RegistryError, default_root
 
-    return Registry(results or default_root())
+    root = Path(results or default_root())
+    if must_exist and not (root / "registry.sqlite").is_file():
+        raise RegistryError(f"no registry at {root} (expected {root / 'registry.sqlite'}); pass --results DIR")
+    return Registry(root)
 
 
 # -- train ---------------------------------------------------------------------------------------
@@ -147,7 +152,7 @@ def attack(
     from asabench.attacks.learned import train_attackers
 
     overrides = config_mod.parse_overrides(set_)
-    reg = registry_for(results)
+    reg = registry_for(results, must_exist=True)
     setup_jax()
     ids = train_attackers(reg, list(victim), attack, eta, kappa, None if steps is None else int(steps), overrides,
                           force=force, progress=progress, log=console.print)
@@ -191,7 +196,7 @@ def eval_cmd(
     kind = get_attack(attack, target)
     if backend not in ("mjx", "dm_control"):
         raise AttackError(f"unknown backend '{backend}'; valid backends: mjx, dm_control")
-    reg = registry_for(results)
+    reg = registry_for(results, must_exist=True)
     setup_jax()
     cells = []
     for run_id in dict.fromkeys(rid for r in run for rid in reg.resolve_group(r)):
@@ -203,6 +208,7 @@ def eval_cmd(
                                   "train one with asabench attack")
         cells.append(EvalCell(run_id, kind.name, eta, kappa, who, mass_scale, damping_scale, episodes,
                               not stochastic, backend))
+    stored = {c for c in cells if not force and reg.has_evaluation(c.spec())}
     if backend == "dm_control":
         from asabench.dmc_backend import evaluate_dmc_cells
 
@@ -212,8 +218,10 @@ def eval_cmd(
     for cell, eval_id in zip(cells, ids):
         row = reg.get_evaluation(eval_id)
         r = np.asarray(row["returns"] if "returns" in row else __import__("json").loads(row["returns_json"]))
-        console.print(f"{cell.run_id}  {kind.name} eta={eta:g} kappa={kappa:g}: "
-                      f"[bold]{row['mean']:.1f} ± {row['std']:.1f}[/bold] over {len(r)} episodes ({backend})")
+        dynamics = "" if (mass_scale, damping_scale) == (1.0, 1.0) else f" mass={mass_scale:g} damping={damping_scale:g}"
+        console.print(f"{cell.run_id}  {kind.name} eta={eta:g} kappa={kappa:g}{dynamics}: "
+                      f"[bold]{row['mean']:.1f} ± {row['std']:.1f}[/bold] over {len(r)} episodes ({backend})"
+                      + (" [dim](stored earlier; --force recomputes)[/dim]" if cell in stored else ""))
 
 
 @app.command("cross-evaluate", epilog="""[bold]Examples[/bold]
@@ -262,7 +270,7 @@ def cross_evaluate(
 
         check_task(task)
     seed_set = set(config_mod.parse_seeds(seeds)) if seeds else None
-    reg = registry_for(results)
+    reg = registry_for(results, must_exist=True)
     runs = []
     for m in methods:
         for r in reg.find_runs(kind="train", task=task, method=m, eta=train_eta, kappa=train_kappa, status="completed"):
@@ -308,7 +316,7 @@ def cross_evaluate(
 @command
 def ls(
     task: Optional[str] = typer.Option(None, help="Only this task."),
-    method: Optional[str] = typer.Option(None, help="Only this method (or attack kind for attacker runs)."),
+    method: Optional[str] = typer.Option(None, help="Only this method (an attacker run: the method whose adversary it uses)."),
     kind: Optional[str] = typer.Option(None, help="train or attack."),
     status: Optional[str] = typer.Option(None, help="running, completed or failed."),
     evals: bool = typer.Option(False, "--evals", help="List evaluations instead of runs."),
@@ -316,43 +324,91 @@ def ls(
     results: Optional[Path] = typer.Option(None, help=RESULTS_HELP),
 ):
     """List runs (or evaluations) in the registry."""
+    from rich import box
     from rich.table import Table
 
-    reg = registry_for(results)
+    from asabench.methods import get_method
+    from asabench.registry import RUN_KINDS, RUN_STATUSES, RegistryError
+
+    # A filter value nothing could match is a typo, not an empty result.
+    for label, value, valid in (("--kind", kind, RUN_KINDS), ("--status", status, RUN_STATUSES)):
+        if value is not None and value not in valid:
+            raise RegistryError(f"unknown {label} '{value}'; valid: {', '.join(valid)}")
+    if method is not None:
+        get_method(method)
+    if task is not None:
+        from asabench.tasks import check_task
+
+        check_task(task)
+    reg = registry_for(results, must_exist=True)
+    # Run ids stay whole: they are what the other commands take. Piped, the table is wide enough
+    # for every column; on a narrow terminal the columns an id or `show` already tells give way.
+    width = console.width if console.is_terminal else max(console.width, 200)
+    wide = width >= 150
     if evals:
         rows = reg.find_evaluations(task=task, method=method)
-        table = Table(title=f"evaluations in {reg.root} ({len(rows)})")
-        for col in ("run", "attack", "eta", "kappa", "mass", "damping", "episodes", "mean ± std", "backend"):
-            table.add_column(col)
-        for r in rows[-limit:]:
-            table.add_row(r["run_id"], r["attack"], f"{r['eta']:g}", f"{r['kappa']:g}", f"{r['mass_scale']:g}",
-                          f"{r['damping_scale']:g}", str(r["episodes"]), f"{r['mean']:.1f} ± {r['std']:.1f}", r["backend"])
+        cols = ("run", "attack", "eta", "kappa", "mass", "damping", "episodes", "mean ± std", "backend") if wide else \
+            ("run", "attack", "eta/kappa", "mass/damping", "mean ± std")
+        title = f"evaluations in {reg.root} ({len(rows)})"
+        cells = [{"run": r["run_id"], "attack": r["attack"], "eta": f"{r['eta']:g}", "kappa": f"{r['kappa']:g}",
+                  "eta/kappa": f"{r['eta']:g}/{r['kappa']:g}", "mass": f"{r['mass_scale']:g}",
+                  "damping": f"{r['damping_scale']:g}", "mass/damping": f"{r['mass_scale']:g}/{r['damping_scale']:g}",
+                  "episodes": str(r["episodes"]),
+                  "mean ± std": f"{r['mean']:.1f} ± {r['std']:.1f}", "backend": r["backend"]} for r in rows[-limit:]]
     else:
         rows = reg.find_runs(kind=kind, task=task, method=method, status=status)
-        table = Table(title=f"runs in {reg.root} ({len(rows)})")
-        for col in ("run id", "kind", "task", "method", "eta", "kappa", "seed", "status", "steps", "parent"):
-            table.add_column(col)
-        for r in rows[-limit:]:
-            table.add_row(r["run_id"], r["kind"], r["task"], r["method"], f"{r['eta']:g}", f"{r['kappa']:g}",
-                          str(r["seed"]), r["status"], f"{r['steps_done'] or 0:,}/{r['num_timesteps'] or 0:,}",
-                          r["parent"] or "")
+        cols = ("run id", "kind", "task", "method", "eta", "kappa", "seed", "status", "steps", "parent") if wide else \
+            ("run id", "kind", "method", "eta/kappa", "status", "done")
+        title = f"runs in {reg.root} ({len(rows)})"
+        cells = [{"run id": r["run_id"], "kind": r["kind"], "task": r["task"], "method": r["method"],
+                  "eta": f"{r['eta']:g}", "kappa": f"{r['kappa']:g}", "eta/kappa": f"{r['eta']:g}/{r['kappa']:g}",
+                  "seed": str(r["seed"]), "status": r["status"],
+                  "steps": f"{r['steps_done'] or 0:,}/{r['num_timesteps'] or 0:,}",
+                  "done": f"{100 * (r['steps_done'] or 0) / max(r['num_timesteps'] or 1, 1):.0f}%",
+                  "parent": r["parent"] or ""} for r in rows[-limit:]]
+    table = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1, 0, 0), show_edge=False)
+    for i, col in enumerate(cols):  # the id column is as wide as its longest id: the others shrink first
+        table.add_column(col, no_wrap=True, min_width=max([len(c[col]) for c in cells] + [len(col)]) if i == 0 else None)
+    for cell in cells:
+        table.add_row(*[cell[c] for c in cols])
+    (console if console.is_terminal else Console(width=width)).print(table)
+
+
+def _show_group(reg, ids: list[str]) -> None:
+    """The seeds of one config side by side: status, progress, last evaluation return, evaluations."""
+    from rich.table import Table
+
+    table = Table(title=f"{len(ids)} seeds of {ids[0].rsplit('-s', 1)[0]}")
+    for col in ("run id", "kind", "status", "steps", "last eval return", "evaluations"):
+        table.add_column(col, no_wrap=True)
+    for run_id in ids:
+        r = reg.get_run(run_id)
+        curve = reg.get_curve(run_id, "eval")
+        table.add_row(run_id, r["kind"], r["status"], f"{r['steps_done'] or 0:,}/{r['num_timesteps'] or 0:,}",
+                      f"{curve[-1][1]:.1f}" if curve else "-", str(len(reg.find_evaluations(run_id=run_id))))
     console.print(table)
+    console.print(f"config: [bold]asabench show {ids[0]}[/bold] (the seeds share it but for the seed)")
 
 
 @app.command(epilog="""[bold]Examples[/bold]
 
   asabench show pendulumswingup-asa-1a2b3c4d5e-s0
 
-  asabench show pendulumswingup-asa     (a unique prefix is enough)
+  asabench show pendulumswingup-asa-1a2b     (a unique prefix is enough)
+
+  asabench show pendulumswingup-asa-1a2b3c4d5e     (the seeds of one config: a summary)
 """)
 @command
-def show(run_id: str = typer.Argument(..., help="Run id or a unique prefix."),
+def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the id its seeds share."),
          results: Optional[Path] = typer.Option(None, help=RESULTS_HELP)):
-    """Show one run: its config, status, provenance, curves and evaluations."""
+    """Show one run: its config, status, provenance, curves and evaluations (or a seed group's summary)."""
     import json
 
-    reg = registry_for(results)
-    run = reg.get_run(run_id)
+    reg = registry_for(results, must_exist=True)
+    ids = reg.resolve_group(run_id)
+    if len(ids) > 1:
+        return _show_group(reg, ids)
+    run = reg.get_run(ids[0])
     cfg = run.pop("config")
     console.print_json(json.dumps({k: v for k, v in run.items()}, default=str))
     console.print("[bold]config[/bold]")
@@ -360,7 +416,8 @@ def show(run_id: str = typer.Argument(..., help="Run id or a unique prefix."),
     for kind in ("train", "eval"):
         pts = reg.get_curve(run["run_id"], kind)
         if pts:
-            console.print(f"[bold]{kind} curve[/bold]: " + ", ".join(f"{s:,}:{v:.1f}" for s, v in pts[-8:]))
+            shown = "" if len(pts) <= 8 else f" (last 8 of {len(pts)} points)"
+            console.print(f"[bold]{kind} curve[/bold]{shown}: " + ", ".join(f"{s:,}:{v:.1f}" for s, v in pts[-8:]))
     evs = reg.find_evaluations(run_id=run["run_id"])
     for e in evs:
         console.print(f"eval {e['attack']} eta={e['eta']:g} kappa={e['kappa']:g} mass={e['mass_scale']:g} "
@@ -429,7 +486,7 @@ def sweep(
     only: Optional[str] = typer.Option(None, help="Only one stage: train, attack or eval."),
     results: Optional[Path] = typer.Option(None, help=RESULTS_HELP),
     time_limit: Optional[float] = typer.Option(None, help="Stop cleanly (checkpointed) after this many minutes; rerun to carry on."),
-    launcher: str = typer.Option("local", help="local, or ray (needs asabench[ray])."),
+    launcher: str = typer.Option("local", help="local, or ray (needs asabench\\[ray])."),
     progress: bool = typer.Option(True, help="Show progress bars."),
 ):
     """Run whatever a suite needs that the registry does not hold yet, in dependency order."""
@@ -457,12 +514,9 @@ def report(
     out: Optional[Path] = typer.Option(None, help="Report directory (default: RESULTS/report)."),
 ):
     """Regenerate Figures 3-8, Tables 2-5 and the statistics from the registry alone."""
-    from asabench.registry import RegistryError, default_root
     from asabench.report.build import build_report
 
-    root = Path(results or default_root())
-    if not (root / "registry.sqlite").is_file():
-        raise RegistryError(f"no registry at {root} (expected {root / 'registry.sqlite'}); pass --results DIR")
+    root = registry_for(results, must_exist=True).root
     name, budgets = None, None
     if suite is not None:
         from asabench import suites

@@ -251,6 +251,11 @@ def group_of(run_id: str) -> str:
     return run_id.rsplit("-s", 1)[0]
 
 
+def _seed_order(run_id: str) -> tuple[str, int]:
+    tail = run_id.rsplit("-s", 1)[-1]
+    return group_of(run_id), int(tail) if tail.isdigit() else -1
+
+
 def make_run_id(kind: str, resolved_config: dict, seed: int) -> str:
     """A stable run id ``<task>-<method>-<hash10>-s<seed>`` (lowercase, ``[a-z0-9-]`` only).
 
@@ -607,11 +612,14 @@ class Registry:
         shown = ", ".join(known[:10]) if known else "none"
         if len(known) > 10:
             shown += f" (and {len(known) - 10} more)"
-        msg = f"no run '{_one_line(run_id)}' in registry {self.root}; known runs: {shown}"
-        suggestions = list(matches) or difflib.get_close_matches(run_id, known, n=3, cutoff=0.6)
         if matches:
-            msg += f"; the prefix is ambiguous, did you mean {', '.join(suggestions[:10])}"
-        elif suggestions:
+            more = f" (and {len(matches) - 10} more)" if len(matches) > 10 else ""
+            groups = sorted({group_of(m) for m in matches})
+            return RunNotFoundError(f"run id '{_one_line(run_id)}' is ambiguous in registry {self.root}: it matches "
+                                    f"{len(matches)} runs of {len(groups)} configs: {', '.join(list(matches)[:10])}{more}")
+        msg = f"no run '{_one_line(run_id)}' in registry {self.root}; known runs: {shown}"
+        suggestions = difflib.get_close_matches(run_id, known, n=3, cutoff=0.6)
+        if suggestions:
             msg += f"; did you mean {', '.join(suggestions)}"
         return RunNotFoundError(msg)
 
@@ -625,26 +633,28 @@ class Registry:
             row = conn.execute("SELECT * FROM runs WHERE run_id = ?", (run_id,)).fetchone()
             if row is not None:
                 return self._run_dict(row)
-            prefix = run_id.lower()
-            escaped = prefix.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
-            rows = conn.execute(
-                "SELECT * FROM runs WHERE lower(run_id) LIKE ? ESCAPE '\\' ORDER BY run_id",
-                (escaped + "%",),
-            ).fetchall()
-            if len(rows) == 1 and prefix:
-                return self._run_dict(rows[0])
-            raise self._not_found(conn, run_id, [r["run_id"] for r in rows] if prefix else ())
+            rows = self._prefix_matches(conn, run_id)
+            if len(rows) == 1 and run_id:
+                return self._run_dict(conn.execute("SELECT * FROM runs WHERE run_id = ?", (rows[0],)).fetchone())
+            raise self._not_found(conn, run_id, rows if run_id else ())
+
+    @staticmethod
+    def _prefix_matches(conn: sqlite3.Connection, prefix: str) -> list[str]:
+        """Ids starting with `prefix` (case-insensitively), in seed order within each config."""
+        escaped = prefix.lower().replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
+        rows = [r[0] for r in conn.execute("SELECT run_id FROM runs WHERE lower(run_id) LIKE ? ESCAPE '\\'",
+                                           (escaped + "%",)).fetchall()]
+        return sorted(rows, key=_seed_order)
 
     def resolve_group(self, run_id: str) -> list[str]:
-        """An exact id, a unique prefix, or the prefix shared by the seeds of one config -> run ids."""
+        """An exact id or a unique prefix -> [that run]; a prefix that only the seeds of one config
+        share -> their ids, in seed order. Otherwise RunNotFoundError (ambiguous or unknown)."""
         try:
             return [self.get_run(run_id)["run_id"]]
         except RunNotFoundError:
-            prefix = run_id.rstrip("-")
             with self._connect() as conn:
-                rows = [r[0] for r in conn.execute("SELECT run_id FROM runs WHERE run_id LIKE ? ORDER BY run_id",
-                                                   (prefix.replace("%", "") + "-s%",)).fetchall()]
-            if rows and all(group_of(r) == prefix for r in rows):
+                rows = self._prefix_matches(conn, run_id)
+            if run_id and rows and len({group_of(r) for r in rows}) == 1:
                 return rows
             raise
 

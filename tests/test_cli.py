@@ -39,14 +39,71 @@ def test_every_command_has_help_with_examples(command):
     (["eval", "--run", "x", "--attack", "fgsm"], "unknown attack 'fgsm'"),
     (["sweep", "suites/none.toml"], "suite file 'suites/none.toml' does not exist"),
     (["report"], "no registry at"),
+    (["ls", "--status", "done"], "unknown --status 'done'; valid: running, completed, failed"),
+    (["ls", "--kind", "attacker"], "unknown --kind 'attacker'; valid: train, attack"),
+    (["ls", "--method", "asappo"], "unknown method 'asappo'"),
+    (["ls", "--task", "NoSuchTask"], "unknown task 'NoSuchTask'"),
 ])
 def test_bad_input_is_one_clear_line(args, expect, tmp_path):
-    result = runner.invoke(app, args + (["--results", str(tmp_path)] if args[0] in ("show", "eval", "report") else []),
+    from asabench.registry import Registry
+
+    Registry(tmp_path / "reg")  # an empty registry, for the commands that read one
+    where = tmp_path / ("empty" if args[0] == "report" else "reg")
+    result = runner.invoke(app, args + (["--results", str(where)] if args[0] in ("show", "eval", "report", "ls") else []),
                            env={"COLUMNS": "300"})
     assert result.exit_code == 2, result.output
     text = " ".join(result.output.split())
     assert expect in text, text
     assert "Traceback" not in result.output
+
+
+@pytest.mark.parametrize("args", [["ls"], ["ls", "--evals"], ["show", "x"], ["eval", "--run", "x"],
+                                  ["attack", "--victim", "x", "--attack", "hybrid"], ["cross-evaluate", "--method", "ppo"], ["report"]])
+def test_commands_that_read_the_registry_do_not_create_one_at_a_mistyped_path(args, tmp_path):
+    typo = tmp_path / "reslts"
+    result = runner.invoke(app, args + ["--results", str(typo)], env={"COLUMNS": "300"})
+    assert result.exit_code == 2 and "no registry at" in " ".join(result.output.split()), result.output
+    assert not typo.exists()
+
+
+def test_show_takes_the_prefix_one_configs_seeds_share(tmp_path):
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path)
+    for run_id in ("t-ppo-aaaa-s0", "t-ppo-aaaa-s1", "t-ppo-aaaa-s10", "t-asa-bbbb-s0", "t-asa-cccc-s0"):
+        reg.claim_run(run_id, kind="train", task="T", method=run_id.split("-")[1], eta=0.0, kappa=0.0,
+                      seed=int(run_id.rsplit("-s", 1)[1]), config={}, code_version=None, packages=None, device=None,
+                      num_timesteps=100)
+    assert reg.resolve_group("t-ppo") == ["t-ppo-aaaa-s0", "t-ppo-aaaa-s1", "t-ppo-aaaa-s10"]  # seed order
+    assert reg.resolve_group("t-asa-b") == ["t-asa-bbbb-s0"]
+    result = runner.invoke(app, ["show", "t-ppo", "--results", str(tmp_path)], env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    assert "3 seeds of t-ppo-aaaa" in result.output and "t-ppo-aaaa-s10" in result.output
+    result = runner.invoke(app, ["show", "t-asa", "--results", str(tmp_path)], env={"COLUMNS": "300"})
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2 and "'t-asa' is ambiguous" in text and "2 runs of 2 configs" in text, text
+
+
+def test_ls_keeps_run_ids_whole_on_a_narrow_terminal(tmp_path):
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path)
+    run_id = "pendulumswingup-nhybrid-adb119024d-s10"
+    reg.claim_run(run_id, kind="attack", task="PendulumSwingup", method="nhybrid", eta=0.25, kappa=0.25, seed=10,
+                  config={}, code_version=None, packages=None, device=None, num_timesteps=100,
+                  parent="pendulumswingup-ppo-49e4dcaeb9-s10")
+    from asabench import cli
+
+    old = cli.console
+    cli.console = cli.Console(width=80, force_terminal=True, color_system=None)
+    try:
+        with cli.console.capture() as cap:
+            result = runner.invoke(app, ["ls", "--results", str(tmp_path)])
+    finally:
+        cli.console = old
+    assert result.exit_code == 0, result.output
+    out = cap.get()
+    assert run_id in out and "attack" in out and "nhybrid" in out and max(map(len, out.splitlines())) <= 80
 
 
 def test_corrupt_registry_is_one_clear_line(tmp_path):
