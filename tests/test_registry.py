@@ -215,7 +215,7 @@ def test_find_runs_and_prefix_lookup(tmp_path):
     with pytest.raises(RunNotFoundError) as err:
         r.get_run("cheetahrun")  # ambiguous prefix
     msg = str(err.value)
-    assert "\n" not in msg and "did you mean" in msg and ids[0] in msg
+    assert "\n" not in msg and "is ambiguous" in msg and f"it matches {len(ids)} runs" in msg and ids[0] in msg
 
     with pytest.raises(RunNotFoundError) as err:
         r.get_run("nope-\nnothing")
