@@ -82,7 +82,7 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[Figure
             ax.set_ylabel("episode return" + (" (clean eval)" if kind == "eval" else " (training, attacked)"))
             ax.yaxis.set_tick_params(labelleft=True)
             ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
-            ax.legend(loc="lower right", frameon=False)
+            ax.legend(loc="best", frameon=False)  # budgets differ in where their bands lie
         fig.suptitle(f"{title} — {task}")
         train_only = [label(m) for m, k in kinds.items() if k == "train"]
         caption = (f"{title}, {task}: one panel per method, one line per training budget; mean ± std over seeds "
