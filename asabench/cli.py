@@ -13,6 +13,16 @@ from rich.console import Console
 
 app = typer.Typer(
     help="Adversarially robust RL benchmarks: ASA-PPO and its baselines on MuJoCo Playground (MJX).",
+    epilog="""[bold]Examples[/bold]
+
+  asabench tasks                                   (tasks and methods)
+
+  asabench sweep suites/smoke.toml                 (train, attack and evaluate a whole suite)
+
+  asabench report --results results/reference/quick-h100
+
+  asabench train --env PendulumSwingup --method asa --eta 0.05 --kappa 0.05 --seeds 0-2
+""",
     no_args_is_help=True, pretty_exceptions_enable=False, rich_markup_mode="rich", add_completion=False)
 console = Console()
 err = Console(stderr=True)
@@ -463,7 +473,12 @@ def tasks():
     from asabench.methods import METHODS
     from asabench.tasks import PAPER_TASKS, TASK_DEFAULTS, available_tasks
 
-    console.print("[bold]paper tasks[/bold]: " + ", ".join(f"{t} {TASK_DEFAULTS[t] or ''}" for t in PAPER_TASKS))
+    def overrides(t):
+        d = TASK_DEFAULTS[t]
+        return f" ({', '.join(f'{k} = {v}' for k, v in d.items())})" if d else ""
+
+    console.print("[bold]paper tasks[/bold] (their config defaults, where they differ): "
+                  + ", ".join(f"{t}{overrides(t)}" for t in PAPER_TASKS))
     console.print("[bold]all tasks[/bold]: " + ", ".join(available_tasks()))
     for m in METHODS.values():
         console.print(f"[bold]{m.name}[/bold] ({m.label}): {m.description}")

@@ -27,6 +27,12 @@ def test_every_command_has_help_with_examples(command):
     assert "Examples" in result.output and "asabench " + command.split()[0] in result.output
 
 
+def test_top_level_help_has_examples_and_names_every_command():
+    result = runner.invoke(app, ["--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0 and "Examples" in result.output
+    assert all(c in result.output for c in COMMANDS)
+
+
 @pytest.mark.parametrize("args,expect", [
     (["train", "--env", "PendulumSwingUp"], "unknown task 'PendulumSwingUp' (did you mean PendulumSwingup?)"),
     (["train", "--method", "rarl"], "unknown method 'rarl'"),
