@@ -388,7 +388,9 @@ def _show_group(reg, ids: list[str]) -> None:
     """The seeds of one config side by side: status, progress, last evaluation return, evaluations."""
     from rich.table import Table
 
-    table = Table(title=f"{len(ids)} seeds of {ids[0].rsplit('-s', 1)[0]}")
+    from asabench.registry import group_of
+
+    table = Table(title=f"{len(ids)} seeds of {group_of(ids[0])}")
     for col in ("run id", "kind", "status", "steps", "last eval return", "evaluations"):
         table.add_column(col, no_wrap=True)
     for run_id in ids:

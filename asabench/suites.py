@@ -18,7 +18,7 @@ from asabench.attacks import get_attack
 from asabench.config import ConfigError
 from asabench.evaluation import EvalCell, evaluate_cells
 from asabench.methods import get_method
-from asabench.registry import RunBusyError, RunNotFoundError
+from asabench.registry import RunBusyError, RunNotFoundError, group_of
 
 STAGES = ("train", "attack", "eval")
 PAPER_TABLE_BUDGET = {"PendulumSwingup": 0.05, "FingerSpin": 0.05, "CheetahRun": 0.10}
@@ -308,7 +308,7 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
             if not _all_completed(registry, ids):
                 log(f"attack {kind} eta={eta:g} kappa={kappa:g}: victims not trained yet, skipped")
                 continue
-            log(f"attack {kind} eta={eta:g} kappa={kappa:g} against {ids[0].rsplit('-s', 1)[0]} ({len(ids)} seeds)")
+            log(f"attack {kind} eta={eta:g} kappa={kappa:g} against {group_of(ids[0])} ({len(ids)} seeds)")
             try:
                 train_attackers(registry, ids, kind, eta, kappa, suite.attack_steps, suite.attack_train,
                                 progress=progress, log=log, time_limit_s=left())
