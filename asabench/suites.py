@@ -347,7 +347,8 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
 
 
 def _has_policy(registry, run_id: str) -> bool:
-    return checkpoint.latest(registry.run_dir(registry.get_run(run_id)["run_id"])) is not None
+    # eval_cells names runs by their stored ids, so no lookup is needed to find the folder
+    return checkpoint.latest(registry.run_dir(run_id)) is not None
 
 
 def _all_completed(registry, ids) -> bool:
