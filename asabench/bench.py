@@ -468,6 +468,15 @@ def merge_results(csv_paths: Sequence[str | Path], out_md: str | Path):
     """
     import pandas as pd
 
+    devices = {}
+    for path in csv_paths:
+        md = Path(path).with_suffix(".md")
+        lines = md.read_text().splitlines() if md.is_file() else []
+        devices[str(path)] = next((ln[len("- device:"):].strip() for ln in lines if ln.startswith("- device:")), None)
+    known = {d for d in devices.values() if d}
+    if len(known) > 1:  # a ratio across cards compares two machines, which the harness never does
+        raise ValueError("cannot merge runs from different devices: "
+                         + "; ".join(f"{Path(p).name}: {d}" for p, d in devices.items()))
     frames = []
     for i, path in enumerate(csv_paths):
         f = pd.read_csv(path)
@@ -493,6 +502,10 @@ def merge_results(csv_paths: Sequence[str | Path], out_md: str | Path):
             for ln in md.read_text().splitlines():
                 if ln.startswith(("- device:", "- versions:", "- commit:", "- command:", "- scale:")):
                     lines.append("  " + ln)
+    if len(csv_paths) > 1:
+        lines += ["", "All sources ran on the same card. A ratio between rows of different sources "
+                      "compares separate commands (separate processes, possibly minutes apart), not "
+                      "rows of one run; the `Sources` above say which row came from which."]
     lines.append("")
     out_md = Path(out_md)
     _write(df, "\n".join(lines), out_md, out_md.with_suffix(".csv"))
@@ -571,7 +584,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     q.add_argument("--overrides", default="{}")
     a = p.parse_args(argv)
     if a.cmd == "merge":
-        df = merge_results(a.csv, a.out)
+        try:
+            df = merge_results(a.csv, a.out)
+        except (ValueError, OSError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         print(markdown_table(df))
         print(f"wrote {a.out}")
         return 0

@@ -19,7 +19,7 @@ app = typer.Typer(
 
   asabench sweep suites/smoke.toml                 (train, attack and evaluate a whole suite)
 
-  asabench report --results results/reference/quick-h100
+  asabench report --results results/reference/quick-h200 --out /tmp/quick-report   (the shipped reference)
 
   asabench train --env PendulumSwingup --method asa --eta 0.05 --kappa 0.05 --seeds 0-2
 """,
@@ -398,7 +398,7 @@ def _show_group(reg, ids: list[str]) -> None:
         curve = reg.get_curve(run_id, "eval")
         table.add_row(run_id, r["kind"], r["status"], f"{r['steps_done'] or 0:,}/{r['num_timesteps'] or 0:,}",
                       f"{curve[-1][1]:.1f}" if curve else "-", str(len(reg.find_evaluations(run_id=run_id))))
-    console.print(table)
+    (console if console.is_terminal else Console(width=200)).print(table)  # piped: ids whole, as in ls
     console.print(f"config: [bold]asabench show {ids[0]}[/bold] (the seeds share it but for the seed)")
 
 
@@ -425,6 +425,9 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
     console.print_json(json.dumps({k: v for k, v in run.items()}, default=str))
     console.print("[bold]config[/bold]")
     console.print_json(json.dumps(cfg))
+    for seg in reg.segments(run["run_id"]):  # who trained which steps, when the run was resumed elsewhere
+        console.print(f"trained from step {seg['from_step']:,}: code {seg['code_version']}, {seg['device']}, "
+                      f"host {seg['host']}")
     for kind in ("train", "eval"):
         pts = reg.get_curve(run["run_id"], kind)
         if pts:
@@ -522,7 +525,7 @@ def sweep(
 
   asabench report --results results/smoke --suite suites/smoke.toml --out results/smoke/report
 
-  asabench report --results results/reference/quick-h100
+  asabench report --results results/reference/quick-h200 --out /tmp/quick-report   (the shipped reference)
 """)
 @command
 def report(

@@ -62,7 +62,8 @@ __all__ = [
     "eval_identity",
 ]
 
-SCHEMA_VERSION = 1
+# 2: run_segments (which code version and device trained which part of a resumed run).
+SCHEMA_VERSION = 2
 DB_NAME = "registry.sqlite"
 RUNS_DIR = "runs"
 BUSY_TIMEOUT_S = 30.0
@@ -166,6 +167,15 @@ CREATE TABLE IF NOT EXISTS evaluations (
     device        TEXT
 );
 CREATE INDEX IF NOT EXISTS evaluations_by_run ON evaluations (run_id);
+CREATE TABLE IF NOT EXISTS run_segments (
+    run_id       TEXT NOT NULL,
+    from_step    INTEGER NOT NULL,
+    code_version TEXT,
+    device       TEXT,
+    host         TEXT,
+    started      REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS run_segments_by_run ON run_segments (run_id);
 CREATE INDEX IF NOT EXISTS evaluations_by_cell ON evaluations (task, method, attack);
 """
 
@@ -537,6 +547,7 @@ class Registry:
                 cols = ", ".join(fields)
                 conn.execute(f"INSERT INTO runs ({cols}) VALUES ({', '.join('?' * len(fields))})",
                              tuple(fields.values()))
+                self._add_segment(conn, run_id, 0, fields)
                 return "new"
 
             status = row["status"]
@@ -557,11 +568,33 @@ class Registry:
             if force:
                 fields["steps_done"] = 0
                 outcome = "new"
+                conn.execute("DELETE FROM run_segments WHERE run_id = ?", (run_id,))
             else:
                 outcome = "resume"
             sets = ", ".join(f"{k} = ?" for k in fields)
             conn.execute(f"UPDATE runs SET {sets} WHERE run_id = ?", (*fields.values(), run_id))
+            self._add_segment(conn, run_id, int(row["steps_done"] or 0) if outcome == "resume" else 0, fields)
             return outcome
+
+    @staticmethod
+    def _add_segment(conn: sqlite3.Connection, run_id: str, from_step: int, fields: dict) -> None:
+        # The runs row keeps only the latest claimer's code version and device; a run resumed
+        # elsewhere (another card, a newer commit) must still say who trained which steps.
+        conn.execute("INSERT INTO run_segments (run_id, from_step, code_version, device, host, started) "
+                     "VALUES (?, ?, ?, ?, ?, ?)",
+                     (run_id, int(from_step), fields["code_version"], fields["device"], fields["host"],
+                      fields["heartbeat"]))
+
+    def segments(self, run_id: str) -> list[dict]:
+        """Each claim of the run, oldest first: from_step, code_version, device, host, started.
+
+        A run trained in one go has one segment; each resume adds one that starts at the steps
+        already done. Registries older than schema 2 have none for their earlier runs.
+        """
+        with self._connect() as conn:
+            rows = conn.execute("SELECT from_step, code_version, device, host, started FROM run_segments "
+                                "WHERE run_id = ? ORDER BY started, rowid", (run_id,)).fetchall()
+        return [dict(r) for r in rows]
 
     def _is_stale(self, row: sqlite3.Row, now: float, host: str) -> bool:
         if row["host"] == host and not _pid_alive(row["pid"]):
@@ -826,6 +859,11 @@ class Registry:
     def runs_frame(self) -> "pd.DataFrame":
         """All runs, one row each, with the table's columns (config_json left as text)."""
         return self._frame(f"SELECT {', '.join(_RUN_COLUMNS)} FROM runs ORDER BY created, run_id")
+
+    def segments_frame(self) -> "pd.DataFrame":
+        """Every run segment (see :meth:`segments`): run_id, from_step, code_version, device, host, started."""
+        return self._frame("SELECT run_id, from_step, code_version, device, host, started FROM run_segments "
+                           "ORDER BY run_id, started, rowid")
 
     def curves_frame(self) -> "pd.DataFrame":
         """Every curve point: run_id, step, kind, value, plus task, method, eta, kappa, seed, parent of its run.

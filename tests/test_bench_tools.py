@@ -1,5 +1,7 @@
 """The benchmark's helpers: the compile table (cold vs cache hit) and the trace summary."""
 
+from pathlib import Path
+
 import pandas as pd
 import pytest
 
@@ -259,3 +261,31 @@ def test_pack_registry_leaves_behind_policies_the_suite_no_longer_needs(tmp_path
     _unpack(tmp_path / "out2", tmp_path / "got2")
     assert kept(tmp_path / "got2") == set(victims + attackers)
     assert _pack_tool(res, tmp_path / "out3", "--suite", tmp_path / "nope.toml").returncode == 2
+
+
+def test_bench_merge_recomputes_ratios_and_refuses_to_mix_cards(tmp_path):
+    """Two commands' rows on one card merge (vs_brax across them); rows of two cards never do."""
+    import shutil
+
+    from asabench.bench import main as bench_main
+    from asabench.bench import merge_results
+
+    src = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+    ours = src / "2026-12-14-NVIDIA-H200-CheetahRun-mppo-asa-pfloor-brax-ours"
+    brax = src / "2026-12-14-NVIDIA-H200-CheetahRun-mppo-pbrax"
+    for f in (ours, brax):
+        for ext in (".csv", ".md"):
+            shutil.copy(f.with_suffix(ext), tmp_path / (f.name + ext))
+    a, b = tmp_path / (ours.name + ".csv"), tmp_path / (brax.name + ".csv")
+    df = merge_results([a, b], tmp_path / "merged.md")
+    row = df[(df.task == "CheetahRun") & (df.row == "ours ppo")].iloc[0]
+    brax_rate = float(df[(df.task == "CheetahRun") & (df.row == "brax ppo")].iloc[0].env_steps_per_s)
+    assert float(row.vs_brax) == pytest.approx(float(row.env_steps_per_s) / brax_rate, rel=1e-6)
+    assert "separate commands" in (tmp_path / "merged.md").read_text()
+
+    md = b.with_suffix(".md")
+    md.write_text(md.read_text().replace("- device: 1 x NVIDIA H200 (gpu)", "- device: 1 x NVIDIA H100 80GB HBM3 (gpu)"))
+    with pytest.raises(ValueError, match="different devices"):
+        merge_results([a, b], tmp_path / "mixed.md")
+    assert bench_main(["merge", "--out", str(tmp_path / "mixed.md"), str(a), str(b)]) == 2
+    assert not (tmp_path / "mixed.md").exists()

@@ -8,16 +8,31 @@ import pandas as pd
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-REF = ROOT / "results" / "reference" / "quick-h100"
+REF = ROOT / "results" / "reference" / "quick-h200"
 
 
 @pytest.mark.skipif(not (REF / "registry.sqlite").is_file(), reason="no reference registry shipped")
 def test_reference_ships_again_and_regenerates_its_report(tmp_path):
     """Ship the reference again, as tools/ship_reference.py ships a new one, and compare the report."""
+    import shutil
+
     work = tmp_path / "ref"  # never write into the repo
-    # --max-mb 10: the policies (15 MB) do not fit, so only each group's median seed keeps its own
-    r = subprocess.run([sys.executable, str(ROOT / "tools" / "ship_reference.py"), str(REF), str(work),
-                        "--suite", str(REF / "suite.toml"), "--max-mb", "10"], capture_output=True, text=True)
+    # The reference ships median seeds only. To make the selection choose again, give every other
+    # completed run a stand-in policy (a copy of a shipped one: ship_reference only measures and
+    # copies them), so that all of them (~55 MB) exceed --max-mb 20 and only medians may stay.
+    src = tmp_path / "src"
+    shutil.copytree(REF, src, ignore=shutil.ignore_patterns("report"))
+    shipped = sorted((src / "runs").glob("*/checkpoints/*"))
+    assert shipped, "the reference ships no policy"
+    import sqlite3 as _sqlite3
+
+    with _sqlite3.connect(src / "registry.sqlite") as c:
+        done = [r[0] for r in c.execute("select run_id from runs where status='completed'")]
+    for run_id in done:
+        if not (src / "runs" / run_id / "checkpoints").exists():
+            shutil.copytree(shipped[0], src / "runs" / run_id / "checkpoints" / shipped[0].name)
+    r = subprocess.run([sys.executable, str(ROOT / "tools" / "ship_reference.py"), str(src), str(work),
+                        "--suite", str(REF / "suite.toml"), "--max-mb", "20"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "median seed of each group only" in r.stdout
     # The shipped protagonists are the seeds the report's Table 2 (clean cell) names, found here

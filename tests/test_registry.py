@@ -169,6 +169,43 @@ def test_claim_lifecycle(tmp_path):
     assert run["status"] == "running" and run["steps_done"] == 300 and run["message"] is None
 
 
+def test_segments_record_who_trained_which_steps(tmp_path):
+    r = Registry(tmp_path)
+    rid = make_run_id("train", CFG, 0)
+    _claim(r, rid, code_version="old1", device="gpu:NVIDIA H100 x1")
+    r.heartbeat(rid, 300)
+    r.fail_run(rid, "paused")
+    assert _claim(r, rid, code_version="new2", device="gpu:NVIDIA H200 x1") == "resume"
+    segs = r.segments(rid)
+    assert [(s["from_step"], s["code_version"], s["device"]) for s in segs] == [
+        (0, "old1", "gpu:NVIDIA H100 x1"), (300, "new2", "gpu:NVIDIA H200 x1")]
+    run = r.get_run(rid)  # the runs row keeps only the latest claimer; the segments keep both
+    assert (run["code_version"], run["device"]) == ("new2", "gpu:NVIDIA H200 x1")
+    assert list(r.segments_frame()["from_step"]) == [0, 300]
+
+    r.fail_run(rid, "stopped")
+    assert _claim(r, rid, force=True, code_version="new3") == "new"  # a restart forgets the old stretches
+    assert [(s["from_step"], s["code_version"]) for s in r.segments(rid)] == [(0, "new3")]
+
+
+def test_schema_1_registry_gains_segments_and_keeps_its_runs(tmp_path):
+    r = Registry(tmp_path)
+    rid = make_run_id("train", CFG, 0)
+    _claim(r, rid)
+    r.complete_run(rid, 1000)
+    conn = sqlite3.connect(str(r.db_path))
+    with conn:  # what a registry written before schema 2 looks like
+        conn.execute("DROP TABLE run_segments")
+        conn.execute("PRAGMA user_version = 1")
+    conn.close()
+    r2 = Registry(tmp_path)
+    assert r2.get_run(rid)["status"] == "completed"
+    assert r2.segments(rid) == []
+    conn = sqlite3.connect(str(r2.db_path))
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == reg.SCHEMA_VERSION
+    conn.close()
+
+
 def test_claim_config_mismatch(tmp_path):
     r = Registry(tmp_path)
     _claim(r, "x-run")

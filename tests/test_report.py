@@ -331,3 +331,21 @@ def test_html_renders_in_chromium(built, tmp_path):
     loaded = json.loads(_html.unescape(found.group(1)))
     assert len(loaded) == len(manifest["figures"])
     assert all(ok for _, ok in loaded), [src for src, ok in loaded if not ok]
+
+
+def test_provenance_counts_every_version_and_device_a_resumed_run_ran_under():
+    from asabench.report.sources import mixed_runs, trained_under
+
+    runs = pd.DataFrame({"run_id": ["a", "b", "c"], "code_version": ["v2", "v2", "v1"],
+                         "device": ["H200", "H200", "H100"]})
+    segments = pd.DataFrame({
+        "run_id": ["a", "a", "a", "b"], "from_step": [0, 70, 90, 0],
+        "code_version": ["v1", "v2", "v2", "v2"], "device": ["H100", "H200", "H200", "H200"],
+        "host": "h", "started": [1.0, 2.0, 3.0, 1.0]})
+    got = trained_under(runs, segments)
+    # a: both stretches; b: its one segment; c (no segments, an old registry): its runs row.
+    assert sorted(map(tuple, got.to_numpy())) == [("a", "v1", "H100"), ("a", "v2", "H200"),
+                                                  ("b", "v2", "H200"), ("c", "v1", "H100")]
+    mixed = mixed_runs(runs, segments)
+    assert list(mixed["run_id"]) == ["a", "a"] and list(mixed["from_step"]) == [0, 70]
+    assert mixed_runs(runs, None).empty and mixed_runs(runs, segments[segments.run_id == "b"]).empty

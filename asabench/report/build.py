@@ -85,8 +85,11 @@ def add_stats(doc: Doc, iqms: pd.DataFrame, worst: pd.DataFrame, pois: pd.DataFr
 
 
 def build_report(results_root, out_dir, suite_name: str | None = None,
-                 table_budget: Mapping[str, float] | None = None) -> dict:
+                 table_budget: Mapping[str, float] | None = None, registry_label: str | None = None) -> dict:
     """Read the registry at ``results_root`` once and write the report into ``out_dir``.
+
+    ``registry_label`` is the registry path the provenance names, when the report is built
+    somewhere the registry will not stay (a reference is built in a scratch folder, then moved).
 
     Returns {"figures": [...], "tables": [...], "index": path of index.html, "index_md": ...,
     "missing": [...], "empty_figures": [...]} with absolute paths; ``out_dir/manifest.json`` holds
@@ -99,6 +102,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     out.mkdir(parents=True, exist_ok=True)
     reg = Registry(root)
     runs, curves, evals = reg.runs_frame(), reg.curves_frame(), reg.evaluations_frame()
+    segments = reg.segments_frame()
     tbud = resolve_table_budget(table_budget)
     tasks = _tasks(runs, curves, evals)
     table_tasks = tasks or list(PAPER_TASKS)
@@ -137,8 +141,9 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     empty = [f for f in fig_files if f.empty]
     missing += [f"figure {f.figure}{f' ({f.task})' if f.task else ''}: no data in registry" for f in empty]
 
-    prov = provenance(runs, curves, evals, cells.notes, reg.db_path)
-    doc = _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, missing, runs, evals)
+    prov = provenance(runs, curves, evals, cells.notes, registry_label or reg.db_path, segments)
+    doc = _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, missing, runs, evals,
+                 segments)
     index_md, index_html = out / "index.md", out / "index.html"
     index_md.write_text(doc.to_markdown(), encoding="utf-8")
     index_html.write_text(doc.to_html(), encoding="utf-8")
@@ -155,7 +160,8 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     return manifest
 
 
-def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, missing, runs, evals) -> Doc:
+def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, missing, runs, evals,
+           segments=None) -> Doc:
     doc = Doc(_title(suite_name))
     doc.p(f"Reproduction of Erdem & Üre (2025), \"Learning to Balance Mixed Adversarial Attacks for Robust RL\" "
           f"(ASA-PPO). Generated {prov['generated']} from {prov['runs']} runs and {prov['evaluations']} "
@@ -198,5 +204,5 @@ def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, po
         doc.items(missing)
     else:
         doc.p("None: every paper cell and figure has data.")
-    add_provenance(doc, prov, runs, evals, "configs.csv")
+    add_provenance(doc, prov, runs, evals, "configs.csv", segments)
     return doc

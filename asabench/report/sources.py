@@ -43,6 +43,36 @@ def _count_by(frames: dict[str, pd.DataFrame], column: str) -> pd.DataFrame:
     return out.rename_axis(column).reset_index()
 
 
+def trained_under(runs: pd.DataFrame, segments: pd.DataFrame | None) -> pd.DataFrame:
+    """One row per (run, code version, device) that trained part of it.
+
+    A run resumed on another card or at another commit appears once per combination; runs
+    without recorded segments (registries older than schema 2) keep their runs-table values.
+    """
+    cols = ["run_id", "code_version", "device"]
+    if runs.empty:
+        return pd.DataFrame(columns=cols)
+    seg = segments[cols] if segments is not None and not segments.empty else pd.DataFrame(columns=cols)
+    seg = seg[seg["run_id"].isin(runs["run_id"])]
+    rest = runs.loc[~runs["run_id"].isin(seg["run_id"]), cols]
+    both = pd.concat([seg, rest], ignore_index=True)
+    return both.fillna({"code_version": "(none)", "device": "(none)"}).drop_duplicates(ignore_index=True)
+
+
+def mixed_runs(runs: pd.DataFrame, segments: pd.DataFrame | None) -> pd.DataFrame:
+    """The runs trained under more than one code version or device, with their segments in order."""
+    cols = ["run_id", "from_step", "code_version", "device"]
+    if segments is None or segments.empty or runs.empty:
+        return pd.DataFrame(columns=cols)
+    seg = segments[segments["run_id"].isin(runs["run_id"])]
+    n = seg.groupby("run_id")[["code_version", "device"]].nunique(dropna=False).max(axis=1)
+    keep = seg[seg["run_id"].isin(n[n > 1].index)]
+    # Consecutive claims by the same version and device are one stretch of training.
+    keep = keep[(keep[["run_id", "code_version", "device"]].shift() != keep[["run_id", "code_version", "device"]])
+                .any(axis=1)]
+    return keep[cols].reset_index(drop=True)
+
+
 def config_table(runs: pd.DataFrame) -> pd.DataFrame:
     """One row per (kind, task, method, budget, config hash): seeds, timesteps, statuses."""
     cols = ["kind", "task", "method", "eta", "kappa", "config_hash", "runs", "seeds", "num_timesteps", "status"]
@@ -63,8 +93,9 @@ def config_table(runs: pd.DataFrame) -> pd.DataFrame:
 
 
 def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, notes: dict,
-               registry_path: Path | str) -> dict:
+               registry_path: Path | str, segments: pd.DataFrame | None = None) -> dict:
     """Plain facts for manifest.json."""
+    trained = trained_under(runs, segments)
     return {
         "generated": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "registry": str(registry_path),
@@ -76,13 +107,15 @@ def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, no
         "curve_points": int(len(curves)),
         "evaluations": int(len(evals)),
         "evaluations_left_out": {k: int(v) for k, v in notes.items() if k != "evaluations"},
-        "code_versions": sorted({str(v) for df in (runs, evals) if not df.empty for v in df["code_version"].dropna()}),
-        "devices": sorted({str(v) for df in (runs, evals) if not df.empty for v in df["device"].dropna()}),
+        "code_versions": sorted({str(v) for df in (trained, evals) if not df.empty for v in df["code_version"].dropna()}),
+        "devices": sorted({str(v) for df in (trained, evals) if not df.empty for v in df["device"].dropna()}),
+        "runs_with_mixed_provenance": int(mixed_runs(runs, segments)["run_id"].nunique()),
         "config_hashes": int(runs["config_hash"].nunique()) if not runs.empty else 0,
     }
 
 
-def add_provenance(doc: Doc, prov: dict, runs: pd.DataFrame, evals: pd.DataFrame, config_csv: str | None) -> None:
+def add_provenance(doc: Doc, prov: dict, runs: pd.DataFrame, evals: pd.DataFrame, config_csv: str | None,
+                   segments: pd.DataFrame | None = None) -> None:
     left = prov["evaluations_left_out"]
     doc.h(2, "Provenance", "provenance")
     doc.items([
@@ -96,9 +129,16 @@ def add_provenance(doc: Doc, prov: dict, runs: pd.DataFrame, evals: pd.DataFrame
         f"{prov['config_hashes']} distinct config hashes"
         + (f" (all listed in [{config_csv}]({config_csv}))." if config_csv else "."),
     ])
-    frames = {"runs": runs, "evaluations": evals}
-    doc.table(_count_by(frames, "code_version"), "Code versions (number of runs and evaluation rows).")
-    doc.table(_count_by(frames, "device"), "Devices (number of runs and evaluation rows).")
+    frames = {"runs": trained_under(runs, segments), "evaluations": evals}
+    doc.table(_count_by(frames, "code_version"), "Code versions (number of runs that trained under each, a "
+                                                 "resumed run counted under every version it ran under; "
+                                                 "evaluation rows).")
+    doc.table(_count_by(frames, "device"), "Devices (number of runs that trained on each, a resumed run counted "
+                                           "under every device; evaluation rows).")
+    mixed = mixed_runs(runs, segments)
+    if not mixed.empty:
+        doc.table(mixed, f"The {mixed['run_id'].nunique()} runs trained under more than one code version or device: "
+                         "each stretch from the step it resumed at (from_step, as the registry recorded it).")
     if not runs.empty:
         status = runs.groupby(["kind", "status"]).size().rename("runs").reset_index()
         doc.table(status, "Runs by kind and status.")
