@@ -433,6 +433,15 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
         if pts:
             shown = "" if len(pts) <= 8 else f" (last 8 of {len(pts)} points)"
             console.print(f"[bold]{kind} curve[/bold]{shown}: " + ", ".join(f"{s:,}:{v:.1f}" for s, v in pts[-8:]))
+    from asabench.registry import CURVE_KINDS
+
+    diagnostics = []
+    for kind in CURVE_KINDS[2:]:
+        pts = reg.get_curve(run["run_id"], kind)
+        if pts:
+            diagnostics.append(f"{kind} {pts[-1][1]:.4g}")
+    if diagnostics:  # the PPO diagnostics of the last iteration each player learned
+        console.print("[bold]last diagnostics[/bold]: " + ", ".join(diagnostics))
     evs = reg.find_evaluations(run_id=run["run_id"])
     for e in evs:
         console.print(f"eval {e['attack']} eta={e['eta']:g} kappa={e['kappa']:g} mass={e['mass_scale']:g} "

@@ -72,7 +72,11 @@ FLOAT_TOL = 1e-9
 
 RUN_KINDS = ("train", "attack")
 RUN_STATUSES = ("running", "completed", "failed")
-CURVE_KINDS = ("train", "eval")
+# Per-player PPO diagnostics, stored as curves on the iterations where that player learned
+# (the README's metric table documents them).
+PLAYER_METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "total_loss", "grad_norm")
+CURVE_KINDS = ("train", "eval") + tuple(f"{player}/{m}" for player in ("protagonist", "adversary")
+                                        for m in PLAYER_METRICS)
 
 # The fields that make two evaluations "the same measurement".  make_eval_id,
 # put_evaluation and has_evaluation all derive the id from exactly these, so a
@@ -580,6 +584,11 @@ class Registry:
     def _add_segment(conn: sqlite3.Connection, run_id: str, from_step: int, fields: dict) -> None:
         # The runs row keeps only the latest claimer's code version and device; a run resumed
         # elsewhere (another card, a newer commit) must still say who trained which steps.
+        last = conn.execute("SELECT from_step, code_version, device, host FROM run_segments WHERE run_id = ? "
+                            "ORDER BY started DESC, rowid DESC LIMIT 1", (run_id,)).fetchone()
+        if last is not None and tuple(last) == (int(from_step), fields["code_version"], fields["device"],
+                                                fields["host"]):
+            return  # a claim that trained nothing (e.g. refused for want of --resume), then this one
         conn.execute("INSERT INTO run_segments (run_id, from_step, code_version, device, host, started) "
                      "VALUES (?, ?, ?, ?, ?, ?)",
                      (run_id, int(from_step), fields["code_version"], fields["device"], fields["host"],
@@ -730,7 +739,7 @@ class Registry:
     # -- curves ------------------------------------------------------------
 
     def add_curve(self, run_id: str, kind: str, points: Iterable[tuple[int, float]]) -> None:
-        """Store (step, value) points of the run's 'train' or 'eval' curve.
+        """Store (step, value) points of one of the run's curves (a kind in CURVE_KINDS).
 
         Points already stored at the same step are replaced, so re-writing them
         after a resume is harmless.  All points go in one transaction.

@@ -15,8 +15,8 @@ import numpy as np
 
 from asabench import checkpoint, provenance, sharding
 from asabench.config import TrainConfig
-from asabench.registry import Registry, make_run_id
-from asabench.trainer import Trainer, make_train
+from asabench.registry import CURVE_KINDS, Registry, make_run_id
+from asabench.trainer import ADVERSARY, PROTAGONIST, Trainer, make_train
 
 
 class TrainingDiverged(RuntimeError):
@@ -231,7 +231,7 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
     if start:
         log(f"resuming {len(todo)} run(s) from iteration {start}/{cfg.num_iterations}")
     bar = Progress(label, cfg.num_iterations * per_iter, start * per_iter, enabled=progress)
-    pending: dict[str, list[tuple[int, float]]] = {r.run_id: [] for r in todo}
+    pending: dict[str, dict[str, list[tuple[int, float]]]] = {r.run_id: {} for r in todo}
     last_eval = None
     paused_at = None
     try:
@@ -252,10 +252,14 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
                     f"non-finite loss, parameter or observation at iteration {it + 1} in {', '.join(bad)}; "
                     "the last good checkpoint is kept")
             steps = (it + 1) * per_iter
+            learned = _learned(trainer, it)
             for i, r in enumerate(todo):
                 ret = float(m["train_return"][i])
                 if np.isfinite(ret):
-                    pending[r.run_id].append((steps, ret))
+                    pending[r.run_id].setdefault("train", []).append((steps, ret))
+                for kind in CURVE_KINDS:
+                    if kind in m and kind.split("/")[0] in learned:
+                        pending[r.run_id].setdefault(kind, []).append((steps, float(m[kind][i])))
             bar.update(steps, float(np.nanmean(m["train_return"])) if np.any(np.isfinite(m["train_return"])) else float("nan"),
                        last_eval)
             done = it + 1 == cfg.num_iterations
@@ -284,6 +288,18 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
         + (f"; final clean eval return {last_eval:.1f} (mean over seeds)" if last_eval is not None else ""))
 
 
+def _learned(trainer: Trainer, iteration: int) -> set[str]:
+    """The players whose update ran at this iteration: only their diagnostics mean anything
+    (the other player's are zeros from the skipped branch)."""
+    phase = trainer.phase(iteration)
+    out = set()
+    if trainer.protagonist_learns and (not trainer.adversary_learns or phase == PROTAGONIST):
+        out.add("protagonist")
+    if trainer.adversary_learns and (not trainer.protagonist_learns or phase == ADVERSARY):
+        out.add("adversary")
+    return out
+
+
 def _evaluate(trainer, state, todo, registry, seeds, it, per_iter) -> float:
     returns = np.asarray(jax.device_get(trainer.evaluate(state, _eval_keys(seeds, it))))
     for i, r in enumerate(todo):
@@ -296,9 +312,9 @@ def _checkpoint(cfg, trainer, state, todo, registry, iteration, pending):
     for i, r in enumerate(todo):
         checkpoint.save(registry.run_dir(r.run_id), iteration, _seed_slice(host, i),
                         description(cfg, trainer, r, iteration))
-        if pending[r.run_id]:
-            registry.add_curve(r.run_id, "train", pending[r.run_id])
-            pending[r.run_id] = []
+        for kind, points in pending[r.run_id].items():
+            registry.add_curve(r.run_id, kind, points)
+        pending[r.run_id] = {}
         registry.heartbeat(r.run_id, iteration * cfg.env_steps_per_iteration)
 
 

@@ -349,3 +349,20 @@ def test_provenance_counts_every_version_and_device_a_resumed_run_ran_under():
     mixed = mixed_runs(runs, segments)
     assert list(mixed["run_id"]) == ["a", "a"] and list(mixed["from_step"]) == [0, 70]
     assert mixed_runs(runs, None).empty and mixed_runs(runs, segments[segments.run_id == "b"]).empty
+
+
+def test_curve_runs_interpolates_each_run_inside_its_own_range_only():
+    from asabench.report.series import curve_mean_std, curve_runs
+
+    pts = pd.DataFrame({"run_id": ["a", "a", "a", "b", "b"], "step": [0, 10, 20, 0, 10],
+                        "value": [0.0, 10.0, 30.0, 5.0, 7.0]})
+    pts = pd.concat([pts, pd.DataFrame({"run_id": ["c", "c"], "step": [5, 20], "value": [1.0, 4.0]})])
+    grid, y = curve_runs(pts)
+    np.testing.assert_array_equal(grid, [0, 5, 10, 20])
+    np.testing.assert_allclose(y[0], [0, 5, 10, 30])            # a: every grid step
+    np.testing.assert_allclose(y[1], [5, 6, 7, np.nan])         # b ends at 10: nothing after
+    np.testing.assert_allclose(y[2], [np.nan, 1, 2, 4])         # c starts at 5: nothing before
+    _, mean, std, n = curve_mean_std(pts)
+    assert n == 3
+    np.testing.assert_allclose(mean, [2.5, 4.0, (10 + 7 + 2) / 3, 17.0])
+    np.testing.assert_allclose(std[-1], np.std([30.0, 4.0]))

@@ -99,6 +99,19 @@ def test_resume_equals_unbroken_run(tmp_path):
         np.testing.assert_array_equal(x, y)
     assert whole.get_curve(ids[0], "eval") == split.get_curve(ids[0], "eval")
     assert whole.get_curve(ids[0], "train") == split.get_curve(ids[0], "train")
+    # Each player's PPO diagnostics are stored at exactly the iterations where it learned.
+    tr = trainer.make_train(cfg)
+    per_iter = cfg.env_steps_per_iteration
+    for player, phase in (("protagonist", trainer.PROTAGONIST), ("adversary", trainer.ADVERSARY)):
+        want = [(it + 1) * per_iter for it in range(cfg.num_iterations) if tr.phase(it) == phase]
+        for metric in ("entropy", "approx_kl", "grad_norm"):
+            pts = whole.get_curve(ids[0], f"{player}/{metric}")
+            assert [s for s, _ in pts] == want and pts == split.get_curve(ids[0], f"{player}/{metric}")
+            assert all(np.isfinite(v) for _, v in pts)
+        assert all(v > 0 for _, v in whole.get_curve(ids[0], f"{player}/grad_norm"))
+    # The resumed run says where it was resumed; the unbroken one has one stretch.
+    assert [s["from_step"] for s in split.segments(ids[0])] == [0, 2 * per_iter]
+    assert [s["from_step"] for s in whole.segments(ids[0])] == [0]
     # Asking again reuses the completed run.
     assert runner.train(cfg, [0], whole, progress=False, log=lambda *_: None) == ids
 

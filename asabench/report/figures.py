@@ -18,7 +18,7 @@ import pandas as pd
 from asabench.report.common import (as_cells, fmt_budget, label, max_return, order_tasks, prepare_curves,
                                     resolve_table_budget, unfinished_runs)
 from asabench.report.series import (CROSS_TYPE, PPO_ATTACKS, SAME_TYPE, cross_type_grid, curve_kind,
-                                    curve_mean_std, model_change_points, ppo_attack_points, same_type_grid)
+                                    SEED_LINES_MAX, curve_runs, model_change_points, ppo_attack_points, same_type_grid)
 from asabench.report.style import (ATTACK_STYLE, FigureFile, empty_panel, fig_name, heatmap, method_color,
                                    new_figure, placeholder, save, shades)
 
@@ -72,12 +72,21 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[Figure
             budgets = sorted({(e, k) for e, k in zip(sub["eta"], sub["kappa"])}, key=lambda b: (max(b), b))
             for color, (eta, kappa) in zip(shades(method_color(method), len(budgets)), budgets):
                 pts = sub[(sub["eta"] == eta) & (sub["kappa"] == kappa)]
-                x, m, s, n = curve_mean_std(pts)
+                x, y = curve_runs(pts)
+                n = len(y)
                 open_ = bool(unfinished & set(pts["run_id"].astype(str)))
                 dashed |= open_
-                ax.plot(x, m, color=color, lw=1.4, ls="--" if open_ else "-",
+                ls = "--" if open_ else "-"
+                ax.plot(x, np.nanmean(y, axis=0), color=color, lw=1.6, ls=ls,
                         label=f"{fmt_budget(eta, kappa)} (n={n}{', unfinished' if open_ else ''})")
-                ax.fill_between(x, m - s, m + s, color=color, alpha=0.18, lw=0)
+                # Few seeds: each one, since a mean ± std band of 3 seeds spills outside the
+                # returns a task can give; many: the interquartile band, which cannot.
+                if n <= SEED_LINES_MAX:
+                    for row in y:
+                        ax.plot(x, row, color=color, lw=0.7, ls=ls, alpha=0.45)
+                else:
+                    ax.fill_between(x, np.nanpercentile(y, 25, axis=0), np.nanpercentile(y, 75, axis=0),
+                                    color=color, alpha=0.18, lw=0)
             ax.set_xlabel("environment steps")
             ax.set_ylabel("episode return" + (" (clean eval)" if kind == "eval" else " (training, attacked)"))
             ax.yaxis.set_tick_params(labelleft=True)
@@ -85,8 +94,10 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[Figure
             ax.legend(loc="best", frameon=False)  # budgets differ in where their bands lie
         fig.suptitle(f"{title} — {task}")
         train_only = [label(m) for m, k in kinds.items() if k == "train"]
-        caption = (f"{title}, {task}: one panel per method, one line per training budget; mean ± std over seeds "
-                   "(n in the legend) of clean deterministic evaluation returns")
+        caption = (f"{title}, {task}: one panel per method, one colour per training budget; the thick line is the "
+                   f"mean over seeds (n in the legend) of clean deterministic evaluation returns, thin lines are "
+                   f"the seeds themselves (with more than {SEED_LINES_MAX} seeds, a band from the 25th to the "
+                   "75th percentile instead)")
         caption += (f"; {', '.join(train_only)}: no evaluation points, so training-episode returns under the "
                     "training adversary are shown." if train_only else ".")
         if dashed:

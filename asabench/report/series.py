@@ -1,7 +1,7 @@
 """The numbers behind Figures 3-8 (pure pandas/numpy; :mod:`.figures` only draws them).
 
 Evaluation values are median-seed cells of a :class:`~asabench.report.common.CellIndex`
-(mean ± std of the median-performing seed); learning curves are mean ± std over seeds.
+(mean ± std of the median-performing seed); learning curves are the mean over seeds, with each seed (or an interquartile band).
 """
 
 from __future__ import annotations
@@ -21,8 +21,12 @@ PPO_ATTACKS = ("random-hybrid", "action", "obs", "naive-hybrid", "hybrid", "mad"
                "critic-hybrid")
 
 
-def curve_mean_std(points: pd.DataFrame):
-    """Mean and std over runs of (step, value) curves -> (steps, mean, std, number of runs).
+# Up to this many seeds a learning-curve figure draws every seed; beyond it, the interquartile band.
+SEED_LINES_MAX = 5
+
+
+def curve_runs(points: pd.DataFrame):
+    """(step, value) curves of several runs on one grid -> (steps, values of shape (runs, steps)).
 
     Each run is linearly interpolated onto the union of all steps, inside its own step range only
     (NaN outside, so a shorter run does not pull the mean down).
@@ -30,8 +34,13 @@ def curve_mean_std(points: pd.DataFrame):
     grid = np.unique(points["step"].to_numpy(float))
     ys = [np.interp(grid, g["step"].to_numpy(float), g["value"].to_numpy(float), left=np.nan, right=np.nan)
           for _, g in points.groupby("run_id")]
-    y = np.vstack(ys)
-    return grid, np.nanmean(y, axis=0), np.nanstd(y, axis=0), len(ys)
+    return grid, np.vstack(ys)
+
+
+def curve_mean_std(points: pd.DataFrame):
+    """Mean and std over runs of (step, value) curves -> (steps, mean, std, number of runs)."""
+    grid, y = curve_runs(points)
+    return grid, np.nanmean(y, axis=0), np.nanstd(y, axis=0), len(y)
 
 
 def curve_kind(points: pd.DataFrame) -> str:
