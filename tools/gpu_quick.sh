@@ -15,7 +15,7 @@
 # into results/quick-carry/ (git-ignored) here, with $OUT/jax-cache.tar (the newest compile-cache
 # entries, in what the registry leaves of the limit), and carry that folder on the next call.
 #
-# Environment: QUICK_MINUTES (7.5), QUICK_JOBS (2), QUICK_TRAIN_MINUTES (6.5), QUICK_SUITE
+# Environment: QUICK_MINUTES (7.5), QUICK_JOBS (1), QUICK_TRAIN_MINUTES (6.5), QUICK_SUITE
 # (suites/quick.toml), QUICK_RESULTS (results/quick-gpu), QUICK_CARRY_MB (what the
 # checkout and wheelhouse leave of the 64 MiB a call carries), QUICK_AUTOTUNE (unset: XLA's
 # autotuning; 0 turns it off, see below), ASABENCH_COMMIT (the commit to record; the machine's copy
@@ -35,9 +35,8 @@ stamp() { echo "[$(date +%H:%M:%S) +$(( $(date +%s) - T0 ))s] $*"; }
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export ASABENCH_JAX_CACHE="${ASABENCH_JAX_CACHE:-/tmp/jax-cache}"
 # XLA's autotuning is on unless QUICK_AUTOTUNE names a level (0 = off). Sessions 1 and 3 ran
-# with it off, to shorten compiles, and the sweep trained at ~2.9M env steps/s where the bench's
-# iteration loop (autotuning on, cold compiles of 28-43 s) reaches ~8M for the same configuration.
-# Whether autotuning is the difference is not yet measured apart: compare the logged steps/s.
+# with it off (and session 3 with three workers): ~2.9M env steps/s in all. Session 6, autotuning
+# on and one worker, trained at 7.3-8.6M, the bench's iteration rate (benchmarks/README.md).
 if [ -n "${QUICK_AUTOTUNE:-}" ]; then
   export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=$QUICK_AUTOTUNE"
 fi
@@ -78,8 +77,8 @@ stamp "sweep $SUITE for $MINUTES minutes in all"
 # three workers made 0.90-1.04M env steps/s each (session 3), 2.8M in all, as one worker alone
 # did in session 1 (PPO 2.88M; benchmarks/README.md): the GPU is time-sliced between processes.
 # More workers also leave more runs unfinished at a call's end, each carrying ~9-15 MB of state
-# to the next call, hence 2: compiles hidden, at most two groups in flight.
-JOBS="${QUICK_JOBS:-2}"
+# to the next call. One worker (session 6) kept the GPU at the bench's rate, hence 1.
+JOBS="${QUICK_JOBS:-1}"
 parallel_sweep() {  # stage, minutes
   local i pids=()
   for i in $(seq 1 "$JOBS"); do
