@@ -278,6 +278,10 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
     left = lambda: None if deadline is None else max(1.0, deadline - time.time())  # noqa: E731
     out_of_time = lambda: deadline is not None and time.time() > deadline  # noqa: E731
 
+    # Cells another process holds are skipped, not waited for (waiting would idle this worker);
+    # the summary says so, and a rerun after that process ends picks them up.
+    busy = 0
+
     # Stage 1: protagonists.
     todo = [(t, m, e, k, cfg) for t, m, e, k, cfg in prot.cells if not _all_completed(registry, runner.run_ids(cfg, suite.seeds))]
     log(f"[bold]{suite.name}[/bold]: train {len(prot.cells) - len(todo)}/{len(prot.cells)} cells done "
@@ -293,6 +297,7 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
                              time_limit_s=left())
             except RunBusyError as err:  # another sweep on this registry holds it: take the next cell
                 log(f"  skipped, held by another process ({err})")
+                busy += 1
 
     # Stage 2: attackers.
     jobs = attacker_jobs(suite, prot)
@@ -314,6 +319,7 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
                                 progress=progress, log=log, time_limit_s=left())
             except RunBusyError as err:
                 log(f"  skipped, held by another process ({err})")
+                busy += 1
 
     # Stage 3: evaluations.
     cells, waiting = eval_cells(suite, prot, registry)
@@ -342,6 +348,7 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
         att_done = sum(_attackers_done(registry, *j) for j in jobs)
         log(f"[bold]summary[/bold]: train {prot_done}/{len(prot.cells)}, attackers {att_done}/{len(jobs)}, "
             f"evaluations {ev_done}/{len(cells)} (+{waiting} waiting)"
+            + (f"; {busy} cell(s) skipped while another process held them, rerun once it is done" if busy else "")
             + ("; stopped at the time limit, rerun to carry on" if out_of_time() else ""))
     return summary
 

@@ -23,6 +23,7 @@ def test_sweep_skips_a_cell_another_process_holds(monkeypatch, tmp_path):
     suites.sweep(suite, Registry(tmp_path / "results"), only="train", progress=False, log=lines.append)
     assert len(calls) == len(cells)  # the busy first cell did not stop the others
     assert sum("held by another process" in str(ln) for ln in lines) == 1
+    assert "1 cell(s) skipped while another process held them" in str(lines[-1])  # and the summary says to rerun
 
 
 PLAN = """

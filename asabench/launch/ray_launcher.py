@@ -261,6 +261,7 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
     SIGKILLs its own worker (see `_kill_after_checkpoint`).
     """
     from asabench import runner
+    from asabench.registry import group_of
     from asabench.suites import _all_completed, _attackers_done, attacker_jobs, eval_cells, protagonists
 
     root = str(Path(registry.root).expanduser().resolve())
@@ -299,7 +300,7 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
             attack_todo = [j for j in jobs if not _attackers_done(registry, *j)]
             refs, skipped = [], 0
             for ids, kind, eta, kappa in attack_todo:
-                label = f"attack {kind} eta={eta:g} kappa={kappa:g} vs {ids[0].rsplit('-s', 1)[0]}"
+                label = f"attack {kind} eta={eta:g} kappa={kappa:g} vs {group_of(ids[0])}"
                 if not _all_completed(registry, ids):
                     skipped += 1
                     log(f"  {_plain(log)(label)}: victims not trained yet, skipped")
