@@ -366,3 +366,28 @@ def test_curve_runs_interpolates_each_run_inside_its_own_range_only():
     assert n == 3
     np.testing.assert_allclose(mean, [2.5, 4.0, (10 + 7 + 2) / 3, 17.0])
     np.testing.assert_allclose(std[-1], np.std([30.0, 4.0]))
+
+
+def test_diagnostics_figure_only_for_tasks_that_stored_diagnostics(tmp_path):
+    from PIL import Image
+
+    from asabench.report.figures import diagnostics_figures
+
+    rows = []
+    for method, eta in (("ppo", 0.0), ("asa", 0.05)):
+        for seed in range(2):
+            rid = f"pendulumswingup-{method}-x-s{seed}"
+            for step in (10, 20, 30):
+                rows.append((rid, step, "protagonist/entropy", 1.0 - step / 100, "PendulumSwingup", method, eta, eta))
+                rows.append((rid, step, "train", 100.0 + step, "PendulumSwingup", method, eta, eta))
+                if method == "asa":
+                    rows.append((rid, step, "adversary/entropy", 0.5, "PendulumSwingup", method, eta, eta))
+            rows.append((rid.replace("pendulumswingup", "cheetahrun"), 10, "train", 1.0, "CheetahRun", method, eta, eta))
+    curves = pd.DataFrame(rows, columns=["run_id", "step", "kind", "value", "task", "method", "eta", "kappa"])
+    runs = pd.DataFrame({"run_id": curves["run_id"].unique(), "kind": "train"})
+    files = diagnostics_figures(curves, tmp_path, None, runs)
+    assert [(f.figure, f.task, f.empty) for f in files] == [("diagnostics", "PendulumSwingup", False)]
+    with Image.open(files[0].path) as im:
+        assert im.size[0] > 400 and im.size[1] > 300
+    assert not (tmp_path / "diagnostics_CheetahRun.png").exists()  # only training returns stored there
+    assert diagnostics_figures(curves[curves.kind == "train"], tmp_path / "none", None, runs) == []

@@ -140,16 +140,17 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
                  + figs.fig8_model_change(cells, out, ftasks, table_budget=tbud))
     empty = [f for f in fig_files if f.empty]
     missing += [f"figure {f.figure}{f' ({f.task})' if f.task else ''}: no data in registry" for f in empty]
+    diag_files = figs.diagnostics_figures(curves, out, ftasks, runs)  # beyond the paper: never "missing"
 
     prov = provenance(runs, curves, evals, cells.notes, registry_label or reg.db_path, segments)
-    doc = _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, missing, runs, evals,
-                 segments)
+    doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois, missing,
+                 runs, evals, segments)
     index_md, index_html = out / "index.md", out / "index.html"
     index_md.write_text(doc.to_markdown(), encoding="utf-8")
     index_html.write_text(doc.to_html(), encoding="utf-8")
 
     all_tables = table_files + stat_files + [cells_csv, config_csv]
-    manifest = {"figures": [str(f.path) for f in fig_files], "tables": [str(p) for p in all_tables],
+    manifest = {"figures": [str(f.path) for f in fig_files + diag_files], "tables": [str(p) for p in all_tables],
                 "index": str(index_html), "index_md": str(index_md), "missing": missing,
                 "empty_figures": [str(f.path) for f in empty]}
     rel = {k: ([relpath(p, out) for p in v] if k in ("figures", "tables", "empty_figures")
@@ -198,6 +199,14 @@ def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, po
     add_stats(doc, iqms, worst, pois)
     doc.p("Also in [stats.md](stats.md), [stats_iqm.csv](stats_iqm.csv), [stats_worst.csv](stats_worst.csv), "
           "[stats_poi.csv](stats_poi.csv).", "note")
+
+    doc.h(3, "Training diagnostics")
+    diag = [f for f in fig_files if f.figure == "diagnostics"]
+    for f in diag:
+        doc.figure(relpath(f.path, out), f.caption, f"diagnostics {f.task or ''}".strip())
+    if not diag:
+        doc.p("No PPO diagnostics (entropy, KL, losses) are stored for these runs: they were trained before the "
+              "registry kept them.", "note")
 
     doc.h(2, "Missing results", "missing")
     if missing:
