@@ -80,6 +80,13 @@ def test_reference_ships_again_and_regenerates_its_report(tmp_path):
     # and the figure the READMEs quote is that number
     quoted = f"{mean:.1f} ± {sd:.1f}"
     assert quoted in (REF.parent / "README.md").read_text() and quoted in (ROOT / "README.md").read_text()
+    # Shipping over an existing reference keeps its logs (the registry cannot rebuild them).
+    (work / "logs").mkdir()
+    (work / "logs" / "call1.log").write_text("trained on a GPU")
+    r = subprocess.run([sys.executable, str(ROOT / "tools" / "ship_reference.py"), str(src), str(work),
+                        "--suite", str(REF / "suite.toml"), "--max-mb", "20"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert (work / "logs" / "call1.log").read_text() == "trained on a GPU"
 
 
 def test_ship_reference_refuses_a_missing_registry(tmp_path):

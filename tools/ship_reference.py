@@ -4,8 +4,9 @@
 
 What is shipped: the whole registry database (every run, curve and evaluation: the report needs
 nothing else), its report, the suite file as DEST/suite.toml (so the folder regenerates with
-the suite it was run with), and the policy of the latest checkpoint of each completed run, so
-that anyone can evaluate the shipped agents again. Training state and the checkpoints of
+the suite it was run with), the logs/ folder of the reference it replaces (if any), and the
+policy of the latest checkpoint of each completed run, so that anyone can evaluate the shipped
+agents again. Training state and the checkpoints of
 unfinished runs stay behind. If everything exceeds --max-mb, only the median seed of each
 protagonist group keeps its policy (median of the clean evaluation, the seed Table 2 reports;
 other cells may report another seed, whose numbers are in the database all the same), together
@@ -106,6 +107,8 @@ def _ship(results: Path, tmp: Path, dest: Path, suite_file: Path, suite, max_mb:
     from asabench import checkpoint
 
     (tmp / "runs").mkdir(parents=True)
+    if (dest / "logs").is_dir():  # the runs' logs cannot be rebuilt from the registry: keep them
+        shutil.copytree(dest / "logs", tmp / "logs")
     # sqlite's backup API gives a consistent copy even beside a live registry's WAL. The copy stays
     # in WAL mode, as `Registry` sets it: opening the shipped file then changes none of its bytes.
     dst = sqlite3.connect(tmp / "registry.sqlite")
