@@ -142,6 +142,9 @@ def test_pack_registry_restarts_the_least_advanced_unfinished_group_to_fit(tmp_p
     steps = dict(con.execute("select run_id, steps_done from runs"))
     assert steps["early-s1"] == 0 and steps["late-s1"] == 60 and steps["done-s0"] == 100
     assert not con.execute("select * from curves where run_id like 'early%'").fetchall()  # retrained from 0
+    # and the stretches of training thrown away are no longer claimed; the others keep theirs
+    assert not con.execute("select * from run_segments where run_id like 'early%'").fetchall()
+    assert con.execute("select count(*) from run_segments where run_id like 'late%'").fetchone()[0] == 2
     # completed runs alone over the limit: a clear failure, with their policies still packed
     r = _pack_tool(res, tmp_path / "out2", "--limit-mb", "0.05")
     assert r.returncode == 1 and "no unfinished run left to drop" in r.stderr

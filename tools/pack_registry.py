@@ -65,8 +65,11 @@ def _copy(src: Path, dst: Path) -> sqlite3.Connection:
 def _reset(con: sqlite3.Connection, root: Path, run_ids: list[str], message: str) -> None:
     # The registry first: a failure here leaves the checkpoints, and the runs still resumable.
     now = time.time()
+    segments = con.execute("select 1 from sqlite_master where type='table' and name='run_segments'").fetchone()
     for run_id in run_ids:
         con.execute("delete from curves where run_id=?", (run_id,))  # a retrained run must not show old points
+        if segments:  # nor the code versions and devices of training that no longer exists
+            con.execute("delete from run_segments where run_id=?", (run_id,))
         con.execute("update runs set status='failed', steps_done=0, message=?, updated=? where run_id=?",
                     (message, now, run_id))
     con.commit()
