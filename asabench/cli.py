@@ -436,7 +436,7 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
     from asabench.registry import CURVE_KINDS
 
     diagnostics = []
-    for kind in CURVE_KINDS[2:]:
+    for kind in (k for k in CURVE_KINDS if "/" in k):  # protagonist/*, adversary/*
         pts = reg.get_curve(run["run_id"], kind)
         if pts:
             diagnostics.append(f"{kind} {pts[-1][1]:.4g}")
