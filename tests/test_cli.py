@@ -165,3 +165,22 @@ def test_killed_training_and_evaluation_leave_a_consistent_resumable_registry(tm
     full = reg.find_evaluations()
     assert len(full) == 1 + 4 + 2  # nominal, 4 mass scales, 2 damping scales
     assert len({e["eval_id"] for e in full}) == len(full)
+
+
+def test_show_lists_who_trained_which_steps_and_the_last_diagnostics(tmp_path):
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path)
+    kw = dict(kind="train", task="T", method="asa", eta=0.1, kappa=0.1, seed=0, config={}, packages=None,
+              num_timesteps=100)
+    reg.claim_run("t-asa-aaaa-s0", code_version="v1", device="gpu:NVIDIA H100 x1", **kw)
+    reg.heartbeat("t-asa-aaaa-s0", 40)
+    reg.fail_run("t-asa-aaaa-s0", "paused")
+    reg.claim_run("t-asa-aaaa-s0", code_version="v2", device="gpu:NVIDIA H200 x1", **kw)
+    reg.add_curve("t-asa-aaaa-s0", "adversary/entropy", [(20, 2.5), (60, 1.25)])
+    result = runner.invoke(app, ["show", "t-asa-aaaa-s0", "--results", str(tmp_path)], env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    assert "trained from step 0: code v1, gpu:NVIDIA H100 x1" in text
+    assert "trained from step 40: code v2, gpu:NVIDIA H200 x1" in text
+    assert "adversary/entropy 1.25" in text
