@@ -75,8 +75,11 @@ RUN_STATUSES = ("running", "completed", "failed")
 # Per-player PPO diagnostics, stored as curves on the iterations where that player learned
 # (the README's metric table documents them).
 PLAYER_METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "total_loss", "grad_norm")
+# attack/*: the mean |a_bar| of the adversary's state and action outputs (the fraction of kappa and
+# eta it used), every iteration of a run whose budget of that kind is above 0.
+ATTACK_METRICS = ("attack/obs_budget_used", "attack/action_budget_used")
 CURVE_KINDS = ("train", "eval") + tuple(f"{player}/{m}" for player in ("protagonist", "adversary")
-                                        for m in PLAYER_METRICS)
+                                        for m in PLAYER_METRICS) + ATTACK_METRICS
 
 # The fields that make two evaluations "the same measurement".  make_eval_id,
 # put_evaluation and has_evaluation all derive the id from exactly these, so a

@@ -47,8 +47,11 @@ class Game:
         a_s, a_a, raw_a, logp_a = self.perturbation(adv, obs, k_a)
         obs_p = perturb_observation(obs, a_s, self.kappa)
         action, raw_p, logp_p = self.protagonist.sample(prot.params, self.protagonist_input(prot, obs_p), k_p)
+        # How much of each budget the adversary spends (paper: a naive hybrid spends it unevenly).
+        used = lambda a: jnp.mean(jnp.abs(jnp.clip(a, -1.0, 1.0)), axis=-1)  # noqa: E731
         fields = {"obs_p": obs_p, "raw_p": raw_p, "log_prob_p": logp_p,
-                  "raw_a": raw_a, "log_prob_a": logp_a}
+                  "raw_a": raw_a, "log_prob_a": logp_a,
+                  "obs_budget_used": used(a_s), "action_budget_used": used(a_a)}
         return fields, perturb_action(action, a_a, self.eta)
 
 

@@ -260,6 +260,9 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
                 for kind in CURVE_KINDS:
                     if kind in m and kind.split("/")[0] in learned:
                         pending[r.run_id].setdefault(kind, []).append((steps, float(m[kind][i])))
+                for kind, budget in (("attack/obs_budget_used", cfg.kappa), ("attack/action_budget_used", cfg.eta)):
+                    if budget > 0:  # with no budget of that kind, the adversary's output does nothing
+                        pending[r.run_id].setdefault(kind, []).append((steps, float(m[kind][i])))
             bar.update(steps, float(np.nanmean(m["train_return"])) if np.any(np.isfinite(m["train_return"])) else float("nan"),
                        last_eval)
             done = it + 1 == cfg.num_iterations

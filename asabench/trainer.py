@@ -178,7 +178,9 @@ class Trainer:
         for tree in (prot.params, adv.params, metrics):
             for leaf in jax.tree_util.tree_leaves(tree):
                 finite = finite & jnp.all(jnp.isfinite(leaf))
-        metrics.update(train_return=last_return, episodes=episodes, finite=finite)
+        metrics.update(train_return=last_return, episodes=episodes, finite=finite,
+                       **{"attack/obs_budget_used": traj["obs_budget_used"].mean(),
+                          "attack/action_budget_used": traj["action_budget_used"].mean()})
         new = TrainState(protagonist=prot, adversary=adv, env_state=env_state, reset_pool=state.reset_pool, key=key,
                          iteration=state.iteration + 1, last_return=last_return)
         return new, metrics

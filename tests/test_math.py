@@ -691,6 +691,9 @@ def test_game_act_wiring():
     np.testing.assert_allclose(np_(fields["obs_p"]), np_(obs) * (1 + kappa * a_s), rtol=1e-5, atol=1e-5)
     a = np.tanh(np_(fields["raw_p"]))
     np.testing.assert_allclose(np_(env_action), np.clip(a + eta * a_a, -1, 1), atol=1e-5)
+    # the share of each budget spent, per environment
+    np.testing.assert_allclose(np_(fields["obs_budget_used"]), np.abs(a_s).mean(-1), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np_(fields["action_budget_used"]), np.abs(a_a).mean(-1), rtol=1e-5, atol=1e-6)
     # log-probs: evaluated on the normalised inputs each player sees
     s_mean, s_std = np_(adv.stats.mean), np.sqrt(np_(adv.stats.m2) / float(adv.stats.count))
     logits_a = ref_mlp(adv.params["policy"]["params"], (np_(obs) - s_mean) / s_std, len(HID) + 1)

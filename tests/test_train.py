@@ -109,6 +109,11 @@ def test_resume_equals_unbroken_run(tmp_path):
             assert [s for s, _ in pts] == want and pts == split.get_curve(ids[0], f"{player}/{metric}")
             assert all(np.isfinite(v) for _, v in pts)
         assert all(v > 0 for _, v in whole.get_curve(ids[0], f"{player}/grad_norm"))
+    # Both budgets are above 0, so the share of each the adversary used is stored every iteration.
+    for kind in ("attack/obs_budget_used", "attack/action_budget_used"):
+        pts = whole.get_curve(ids[0], kind)
+        assert [s for s, _ in pts] == [(it + 1) * per_iter for it in range(cfg.num_iterations)]
+        assert all(0.0 < v <= 1.0 for _, v in pts) and pts == split.get_curve(ids[0], kind)
     # The resumed run says where it was resumed; the unbroken one has one stretch.
     assert [s["from_step"] for s in split.segments(ids[0])] == [0, 2 * per_iter]
     assert [s["from_step"] for s in whole.segments(ids[0])] == [0]

@@ -261,54 +261,68 @@ def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
 
 # -- Beyond the paper: the players' PPO diagnostics --------------------------------------------
 
-DIAGNOSTICS = (("protagonist/entropy", "protagonist entropy"), ("protagonist/approx_kl", "protagonist approx. KL"),
-               ("adversary/entropy", "adversary entropy"))
+# Rows of the diagnostics figure: (y label, [(curve kind, line style)]).
+DIAGNOSTICS = (("protagonist entropy", [("protagonist/entropy", "-")]),
+               ("protagonist approx. KL", [("protagonist/approx_kl", "-")]),
+               ("adversary entropy", [("adversary/entropy", "-")]),
+               ("budget used: obs —, action - -", [("attack/obs_budget_used", "-"),
+                                                   ("attack/action_budget_used", "--")]))
 
 
 def diagnostics_figures(curves, out_dir, tasks=None, runs=None) -> list[FigureFile]:
-    """Per task with stored diagnostics: entropy and KL of each method's players over training.
+    """Per task with stored diagnostics: each method's players over training.
 
-    Rows are diagnostics, columns methods, one thin line per seed and a thick mean (all training
-    budgets of a method together, coloured by budget). Tasks without diagnostics get no file:
-    older registries never stored them, and the paper has no such figure to leave a gap in.
+    Rows: protagonist entropy and KL, adversary entropy, and the share of each budget the
+    adversary used (mean |a_bar_s| and |a_bar_a|: the paper's balance claim). Columns: methods.
+    Thin lines are seeds, thick their mean, coloured by training budget. Tasks without
+    diagnostics get no file: older registries never stored them, and the paper has no such
+    figure to leave a gap in.
     """
     from asabench.report.common import METHOD_ORDER
 
+    all_kinds = [k for _, kinds in DIAGNOSTICS for k, _ in kinds]
     df = prepare_curves(curves, runs)
-    df = df[df["kind"].isin([k for k, _ in DIAGNOSTICS])] if not df.empty else df
+    df = df[df["kind"].isin(all_kinds)] if not df.empty else df
     files = []
     for task in _tasks(df, tasks):
         sub_t = df[df["task"] == task]
         methods = [m for m in METHOD_ORDER if m in set(sub_t["method"])]
         if not methods:
             continue
-        kinds = [(k, name) for k, name in DIAGNOSTICS if (sub_t["kind"] == k).any()]
-        fig, axes = new_figure(len(methods), width=2.9, height=2.2, nrows=len(kinds))
-        for r, (kind, name) in enumerate(kinds):
+        rows = [(name, kinds) for name, kinds in DIAGNOSTICS if sub_t["kind"].isin([k for k, _ in kinds]).any()]
+        fig, axes = new_figure(len(methods), width=2.9, height=2.1, nrows=len(rows))
+        for r, (name, kinds) in enumerate(rows):
             for c, method in enumerate(methods):
                 ax = axes[r * len(methods) + c]
-                sub = sub_t[(sub_t["method"] == method) & (sub_t["kind"] == kind)]
                 if r == 0:
                     ax.set_title(label(method))
-                if sub.empty:
-                    empty_panel(ax, "not learned" if kind.startswith("adversary") else "no data")
+                sub_m = sub_t[sub_t["method"] == method]
+                if not sub_m["kind"].isin([k for k, _ in kinds]).any():
+                    empty_panel(ax, "none")
                     continue
-                budgets = sorted({(e, k) for e, k in zip(sub["eta"], sub["kappa"])}, key=lambda b: (max(b), b))
+                budgets = sorted({(e, k) for e, k in zip(sub_m["eta"], sub_m["kappa"])}, key=lambda b: (max(b), b))
                 for color, (eta, kappa) in zip(shades(method_color(method), len(budgets)), budgets):
-                    x, y = curve_runs(sub[(sub["eta"] == eta) & (sub["kappa"] == kappa)])
-                    for row in y:
-                        ax.plot(x, row, color=color, lw=0.7, alpha=0.45)
-                    ax.plot(x, np.nanmean(y, axis=0), color=color, lw=1.5, label=f"{fmt_budget(eta, kappa)} (n={len(y)})")
-                ax.set_ylabel(name)
+                    for kind, ls in kinds:
+                        pts = sub_m[(sub_m["kind"] == kind) & (sub_m["eta"] == eta) & (sub_m["kappa"] == kappa)]
+                        if pts.empty:
+                            continue
+                        x, y = curve_runs(pts)
+                        for row in y:
+                            ax.plot(x, row, color=color, lw=0.7, ls=ls, alpha=0.4)
+                        ax.plot(x, np.nanmean(y, axis=0), color=color, lw=1.5, ls=ls,
+                                label=f"{fmt_budget(eta, kappa)} (n={len(y)})" if kind == kinds[0][0] else None)
+                ax.set_ylabel(name, fontsize=8)
                 ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
-                if r == len(kinds) - 1:
+                if r == len(rows) - 1:
                     ax.set_xlabel("environment steps")
                 if r == 0:
                     ax.legend(loc="best", frameon=False, fontsize=7)
-        fig.suptitle(f"PPO diagnostics of both players — {task}")
-        caption = (f"Training diagnostics, {task} (beyond the paper): per method, the mean over its minibatch "
-                   "updates of each player's policy entropy and approximate KL, at the iterations where that "
-                   "player learned; thin lines are seeds, the thick line their mean. A collapsing entropy or a "
-                   "KL spike marks where a run became unstable.")
+        fig.suptitle(f"Training diagnostics — {task}")
+        caption = (f"Training diagnostics, {task} (beyond the paper): per method, each player's policy entropy and "
+                   "the protagonist's approximate KL (means over an iteration's minibatch updates, at the iterations "
+                   "where that player learned), and the share of its budget the adversary used: mean |a_bar_s| "
+                   "(solid, of κ) and |a_bar_a| (dashed, of η) over the rollout. Thin lines are seeds, the thick "
+                   "line their mean. A collapsing entropy or a KL spike marks where a run became unstable; the "
+                   "budget rows show whether a hybrid adversary balances its two attacks.")
         files.append(save(fig, Path(out_dir) / fig_name("diagnostics", task), "diagnostics", task, caption))
     return files
