@@ -473,8 +473,11 @@ def merge_results(csv_paths: Sequence[str | Path], out_md: str | Path):
         md = Path(path).with_suffix(".md")
         lines = md.read_text().splitlines() if md.is_file() else []
         devices[str(path)] = next((ln[len("- device:"):].strip() for ln in lines if ln.startswith("- device:")), None)
-    known = {d for d in devices.values() if d}
-    if len(known) > 1:  # a ratio across cards compares two machines, which the harness never does
+    unknown = [Path(p).name for p, d in devices.items() if not d]
+    if unknown and len(csv_paths) > 1:  # the merged ratios would rest on a device nobody recorded
+        raise ValueError(f"cannot tell which device produced {', '.join(unknown)}: no '- device:' line in the "
+                         ".md beside it; merge only results files the harness wrote")
+    if len(set(devices.values())) > 1:  # a ratio across cards compares two machines, which the harness never does
         raise ValueError("cannot merge runs from different devices: "
                          + "; ".join(f"{Path(p).name}: {d}" for p, d in devices.items()))
     frames = []

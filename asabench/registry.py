@@ -462,6 +462,13 @@ class Registry:
                     for statement in _SCHEMA.split(";"):
                         if statement.strip():
                             conn.execute(statement)
+                    if 0 < version < 2:
+                        # Before schema 2 a run kept only its latest claimer's code version and
+                        # device; that is all there is to say who trained it, so a later resume
+                        # elsewhere still shows as a second stretch.
+                        conn.execute("INSERT INTO run_segments (run_id, from_step, code_version, device, host, started) "
+                                     "SELECT run_id, 0, code_version, device, host, COALESCE(created, 0) FROM runs "
+                                     "WHERE run_id NOT IN (SELECT run_id FROM run_segments)")
                     conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             except BaseException:
                 conn.execute("ROLLBACK")
@@ -587,26 +594,41 @@ class Registry:
     def _add_segment(conn: sqlite3.Connection, run_id: str, from_step: int, fields: dict) -> None:
         # The runs row keeps only the latest claimer's code version and device; a run resumed
         # elsewhere (another card, a newer commit) must still say who trained which steps.
-        last = conn.execute("SELECT from_step, code_version, device, host FROM run_segments WHERE run_id = ? "
-                            "ORDER BY started DESC, rowid DESC LIMIT 1", (run_id,)).fetchone()
-        if last is not None and tuple(last) == (int(from_step), fields["code_version"], fields["device"],
-                                                fields["host"]):
-            return  # a claim that trained nothing (e.g. refused for want of --resume), then this one
+        last = conn.execute("SELECT rowid, from_step FROM run_segments WHERE run_id = ? ORDER BY rowid DESC LIMIT 1",
+                            (run_id,)).fetchone()
+        if last is not None and int(last["from_step"]) == int(from_step):
+            # The last claim got no further (refused for want of --resume, a busy seed, a crash
+            # before its first checkpoint): nothing it trained survives, so this claim replaces it.
+            conn.execute("UPDATE run_segments SET code_version = ?, device = ?, host = ?, started = ? WHERE rowid = ?",
+                         (fields["code_version"], fields["device"], fields["host"], fields["heartbeat"], last["rowid"]))
+            return
         conn.execute("INSERT INTO run_segments (run_id, from_step, code_version, device, host, started) "
                      "VALUES (?, ?, ?, ?, ?, ?)",
                      (run_id, int(from_step), fields["code_version"], fields["device"], fields["host"],
                       fields["heartbeat"]))
 
     def segments(self, run_id: str) -> list[dict]:
-        """Each claim of the run, oldest first: from_step, code_version, device, host, started.
+        """Each stretch of the run's training, oldest first: from_step, code_version, device, host, started.
 
-        A run trained in one go has one segment; each resume adds one that starts at the steps
-        already done. Registries older than schema 2 have none for their earlier runs.
+        A run trained in one go has one segment; each resume adds one that starts where it
+        resumed. A run from before schema 2 starts with one segment from its runs row.
         """
         with self._connect() as conn:
             rows = conn.execute("SELECT from_step, code_version, device, host, started FROM run_segments "
-                                "WHERE run_id = ? ORDER BY started, rowid", (run_id,)).fetchall()
+                                "WHERE run_id = ? ORDER BY rowid", (run_id,)).fetchall()
         return [dict(r) for r in rows]
+
+    def restart_segment(self, run_id: str, from_step: int) -> None:
+        """Say where the latest claim really resumed training (the checkpoint all seeds share,
+        which may be earlier than the steps recorded); stretches it overwrote are dropped."""
+        with self._write() as conn:
+            last = conn.execute("SELECT rowid FROM run_segments WHERE run_id = ? ORDER BY rowid DESC LIMIT 1",
+                                (run_id,)).fetchone()
+            if last is None:
+                return
+            conn.execute("UPDATE run_segments SET from_step = ? WHERE rowid = ?", (int(from_step), last["rowid"]))
+            conn.execute("DELETE FROM run_segments WHERE run_id = ? AND rowid < ? AND from_step >= ?",
+                         (run_id, last["rowid"], int(from_step)))
 
     def _is_stale(self, row: sqlite3.Row, now: float, host: str) -> bool:
         if row["host"] == host and not _pid_alive(row["pid"]):
@@ -875,7 +897,7 @@ class Registry:
     def segments_frame(self) -> "pd.DataFrame":
         """Every run segment (see :meth:`segments`): run_id, from_step, code_version, device, host, started."""
         return self._frame("SELECT run_id, from_step, code_version, device, host, started FROM run_segments "
-                           "ORDER BY run_id, started, rowid")
+                           "ORDER BY run_id, rowid")
 
     def curves_frame(self) -> "pd.DataFrame":
         """Every curve point: run_id, step, kind, value, plus task, method, eta, kappa, seed, parent of its run.

@@ -292,3 +292,6 @@ def test_bench_merge_recomputes_ratios_and_refuses_to_mix_cards(tmp_path):
         merge_results([a, b], tmp_path / "mixed.md")
     assert bench_main(["merge", "--out", str(tmp_path / "mixed.md"), str(a), str(b)]) == 2
     assert not (tmp_path / "mixed.md").exists()
+    md.unlink()  # a CSV whose device nobody recorded cannot vouch for "the same card" either
+    with pytest.raises(ValueError, match="cannot tell which device"):
+        merge_results([a, b], tmp_path / "mixed.md")

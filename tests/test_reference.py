@@ -116,3 +116,19 @@ def test_ship_reference_rejects_a_bad_suite_file_and_size_in_one_line(tmp_path):
         r = subprocess.run([sys.executable, tool, str(REF), str(tmp_path / "dest"), *extra], capture_output=True, text=True)
         assert r.returncode == 2 and r.stderr.startswith("error: ") and "Traceback" not in r.stderr
         assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "dest").exists()
+
+
+@pytest.mark.skipif(not (REF / "registry.sqlite").is_file(), reason="no reference registry shipped")
+def test_ship_reference_drops_logs_of_an_unrelated_reference(tmp_path):
+    from asabench.registry import Registry
+
+    dest = tmp_path / "quick-x"  # a reference of other runs (an empty registry) with its logs
+    Registry(dest)
+    (dest / "suite.toml").write_text((REF / "suite.toml").read_text())
+    (dest / "logs").mkdir()
+    (dest / "logs" / "old.log").write_text("someone else's runs")
+    r = subprocess.run([sys.executable, str(ROOT / "tools" / "ship_reference.py"), str(REF), str(dest),
+                        "--suite", str(REF / "suite.toml"), "--max-mb", "30"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "not kept" in r.stdout and not (dest / "logs").exists()
+    assert (dest / "report" / "index.html").is_file()

@@ -183,6 +183,14 @@ def test_segments_record_who_trained_which_steps(tmp_path):
     assert (run["code_version"], run["device"]) == ("new2", "gpu:NVIDIA H200 x1")
     assert list(r.segments_frame()["from_step"]) == [0, 300]
 
+    # A claim that trains nothing (here: refused, steps unchanged) is replaced by the next one.
+    r.fail_run(rid, "stopped; waiting for --resume")
+    assert _claim(r, rid, code_version="old1", device="gpu:NVIDIA H100 x1") == "resume"
+    assert [(s["from_step"], s["code_version"]) for s in r.segments(rid)] == [(0, "old1"), (300, "old1")]
+    # Training really resumed from an earlier shared checkpoint: the stretch moves, those it overwrote go.
+    r.restart_segment(rid, 0)
+    assert [(s["from_step"], s["code_version"]) for s in r.segments(rid)] == [(0, "old1")]
+
     r.fail_run(rid, "stopped")
     assert _claim(r, rid, force=True, code_version="new3") == "new"  # a restart forgets the old stretches
     assert [(s["from_step"], s["code_version"]) for s in r.segments(rid)] == [(0, "new3")]
@@ -200,7 +208,8 @@ def test_schema_1_registry_gains_segments_and_keeps_its_runs(tmp_path):
     conn.close()
     r2 = Registry(tmp_path)
     assert r2.get_run(rid)["status"] == "completed"
-    assert r2.segments(rid) == []
+    # what the old runs row knew becomes the run's first stretch, so a later resume shows as a second
+    assert [(s["from_step"], s["code_version"], s["device"]) for s in r2.segments(rid)] == [(0, "abc123", "cpu")]
     conn = sqlite3.connect(str(r2.db_path))
     assert conn.execute("PRAGMA user_version").fetchone()[0] == reg.SCHEMA_VERSION
     conn.close()

@@ -349,6 +349,25 @@ def test_provenance_counts_every_version_and_device_a_resumed_run_ran_under():
     mixed = mixed_runs(runs, segments)
     assert list(mixed["run_id"]) == ["a", "a"] and list(mixed["from_step"]) == [0, 70]
     assert mixed_runs(runs, None).empty and mixed_runs(runs, segments[segments.run_id == "b"]).empty
+    # The provenance tables count runs, not stretches: d ran under v1 on two cards, so v1 counts it once.
+    from asabench.report.render import Doc
+    from asabench.report.sources import add_provenance, provenance
+
+    runs2 = pd.DataFrame({"run_id": ["d"], "code_version": ["v1"], "device": ["H200"], "kind": "train",
+                          "status": "completed", "task": "T", "method": "ppo", "eta": 0.0, "kappa": 0.0,
+                          "config_hash": "h", "seed": 0, "num_timesteps": 10})
+    seg2 = pd.DataFrame({"run_id": ["d", "d", "d"], "from_step": [0, 5, 8], "code_version": ["v1", "v1", None],
+                         "device": ["H100", "H200", None], "host": "h", "started": [1.0, 2.0, 3.0]})
+    evals = pd.DataFrame(columns=["code_version", "device"])
+    prov = provenance(runs2, pd.DataFrame(), evals, {}, "reg", seg2)
+    assert prov["code_versions"] == ["v1"] and prov["devices"] == ["H100", "H200"]  # no "(none)"
+    doc = Doc("t")
+    add_provenance(doc, prov, runs2, evals, None, seg2)
+    text = doc.to_markdown()
+    assert "| v1 | 1 |" in text and "| H100 | 1 |" in text and "| H200 | 1 |" in text, text
+    two_none = pd.DataFrame({"run_id": ["e", "e", "e"], "from_step": [0, 5, 9], "code_version": ["v1", None, None],
+                             "device": [None, None, None], "host": "h", "started": [1.0, 2.0, 3.0]})
+    assert list(mixed_runs(pd.DataFrame({"run_id": ["e"]}), two_none)["from_step"]) == [0, 5]  # None == None
 
 
 def test_curve_runs_interpolates_each_run_inside_its_own_range_only():

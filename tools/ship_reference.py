@@ -4,7 +4,7 @@
 
 What is shipped: the whole registry database (every run, curve and evaluation: the report needs
 nothing else), its report, the suite file as DEST/suite.toml (so the folder regenerates with
-the suite it was run with), the logs/ folder of the reference it replaces (if any), and the
+the suite it was run with), the logs/ folder of the reference it replaces (if they share runs), and the
 policy of the latest checkpoint of each completed run, so that anyone can evaluate the shipped
 agents again. Training state and the checkpoints of
 unfinished runs stay behind. If everything exceeds --max-mb, only the median seed of each
@@ -107,8 +107,14 @@ def _ship(results: Path, tmp: Path, dest: Path, suite_file: Path, suite, max_mb:
     from asabench import checkpoint
 
     (tmp / "runs").mkdir(parents=True)
-    if (dest / "logs").is_dir():  # the runs' logs cannot be rebuilt from the registry: keep them
-        shutil.copytree(dest / "logs", tmp / "logs")
+    if (dest / "logs").is_dir():  # the runs' logs cannot be rebuilt from the registry: keep them,
+        with sqlite3.connect(dest / "registry.sqlite") as old_db, sqlite3.connect(results / "registry.sqlite") as new_db:
+            shared = ({r[0] for r in old_db.execute("select run_id from runs")}
+                      & {r[0] for r in new_db.execute("select run_id from runs")})
+        if shared:  # if they describe runs of the new registry
+            shutil.copytree(dest / "logs", tmp / "logs")
+        else:
+            print(f"note: {dest / 'logs'} describes none of the new registry's runs; not kept")
     # sqlite's backup API gives a consistent copy even beside a live registry's WAL. The copy stays
     # in WAL mode, as `Registry` sets it: opening the shipped file then changes none of its bytes.
     dst = sqlite3.connect(tmp / "registry.sqlite")

@@ -67,9 +67,10 @@ def mixed_runs(runs: pd.DataFrame, segments: pd.DataFrame | None) -> pd.DataFram
     seg = segments[segments["run_id"].isin(runs["run_id"])]
     n = seg.groupby("run_id")[["code_version", "device"]].nunique(dropna=False).max(axis=1)
     keep = seg[seg["run_id"].isin(n[n > 1].index)]
-    # Consecutive claims by the same version and device are one stretch of training.
-    keep = keep[(keep[["run_id", "code_version", "device"]].shift() != keep[["run_id", "code_version", "device"]])
-                .any(axis=1)]
+    # Consecutive claims by the same version and device are one stretch of training (None and
+    # None are the same here, which a plain != would deny).
+    key = keep[["run_id", "code_version", "device"]].fillna("(none)")
+    keep = keep[(key.shift() != key).any(axis=1)]
     return keep[cols].reset_index(drop=True)
 
 
@@ -107,8 +108,10 @@ def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, no
         "curve_points": int(len(curves)),
         "evaluations": int(len(evals)),
         "evaluations_left_out": {k: int(v) for k, v in notes.items() if k != "evaluations"},
-        "code_versions": sorted({str(v) for df in (trained, evals) if not df.empty for v in df["code_version"].dropna()}),
-        "devices": sorted({str(v) for df in (trained, evals) if not df.empty for v in df["device"].dropna()}),
+        "code_versions": sorted({str(v) for df in (trained, evals) if not df.empty
+                                 for v in df["code_version"].dropna() if v != "(none)"}),
+        "devices": sorted({str(v) for df in (trained, evals) if not df.empty
+                           for v in df["device"].dropna() if v != "(none)"}),
         "runs_with_mixed_provenance": int(mixed_runs(runs, segments)["run_id"].nunique()),
         "config_hashes": int(runs["config_hash"].nunique()) if not runs.empty else 0,
     }
@@ -129,12 +132,14 @@ def add_provenance(doc: Doc, prov: dict, runs: pd.DataFrame, evals: pd.DataFrame
         f"{prov['config_hashes']} distinct config hashes"
         + (f" (all listed in [{config_csv}]({config_csv}))." if config_csv else "."),
     ])
-    frames = {"runs": trained_under(runs, segments), "evaluations": evals}
-    doc.table(_count_by(frames, "code_version"), "Code versions (number of runs that trained under each, a "
-                                                 "resumed run counted under every version it ran under; "
-                                                 "evaluation rows).")
-    doc.table(_count_by(frames, "device"), "Devices (number of runs that trained on each, a resumed run counted "
-                                           "under every device; evaluation rows).")
+    trained = trained_under(runs, segments)
+    for col, caption in (("code_version", "Code versions (number of runs that trained under each, a resumed run "
+                                          "counted under every version it ran under; evaluation rows)."),
+                         ("device", "Devices (number of runs that trained on each, a resumed run counted under "
+                                    "every device it ran on; evaluation rows).")):
+        # one row per run and value: a run resumed on two cards under one version counts once for it
+        frames = {"runs": trained.drop_duplicates(["run_id", col]), "evaluations": evals}
+        doc.table(_count_by(frames, col), caption)
     mixed = mixed_runs(runs, segments)
     if not mixed.empty:
         doc.table(mixed, f"The {mixed['run_id'].nunique()} runs trained under more than one code version or device: "
