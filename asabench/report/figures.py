@@ -49,6 +49,18 @@ def _per_task(prefix: str, out_dir: Path, tasks: list[str], draw) -> list[Figure
 
 # -- Figures 3 and 7: learning curves ----------------------------------------------------------
 
+def _draw_runs(ax, x, y, color, ls, label):
+    """The mean over runs (thick) with each run thin, or with more than SEED_LINES_MAX runs the
+    interquartile band: a mean ± std band of 3 seeds spills outside the values a task can give."""
+    ax.plot(x, np.nanmean(y, axis=0), color=color, lw=1.6, ls=ls, label=label)
+    if len(y) <= SEED_LINES_MAX:
+        for row in y:
+            ax.plot(x, row, color=color, lw=0.7, ls=ls, alpha=0.45)
+    else:
+        ax.fill_between(x, np.nanpercentile(y, 25, axis=0), np.nanpercentile(y, 75, axis=0),
+                        color=color, alpha=0.18, lw=0)
+
+
 def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[FigureFile]:
     df = prepare_curves(curves, runs)
     # A paused or failed run's curve ends early; draw it dashed so nobody reads it as final.
@@ -73,20 +85,10 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[Figure
             for color, (eta, kappa) in zip(shades(method_color(method), len(budgets)), budgets):
                 pts = sub[(sub["eta"] == eta) & (sub["kappa"] == kappa)]
                 x, y = curve_runs(pts)
-                n = len(y)
                 open_ = bool(unfinished & set(pts["run_id"].astype(str)))
                 dashed |= open_
-                ls = "--" if open_ else "-"
-                ax.plot(x, np.nanmean(y, axis=0), color=color, lw=1.6, ls=ls,
-                        label=f"{fmt_budget(eta, kappa)} (n={n}{', unfinished' if open_ else ''})")
-                # Few seeds: each one, since a mean ± std band of 3 seeds spills outside the
-                # returns a task can give; many: the interquartile band, which cannot.
-                if n <= SEED_LINES_MAX:
-                    for row in y:
-                        ax.plot(x, row, color=color, lw=0.7, ls=ls, alpha=0.45)
-                else:
-                    ax.fill_between(x, np.nanpercentile(y, 25, axis=0), np.nanpercentile(y, 75, axis=0),
-                                    color=color, alpha=0.18, lw=0)
+                _draw_runs(ax, x, y, color, "--" if open_ else "-",
+                           f"{fmt_budget(eta, kappa)} (n={len(y)}{', unfinished' if open_ else ''})")
             ax.set_xlabel("environment steps")
             ax.set_ylabel("episode return" + (" (clean eval)" if kind == "eval" else " (training, attacked)"))
             ax.yaxis.set_tick_params(labelleft=True)
@@ -274,7 +276,7 @@ def diagnostics_figures(curves, out_dir, tasks=None, runs=None) -> list[FigureFi
 
     Rows: protagonist entropy and KL, adversary entropy, and the share of each budget the
     adversary used (mean |a_bar_s| and |a_bar_a|: the paper's balance claim). Columns: methods.
-    Thin lines are seeds, thick their mean, coloured by training budget. Tasks without
+    Thin lines are seeds, thick their mean (see `_draw_runs`), coloured by training budget. Tasks without
     diagnostics get no file: older registries never stored them, and the paper has no such
     figure to leave a gap in.
     """
@@ -307,10 +309,8 @@ def diagnostics_figures(curves, out_dir, tasks=None, runs=None) -> list[FigureFi
                         if pts.empty:
                             continue
                         x, y = curve_runs(pts)
-                        for row in y:
-                            ax.plot(x, row, color=color, lw=0.7, ls=ls, alpha=0.4)
-                        ax.plot(x, np.nanmean(y, axis=0), color=color, lw=1.5, ls=ls,
-                                label=f"{fmt_budget(eta, kappa)} (n={len(y)})" if kind == kinds[0][0] else None)
+                        _draw_runs(ax, x, y, color, ls,
+                                   f"{fmt_budget(eta, kappa)} (n={len(y)})" if kind == kinds[0][0] else None)
                 ax.set_ylabel(name, fontsize=8)
                 ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
                 if r == len(rows) - 1:
@@ -321,8 +321,8 @@ def diagnostics_figures(curves, out_dir, tasks=None, runs=None) -> list[FigureFi
         caption = (f"Training diagnostics, {task} (beyond the paper): per method, each player's policy entropy and "
                    "the protagonist's approximate KL (means over an iteration's minibatch updates, at the iterations "
                    "where that player learned), and the share of its budget the adversary used: mean |a_bar_s| "
-                   "(solid, of κ) and |a_bar_a| (dashed, of η) over the rollout. Thin lines are seeds, the thick "
-                   "line their mean. A collapsing entropy or a KL spike marks where a run became unstable; the "
+                   "(solid, of κ) and |a_bar_a| (dashed, of η) over the rollout. Thin lines are seeds (with more than "
+                   f"{SEED_LINES_MAX}, an interquartile band), the thick line their mean. A collapsing entropy or a KL spike marks where a run became unstable; the "
                    "budget rows show whether a hybrid adversary balances its two attacks.")
         files.append(save(fig, Path(out_dir) / fig_name("diagnostics", task), "diagnostics", task, caption))
     return files
