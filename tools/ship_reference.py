@@ -4,10 +4,9 @@
 
 What is shipped: the whole registry database (every run, curve and evaluation: the report needs
 nothing else), its report, the suite file as DEST/suite.toml (so the folder regenerates with
-the suite it was run with), the logs/ folder of the reference it replaces (if they share runs), and the
-policy of the latest checkpoint of each completed run, so that anyone can evaluate the shipped
-agents again. Training state and the checkpoints of
-unfinished runs stay behind. If everything exceeds --max-mb, only the median seed of each
+the suite it was run with), the logs/ folder of the reference it replaces (if they share runs),
+and the policy of the latest checkpoint of each completed run, so that anyone can evaluate the
+shipped agents again. Training state and the checkpoints of unfinished runs stay behind. If everything exceeds --max-mb, only the median seed of each
 protagonist group keeps its policy (median of the clean evaluation, the seed Table 2 reports;
 other cells may report another seed, whose numbers are in the database all the same), together
 with the attackers trained against it. DEST, if it exists, must be a shipped reference; it is

@@ -276,9 +276,9 @@ def diagnostics_figures(curves, out_dir, tasks=None, runs=None) -> list[FigureFi
 
     Rows: protagonist entropy and KL, adversary entropy, and the share of each budget the
     adversary used (mean |a_bar_s| and |a_bar_a|: the paper's balance claim). Columns: methods.
-    Thin lines are seeds, thick their mean (see `_draw_runs`), coloured by training budget. Tasks without
-    diagnostics get no file: older registries never stored them, and the paper has no such
-    figure to leave a gap in.
+    Thin lines are seeds, thick their mean (see `_draw_runs`), coloured by training budget.
+    Tasks without diagnostics get no file: older registries never stored them, and the paper
+    has no such figure to leave a gap in.
     """
     from asabench.report.common import METHOD_ORDER
 
@@ -321,8 +321,9 @@ def diagnostics_figures(curves, out_dir, tasks=None, runs=None) -> list[FigureFi
         caption = (f"Training diagnostics, {task} (beyond the paper): per method, each player's policy entropy and "
                    "the protagonist's approximate KL (means over an iteration's minibatch updates, at the iterations "
                    "where that player learned), and the share of its budget the adversary used: mean |a_bar_s| "
-                   "(solid, of κ) and |a_bar_a| (dashed, of η) over the rollout. Thin lines are seeds (with more than "
-                   f"{SEED_LINES_MAX}, an interquartile band), the thick line their mean. A collapsing entropy or a KL spike marks where a run became unstable; the "
-                   "budget rows show whether a hybrid adversary balances its two attacks.")
+                   "(solid, of κ) and |a_bar_a| (dashed, of η) over the rollout. Thin lines are seeds (with more "
+                   f"than {SEED_LINES_MAX}, an interquartile band), the thick line their mean. A collapsing entropy "
+                   "or a KL spike marks where a run became unstable; the budget rows show whether a hybrid "
+                   "adversary balances its two attacks.")
         files.append(save(fig, Path(out_dir) / fig_name("diagnostics", task), "diagnostics", task, caption))
     return files
