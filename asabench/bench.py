@@ -258,7 +258,8 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
     command_line: recorded in the header (default: sys.argv).
     effort: overrides of EFFORT[scale] (min_iters, min_seconds, max_iters, brax_epochs, ...).
     order: 'priority' (default: every task's floor, ours ppo, brax, ours asa rows first, then the
-        seeds, eval, other-method and cache rows) or 'task' (one task after another).
+        first K of seeds_list above one, the eval grid, the other K, the other methods and the
+        cache rows) or 'task' (one task after another, in that order).
     """
     t_start = time.monotonic()
     wanted = list(ALL_PARTS if parts is None else parts)
@@ -409,11 +410,14 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
             add(2, task, "brax ppo", "brax", "ppo", 1, n,
                 lambda task=task: measure_brax(task, cfg_of(task, "ppo"), eff))
         if "seeds" in wanted:
+            # The first K above one is the target's (5 by default), so it runs before the eval
+            # grid; further K (2) come after it, where a deadline drops them first.
+            target_k = next((k for k in seeds_list if k != 1), None)
             for m in seeds_methods:
                 for k in seeds_list:
                     if k == 1 and "ours" in wanted and m in methods:
                         continue  # the `ours` row is the same program
-                    add(4, task, f"{m} x{k} seeds", "seeds", m, k, n,
+                    add(4 if k in (1, target_k) else 6, task, f"{m} x{k} seeds", "seeds", m, k, n,
                         lambda task=task, m=m, k=k: measure_ours(programs[task], cfg_of(task, m), k, eff))
         if "eval" in wanted:
             add(5, task, f"eval grid {grid_size}x{grid_size} ({em})", "eval", em, grid_seeds,
@@ -422,10 +426,10 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
                                                     grid_episodes, grid_seeds))
         if "ours" in wanted:
             for m in others:
-                add(6, task, f"ours {m}", "ours", m, 1, n,
+                add(7, task, f"ours {m}", "ours", m, 1, n,
                     lambda task=task, m=m: measure_ours(programs[task], cfg_of(task, m), 1, eff))
         if "cache" in wanted:
-            add(7, task, f"cache hit: {cache_method} iterate", "cache", cache_method, 1, n,
+            add(8, task, f"cache hit: {cache_method} iterate", "cache", cache_method, 1, n,
                 lambda task=task: measure_cache_probe(task, cache_method, scale, cache_path, overrides))
     jobs.sort(key=(lambda j: (j[0], j[1])) if order == "priority" else (lambda j: (j[1], j[0])))
 
