@@ -100,8 +100,14 @@ class Trainer:
     def init(self, key) -> TrainState:
         k_p, k_a, k_env, key = jax.random.split(key, 4)
         k_env, k_pool = jax.random.split(k_env)
-        env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.cfg.num_envs))
-        reset_pool = jax.vmap(self.env.reset)(jax.random.split(k_pool, self.cfg.num_envs))
+        n = self.cfg.num_envs
+        # One reset program looped twice, not two call sites: a reset can be long (CheetahRun's
+        # settles for 200 physics steps) and XLA compiles each call site apart. The batch stays n,
+        # so the states are the same as two separate vmapped resets.
+        keys = jnp.stack([jax.random.split(k_env, n), jax.random.split(k_pool, n)])
+        both = jax.lax.map(jax.vmap(self.env.reset), keys)
+        env_state = jax.tree.map(lambda x: x[0], both)
+        reset_pool = jax.tree.map(lambda x: x[1], both)
         return TrainState(protagonist=self._player(self.protagonist.init(k_p)),
                           adversary=self._player(self.adversary.init(k_a)),
                           env_state=env_state, reset_pool=reset_pool, key=key, iteration=jnp.zeros((), jnp.int32),
