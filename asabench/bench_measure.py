@@ -87,6 +87,23 @@ def _block(x):
     return jax.block_until_ready(x)
 
 
+def init_states(trainer, seeds: int):
+    """Initial training states of seeds 0..seeds-1, stacked on the seed axis.
+
+    Built one seed at a time with the single-seed `init_seeds` program, so the x2, x5 and eval
+    rows of a task reuse the program its x1 row compiled (CheetahRun's init, with two vmapped
+    200-step settling resets, takes tens of seconds to compile) instead of one program per K.
+    The timed program is the K-seed `iterate` either way.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from asabench.trainer import seed_keys
+
+    states = [trainer.init_seeds(seed_keys([s])) for s in range(seeds)]
+    return _block(states[0] if seeds == 1 else jax.tree.map(lambda *x: jnp.concatenate(x), *states))
+
+
 def _peak_mib() -> float:
     import jax
 
@@ -405,10 +422,8 @@ def measure_ours(programs: _Programs, cfg, seeds: int, effort: dict[str, Any]) -
     compile_s is the first call's wall time (trace, lower, XLA compile or cache load, and one
     execution) minus the median steady iteration: the cost a training run pays once.
     """
-    from asabench.trainer import seed_keys
-
     trainer = programs.trainer(cfg)
-    state = _block(trainer.init_seeds(seed_keys(range(seeds))))
+    state = init_states(trainer, seeds)
     with CompileMonitor() as mon:
         t = time.perf_counter()
         state, _ = _block(trainer.iterate(state, trainer.phase(0)))
@@ -438,10 +453,9 @@ def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, s
     import jax.numpy as jnp
 
     from asabench import evaluation
-    from asabench.trainer import seed_keys
 
     trainer = programs.trainer(cfg)
-    states = _block(trainer.init_seeds(seed_keys(range(seeds))))
+    states = init_states(trainer, seeds)
     values = jnp.linspace(0.05, 0.25, grid_size)
     etas, kappas = (g.reshape(-1) for g in jnp.meshgrid(values, values, indexing="ij"))
     keys = jax.random.split(jax.random.PRNGKey(7), seeds)
@@ -478,12 +492,12 @@ def probe_compile(task: str, method: str, scale: str, seeds: int, cache_dir: str
     t_start = time.perf_counter()
     if cache_dir:
         enable_compilation_cache(cache_dir)
-    from asabench.trainer import make_train, seed_keys
+    from asabench.trainer import make_train
 
     cfg = bench_config(task, method, scale, overrides)
     _set_precision(cfg)
     trainer = make_train(cfg)
-    state = _block(trainer.init_seeds(seed_keys(range(seeds))))
+    state = init_states(trainer, seeds)
     t_ready = time.perf_counter()
     with CompileMonitor() as mon:
         t0 = time.perf_counter()
