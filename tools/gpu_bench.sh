@@ -6,8 +6,8 @@
 #   BENCH_TASKS=FingerSpin BENCH_PARTS=floor,ours BENCH_METHODS=ppo,asa tools/gpu_bench.sh
 #
 # Installs ./wheelhouse/*.whl (tools/wheelhouse.sh builds it) into $BENCH_SITE (/tmp/site) with
-# --no-deps --no-index, prints nvidia-smi and the JAX devices, runs `python -m asabench.bench run`
-# into benchmarks/results/, and copies the results and logs to $OUT (when set).
+# --no-deps --no-index, prints nvidia-smi and the JAX devices, runs `python -m asabench.bench run` into
+# $OUT/results (benchmarks/results/ without $OUT), with its logs beside it in $OUT.
 #
 # Environment (all optional):
 #   BENCH_TASKS     comma-separated tasks       (PendulumSwingup,CheetahRun,FingerSpin)
@@ -60,6 +60,9 @@ CACHE_DIR="${BENCH_CACHE_DIR:-$HOME/.cache/asabench/jax}"
 SITE="${BENCH_SITE:-/tmp/site}"
 PY="${PYTHON:-python3}"
 RESULTS="$REPO/benchmarks/results"
+# With $OUT set, the bench writes its table straight there (it rewrites it after every row), so a
+# command killed at the device's time limit still brings back every finished row.
+BENCH_OUT="${OUT:+$OUT/results}"; BENCH_OUT="${BENCH_OUT:-$RESULTS}"
 
 if [ -z "${BENCH_TAG+x}" ]; then
   tag=""
@@ -71,7 +74,7 @@ if [ -z "${BENCH_TAG+x}" ]; then
 fi
 
 LOGDIR="${OUT:-$RESULTS/logs}"
-mkdir -p "$LOGDIR" "$RESULTS"
+mkdir -p "$LOGDIR" "$RESULTS" "$BENCH_OUT"
 LOG="$LOGDIR/gpu_bench.log"
 exec > >(tee -a "$LOG") 2>&1
 
@@ -80,10 +83,7 @@ stamp() { echo "[$(date +%H:%M:%S) +$(( $(date +%s) - T0 ))s] $*"; }
 MARK="$(mktemp)"
 copy_out() {
   if [ -n "${OUT:-}" ]; then
-    mkdir -p "$OUT/results"
-    find "$RESULTS" -maxdepth 1 -type f \( -name '*.md' -o -name '*.csv' \) -newer "$MARK" \
-      -exec cp {} "$OUT/results/" \; 2>/dev/null
-    stamp "copied $(ls "$OUT/results" 2>/dev/null | wc -l) result file(s) to \$OUT/results"
+    stamp "$(ls "$BENCH_OUT" 2>/dev/null | wc -l) result file(s) in \$OUT/results"
   fi
   rm -f "$MARK"
 }
@@ -175,7 +175,7 @@ stamp "bench: hard limit ${hard}s, no new row after ${deadline}s"
 timeout --signal=INT --kill-after=15 "$hard" \
   "$PY" -m asabench.bench run --tasks "$TASKS" --methods "$METHODS" --parts "$PARTS" \
     --seeds "$SEEDS" --seeds-methods "$SEEDS_METHODS" --scale "$SCALE" --order "$ORDER" \
-    --out-dir "$RESULTS" --cache-dir "$CACHE_DIR" --deadline-s "$deadline" --tag "$BENCH_TAG" \
+    --out-dir "$BENCH_OUT" --cache-dir "$CACHE_DIR" --deadline-s "$deadline" --tag "$BENCH_TAG" \
     ${BENCH_EXTRA:-} 2>&1 | tee "$LOGDIR/bench.log"
 rc=$?
 if [ "$rc" -eq 124 ] || [ "$rc" -eq 130 ] || [ "$rc" -eq 137 ]; then
@@ -183,7 +183,7 @@ if [ "$rc" -eq 124 ] || [ "$rc" -eq 130 ] || [ "$rc" -eq 137 ]; then
 fi
 
 # -- cold compiles against cache hits ---------------------------------------------------------------
-main_csv="$(ls -t "$RESULTS"/*.csv 2>/dev/null | grep -v -- '-compile.csv' | head -1)"
+main_csv="$(ls -t "$BENCH_OUT"/*.csv 2>/dev/null | grep -v -- '-compile.csv' | head -1)"
 warm_csvs="$(find "$WARM_DIR" -name '*.csv' 2>/dev/null | sort)"
 if [ -n "$main_csv" ] && [ -n "$warm_csvs" ] && [ "$main_csv" -nt "$MARK" ]; then
   # shellcheck disable=SC2086
