@@ -91,8 +91,8 @@ def init_states(trainer, seeds: int):
     """Initial training states of seeds 0..seeds-1, stacked on the seed axis.
 
     Built one seed at a time with the single-seed `init_seeds` program, so the x2, x5 and eval
-    rows of a task reuse the program its x1 row compiled (CheetahRun's init, with two vmapped
-    200-step settling resets, takes tens of seconds to compile) instead of one program per K.
+    rows of a task reuse the program its x1 row compiled (CheetahRun's init, with its 200-step
+    settling reset, takes tens of seconds to compile) instead of one program per K.
     The timed program is the K-seed `iterate` either way.
     """
     import jax

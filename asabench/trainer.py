@@ -102,8 +102,9 @@ class Trainer:
         k_env, k_pool = jax.random.split(k_env)
         n = self.cfg.num_envs
         # One reset program looped twice, not two call sites: a reset can be long (CheetahRun's
-        # settles for 200 physics steps) and XLA compiles each call site apart. The batch stays n,
-        # so the states are the same as two separate vmapped resets.
+        # settles for 200 physics steps) and XLA compiles each call site apart. Each env keeps the
+        # key it had and the batch stays n; the floats can differ from two separate resets in the
+        # last bits (the loop body compiles on its own), so same-seed runs of older versions do too.
         keys = jnp.stack([jax.random.split(k_env, n), jax.random.split(k_pool, n)])
         both = jax.lax.map(jax.vmap(self.env.reset), keys)
         env_state = jax.tree.map(lambda x: x[0], both)
