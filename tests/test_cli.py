@@ -130,7 +130,9 @@ def test_killed_training_and_evaluation_leave_a_consistent_resumable_registry(tm
     from asabench.registry import Registry
 
     results = tmp_path / "results"
-    args = ["train", "--env", "CartpoleBalance", "--method", "nr", "--eta", "0.1", "--steps", "40000",
+    # 100 iterations, each checkpointed: enough left after the first checkpoint to be killed
+    # (about a minute), few enough that the resumed run's checkpoints take CI a minute, not six.
+    args = ["train", "--env", "CartpoleBalance", "--method", "nr", "--eta", "0.1", "--steps", "8000",
             "--set", "checkpoint_every=1", "--no-progress", *TINY]
     proc = subprocess.Popen([sys.executable, "-m", "asabench.cli", *args, "--results", str(results)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
