@@ -182,3 +182,27 @@ def test_divergence_stops_with_iteration_named(tmp_path, monkeypatch):
         runner.train(cfg, [0], reg, progress=False, log=lambda *_: None)
     (run,) = reg.find_runs()
     assert run["status"] == "failed"
+
+
+@pytest.mark.parametrize("method", ["asa", "nhybrid"])
+def test_behaviour_log_probs_are_what_the_loss_recomputes(method):
+    """The log-probabilities stored at acting time are the ones the loss recomputes before any
+    gradient step, for both players and both adversary heads: with one epoch of one minibatch
+    the loss sees the unchanged parameters, so the approximate KL must be 0. Observation
+    normalisation is off because its statistics are updated from the batch before the loss (as
+    in brax), which moves the policy and would make the KL non-zero by design."""
+    cfg = tiny_config(method=method, eta=0.1, kappa=0.1, num_minibatches=1, num_updates_per_batch=1,
+                      normalize_observations=False)
+    tr = trainer.make_train(cfg)
+    n = next(i for i in range(1, 9) if tr.phase(i) != tr.phase(0)) + 1  # both players have learned
+    _, _, metrics = _run(cfg, [0], n)
+    player = {trainer.PROTAGONIST: "protagonist", trainer.ADVERSARY: "adversary"}
+    learned = {m: v for it, out in enumerate(metrics) for m, v in out.items()
+               if m == f"{player[tr.phase(it)]}/approx_kl"}
+    assert set(learned) == {"protagonist/approx_kl", "adversary/approx_kl"}, metrics
+    for name, kl in learned.items():
+        assert abs(float(np.asarray(kl).mean())) < 1e-6, (name, kl)
+    # With normalisation on, the statistics' first update shifts the protagonist's policy.
+    cfg = tiny_config(method=method, eta=0.1, kappa=0.1, num_minibatches=1, num_updates_per_batch=1)
+    _, _, metrics = _run(cfg, [0], 1)
+    assert abs(float(np.asarray(metrics[0]["protagonist/approx_kl"]).mean())) > 1e-4
