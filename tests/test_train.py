@@ -193,9 +193,8 @@ def test_behaviour_log_probs_are_what_the_loss_recomputes(method):
     in brax), which moves the policy and would make the KL non-zero by design."""
     cfg = tiny_config(method=method, eta=0.1, kappa=0.1, num_minibatches=1, num_updates_per_batch=1,
                       normalize_observations=False)
-    tr = trainer.make_train(cfg)
-    n = next(i for i in range(1, 9) if tr.phase(i) != tr.phase(0)) + 1  # both players have learned
-    _, _, metrics = _run(cfg, [0], n)
+    # The schedule opens with the protagonist's phase; one iteration more and both have learned.
+    tr, _, metrics = _run(cfg, [0], cfg.protagonist_phase + 1)
     player = {trainer.PROTAGONIST: "protagonist", trainer.ADVERSARY: "adversary"}
     learned = {m: v for it, out in enumerate(metrics) for m, v in out.items()
                if m == f"{player[tr.phase(it)]}/approx_kl"}
