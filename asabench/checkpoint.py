@@ -52,10 +52,35 @@ def _save_tree(path: Path, tree) -> None:
         ckptr.wait_until_finished()
 
 
+_FAILED_RESTORES: set[str] = set()
+
+
+class _StrayReadFilter:
+    """Drops asyncio's "Task exception was never retrieved" reports of reads under a checkpoint
+    whose restore already failed. When one leaf's read fails, orbax's gather stops waiting for
+    the others; those that fail too (a truncated file fails every leaf) are garbage-collected
+    unretrieved, and each would print a traceback after the one-line error. Reports naming any
+    other path pass through."""
+
+    def filter(self, record) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if exc is None or not record.getMessage().startswith("Task exception was never retrieved"):
+            return True
+        return not any(p in str(exc) for p in _FAILED_RESTORES)
+
+
 def _quiet_stray_reads() -> None:
-    """When a restore fails, the reads of the other leaves still in flight finish on orbax's
-    closed event loop, and each reports "Event loop is closed" as an unraisable exception: a
-    screen of tracebacks after the one-line error. Drop exactly those; report the rest as before."""
+    """Silence the two kinds of report that stray reads of a failed restore produce.
+
+    Reads still in flight can finish on orbax's closed event loop, and each reports "Event loop
+    is closed" as an unraisable exception; reads that fail after the restore gave up are logged
+    by asyncio (see `_StrayReadFilter`). Either is a screen of tracebacks after the error the
+    user was already given. Everything else is reported as before."""
+    import logging
+
+    asyncio_log = logging.getLogger("asyncio")
+    if not any(isinstance(f, _StrayReadFilter) for f in asyncio_log.filters):
+        asyncio_log.addFilter(_StrayReadFilter())
     previous = sys.unraisablehook
     if getattr(previous, "_asabench_quiet", False):
         return
@@ -78,6 +103,7 @@ def _restore_tree(path: Path, template):
         with _checkpointer() as ckptr:
             got = ckptr.restore(path.absolute(), wanted)
     except Exception as e:  # orbax raises many types; the user needs the path and the reason
+        _FAILED_RESTORES.add(str(path.absolute()))
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         reason = reason if len(reason) <= 160 else reason[:160] + "..."
         raise CheckpointError(f"checkpoint {path} is unreadable or does not match this config ({reason}); "

@@ -156,7 +156,7 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     path = checkpoint.latest(reg.run_dir(run_id))
     # Truncated array data, read from the command line: one line and nothing else, though orbax's
     # other reads are still in flight when the restore fails (they used to print a screen of
-    # "Event loop is closed" tracebacks after the error).
+    # "Event loop is closed" tracebacks after the error, and once in CI an unretrieved failed read).
     for f in (path / "policy").rglob("d/*"):
         with open(f, "r+b") as fh:
             fh.truncate(100)
@@ -171,6 +171,47 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(checkpoint.CheckpointError) as e:
         runner.load_policy(reg, run_id)
     assert run_id in str(e.value) and "\n" not in str(e.value)
+
+
+def test_stray_reads_of_a_failed_restore_are_not_reported_but_others_are(tmp_path):
+    """The race the command-line test above can lose: after one leaf's read fails, another read
+    of the same checkpoint fails too and is garbage-collected unretrieved, and asyncio logs it
+    with a traceback. Made deterministic here with a real event loop and real garbage collection."""
+    import asyncio
+    import gc
+    import logging
+
+    path = tmp_path / "ckpt"
+    checkpoint._save_tree(path, {"w": np.ones((64, 64), np.float32), "b": np.ones(64, np.float32)})
+    for f in path.rglob("d/*"):
+        with open(f, "r+b") as fh:
+            fh.truncate(100)
+    template = {"w": np.zeros((64, 64), np.float32), "b": np.zeros(64, np.float32)}
+    with pytest.raises(checkpoint.CheckpointError):
+        checkpoint._restore_tree(path, template)
+
+    def unretrieved_failure(text):
+        async def read():
+            raise ValueError(text)
+
+        async def main():
+            asyncio.ensure_future(read())  # nobody awaits it, as orbax's abandoned reads
+            await asyncio.sleep(0.01)
+
+        asyncio.run(main())
+        gc.collect()
+
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logging.getLogger("asyncio").addHandler(handler)
+    try:
+        unretrieved_failure(f'FAILED_PRECONDITION: Error reading local file "{path.absolute()}/d/0": Invalid data')
+        assert records == []
+        unretrieved_failure(f'FAILED_PRECONDITION: Error reading local file "{tmp_path / "other"}/d/0"')
+        assert len(records) == 1 and records[0].getMessage().startswith("Task exception was never retrieved")
+    finally:
+        logging.getLogger("asyncio").removeHandler(handler)
 
 
 def test_divergence_stops_with_iteration_named(tmp_path, monkeypatch):
