@@ -66,16 +66,20 @@ class _StrayReadFilter:
         exc = record.exc_info[1] if record.exc_info else None
         if exc is None or not record.getMessage().startswith("Task exception was never retrieved"):
             return True
-        return not any(p in str(exc) for p in _FAILED_RESTORES)
+        return not _names_a_failed_restore(str(exc))
+
+
+def _names_a_failed_restore(text: str) -> bool:
+    return any(p in text for p in _FAILED_RESTORES)
 
 
 def _quiet_stray_reads() -> None:
     """Silence the two kinds of report that stray reads of a failed restore produce.
 
     Reads still in flight can finish on orbax's closed event loop, and each reports "Event loop
-    is closed" as an unraisable exception; reads that fail after the restore gave up are logged
-    by asyncio (see `_StrayReadFilter`). Either is a screen of tracebacks after the error the
-    user was already given. Everything else is reported as before."""
+    is closed" (or its own read error) as an unraisable exception; reads that fail after the
+    restore gave up are logged by asyncio (see `_StrayReadFilter`). Either is a screen of
+    tracebacks after the error the user was already given. Everything else is reported as before."""
     import logging
 
     asyncio_log = logging.getLogger("asyncio")
@@ -86,7 +90,9 @@ def _quiet_stray_reads() -> None:
         return
 
     def hook(unraisable):
-        if not (isinstance(unraisable.exc_value, RuntimeError) and "Event loop is closed" in str(unraisable.exc_value)):
+        text = str(unraisable.exc_value)
+        closed_loop = isinstance(unraisable.exc_value, RuntimeError) and "Event loop is closed" in text
+        if not (closed_loop or _names_a_failed_restore(text)):
             previous(unraisable)
 
     hook._asabench_quiet = True

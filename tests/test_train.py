@@ -173,7 +173,7 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     assert run_id in str(e.value) and "\n" not in str(e.value)
 
 
-def test_stray_reads_of_a_failed_restore_are_not_reported_but_others_are(tmp_path):
+def test_stray_reads_of_a_failed_restore_are_not_reported_but_others_are(tmp_path, monkeypatch):
     """The race the command-line test above can lose: after one leaf's read fails, another read
     of the same checkpoint fails too and is garbage-collected unretrieved, and asyncio logs it
     with a traceback. Made deterministic here with a real event loop and real garbage collection."""
@@ -212,6 +212,18 @@ def test_stray_reads_of_a_failed_restore_are_not_reported_but_others_are(tmp_pat
         assert len(records) == 1 and records[0].getMessage().startswith("Task exception was never retrieved")
     finally:
         logging.getLogger("asyncio").removeHandler(handler)
+
+    # The other route: a read that finishes after the loop closed reports through sys.unraisablehook.
+    import sys
+    from types import SimpleNamespace
+
+    reported = []
+    monkeypatch.setattr(sys, "unraisablehook", reported.append)
+    checkpoint._quiet_stray_reads()
+    for exc in (RuntimeError("Event loop is closed"), ValueError(f'Error reading "{path.absolute()}/d/0"'),
+                ValueError(f'Error reading "{tmp_path / "other"}/d/0"')):
+        sys.unraisablehook(SimpleNamespace(exc_value=exc))
+    assert [str(u.exc_value) for u in reported] == [f'Error reading "{tmp_path / "other"}/d/0"']
 
 
 def test_divergence_stops_with_iteration_named(tmp_path, monkeypatch):
