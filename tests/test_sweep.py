@@ -84,3 +84,16 @@ def test_eval_stage_skips_runs_whose_weights_were_not_carried(monkeypatch, tmp_p
     assert len(evaluated) == 3  # clean, mass 0.5 and random-hybrid; the learned cell waits for its attacker
     [skip] = [ln for ln in lines if "no checkpoint here" in ln]
     assert victims[1] in skip and victims[0] not in skip
+
+
+def test_every_shipped_suite_loads_and_plans_work(tmp_path):
+    """A suite file that no test reads can rot: each one under suites/ must load and, on an empty
+    registry, plan training for every method it names (building each cell's config validates it)."""
+    files = sorted((ROOT / "suites").glob("*.toml"))
+    assert {f.stem for f in files} >= {"smoke", "quick", "paper", "stability"}
+    for f in files:
+        suite = suites.load_suite(f)
+        plan = suites.sweep(suite, Registry(tmp_path / f.stem), dry_run=True, progress=False, log=lambda *_: None)
+        cells = suites.protagonists(suite).cells
+        assert plan["train"] == {"cells": len(cells), "todo": len(cells)} and cells, f.name
+        assert {m for _, m, *_ in cells} == set(suite.methods), f.name
