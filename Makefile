@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 RESULTS ?= results
 SUITE ?= suites/smoke.toml
 
-.PHONY: help install test test-fast smoke quick paper report wheelhouse bench-cpu clean
+.PHONY: help install test test-fast smoke quick paper stability report wheelhouse bench-cpu clean
 
 help:
 	@echo "make install     create $(VENV) and install asabench with its pinned dependencies"
@@ -13,6 +13,7 @@ help:
 	@echo "make smoke       sweep + report on suites/smoke.toml (CPU, a few minutes)"
 	@echo "make quick       sweep + report on suites/quick.toml (one GPU, 15-30 min)"
 	@echo "make paper       sweep + report on suites/paper.toml (the paper's full protocol)"
+	@echo "make stability   sweep + report on suites/stability.toml (10 seeds of ppo, nhybrid, asa; one GPU)"
 	@echo "make report      regenerate the report from the registry in RESULTS=$(RESULTS)"
 	@echo "make wheelhouse  wheels for an offline GPU machine, into ./wheelhouse"
 	@echo "make bench-cpu   the speed harness at CPU scale"
@@ -43,6 +44,10 @@ quick:
 paper:
 	$(BIN)/asabench sweep suites/paper.toml --results $(RESULTS)/paper
 	$(BIN)/asabench report --results $(RESULTS)/paper --suite suites/paper.toml --out $(RESULTS)/paper/report
+
+stability:
+	$(BIN)/asabench sweep suites/stability.toml --results $(RESULTS)/stability
+	$(BIN)/asabench report --results $(RESULTS)/stability --suite suites/stability.toml --out $(RESULTS)/stability/report
 
 report:
 	$(BIN)/asabench report --results $(RESULTS) --out $(RESULTS)/report
