@@ -410,3 +410,46 @@ def test_diagnostics_figure_only_for_tasks_that_stored_diagnostics(tmp_path):
         assert im.size[0] > 400 and im.size[1] > 300
     assert not (tmp_path / "diagnostics_CheetahRun.png").exists()  # only training returns stored there
     assert diagnostics_figures(curves[curves.kind == "train"], tmp_path / "none", None, runs) == []
+
+
+def test_training_stability_counts_each_seed_from_its_clean_eval_curve(tmp_path):
+    """Hand-made curves with known outcomes: learned and kept, never learned, learned and dropped,
+    and an unfinished run. An attacker's curve (far higher) and a 'train' curve must not count."""
+    from asabench.report import build_report
+    from asabench.report.stability import stability_frame
+
+    reg = Registry(tmp_path / "results")
+
+    def run(method, seed, eval_curve, complete=True, kind="train", parent=None):
+        eta = 0.0 if method == "ppo" else 0.05
+        cfg = {"env": PEND, "method": method, "eta": eta, "kappa": eta, "seed": seed, "parent": parent}
+        rid = make_run_id(kind, cfg, seed)
+        reg.claim_run(rid, kind=kind, task=PEND, method=method, eta=eta, kappa=eta, seed=seed, config=cfg,
+                      code_version="test-abc", packages={}, device="cpu:test", num_timesteps=3000, parent=parent)
+        reg.add_curve(rid, "eval", list(zip([0, 1000, 2000, 3000][:len(eval_curve)], eval_curve)))
+        reg.add_curve(rid, "train", [(0, 0.0), (3000, 9999.0)])
+        if complete:
+            reg.complete_run(rid, 3000)
+        return rid
+
+    ppo = run("ppo", 0, [0.0, 400.0, 900.0])  # the task's best peak: 900, so "learned" means a peak >= 450
+    run("asa", 0, [0.0, 800.0, 820.0])  # learned and kept
+    run("asa", 1, [0.0, 100.0, 200.0])  # never learned
+    run("asa", 2, [0.0, 850.0, 300.0])  # learned, then ended below half its peak
+    run("asa", 3, [0.0, 500.0], complete=False)  # paused: learned, not final
+    run("asa", 0, [5000.0], kind="attack", parent=ppo)  # an attacker's curve would raise the bar to 2500
+
+    frame = stability_frame(reg.curves_frame(), reg.runs_frame())
+    assert list(frame["method"]) == ["ppo", "asa"]
+    asa = frame[frame["method"] == "asa"].iloc[0]
+    assert asa["n_seeds"] == 4 and asa["finals"] == [820.0, 200.0, 300.0, 500.0]
+    assert asa["peaks"] == [820.0, 200.0, 850.0, 500.0]
+    assert (asa["n_not_learned"], asa["n_dropped"], asa["n_unfinished"]) == (1, 1, 1)
+    assert asa["iqm_final"] == pytest.approx(400.0)  # mean of the middle two of 200, 300, 500, 820
+    assert frame[frame["method"] == "ppo"].iloc[0][["n_seeds", "n_not_learned", "n_dropped"]].tolist() == [1, 0, 0]
+
+    out = tmp_path / "report"
+    build_report(tmp_path / "results", out)
+    assert len(pd.read_csv(out / "stats_stability.csv")) == 2
+    row = _row((out / "index.md").read_text(), PEND + " | ASA-PPO")
+    assert "820 (820), 200 (200), 300 (850), 500 (500)" in row and row.endswith("| 1 | 1 | 1 |")

@@ -11,6 +11,7 @@ import pandas as pd
 from asabench.registry import Registry
 from asabench.report import aggregates as agg
 from asabench.report import figures as figs
+from asabench.report import stability as stab
 from asabench.report import tables as tab
 from asabench.report.common import (MISSING, PAPER_TASKS, CellIndex, budget_for, order_tasks,
                                     resolve_table_budget)
@@ -52,6 +53,12 @@ POI_TEXT = (
     "table's attack because the paper's claim is robustness to mixed attacks of unknown type; to keep the "
     "comparison fair the minimum is taken over the attack kinds evaluated for both methods on that task, "
     "excluding 'none' and 'co-trained' (each method's own adversary). Values above 0.5 favour ASA-PPO.")
+STABILITY_TEXT = (
+    "How each seed's training ended, from its clean deterministic evaluations during training (the median seed of "
+    "the tables hides the others). Final: the last evaluation's return; peak: the best one. Not learned: seeds whose "
+    f"peak stayed below {stab.LEARNED_SHARE:g} of the best peak any seed reached on the task. Dropped: seeds that "
+    f"learned but ended below {stab.DROP_SHARE:g} of their own peak. Unfinished: runs not completed, whose last "
+    "evaluation is not final.")
 
 
 def _tasks(runs, curves, evals) -> list[str]:
@@ -67,6 +74,13 @@ def _title(suite_name) -> str:
         return "asabench report"
     name = Path(str(suite_name)).stem if str(suite_name).endswith(".toml") else str(suite_name)
     return f"asabench report — suite {name}"
+
+
+def add_stability(doc: Doc, stability: pd.DataFrame, level: int = 3) -> None:
+    doc.h(level, "Training stability", "stability")
+    doc.p(STABILITY_TEXT)
+    doc.table(stab.stability_display(stability), "Per training cell: seeds in seed order. Files: "
+              "[stats_stability.csv](stats_stability.csv).")
 
 
 def add_stats(doc: Doc, iqms: pd.DataFrame, worst: pd.DataFrame, pois: pd.DataFrame, level: int = 2) -> None:
@@ -125,10 +139,13 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     pois = agg.poi_frame(cells, tasks, tbud)
     stats_doc = Doc(_title(suite_name) + ": statistics")
     add_stats(stats_doc, iqms, worst, pois)
+    stability = stab.stability_frame(curves, runs)
+    add_stability(stats_doc, stability)
     stats_md = out / "stats.md"
     stats_md.write_text(stats_doc.to_markdown(), encoding="utf-8")
     stat_files = [stats_md]
-    for name, df in (("stats_iqm.csv", iqms), ("stats_worst.csv", worst), ("stats_poi.csv", pois)):
+    for name, df in (("stats_iqm.csv", iqms), ("stats_worst.csv", worst), ("stats_poi.csv", pois),
+                     ("stats_stability.csv", stability)):
         df.to_csv(out / name, index=False)
         stat_files.append(out / name)
 
@@ -144,7 +161,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
 
     prov = provenance(runs, curves, evals, cells.notes, registry_label or reg.db_path, segments)
     doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois, missing,
-                 runs, evals, segments)
+                 runs, evals, segments, stability)
     index_md, index_html = out / "index.md", out / "index.html"
     index_md.write_text(doc.to_markdown(), encoding="utf-8")
     index_html.write_text(doc.to_html(), encoding="utf-8")
@@ -162,7 +179,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
 
 
 def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, missing, runs, evals,
-           segments=None) -> Doc:
+           segments=None, stability=None) -> Doc:
     doc = Doc(_title(suite_name))
     doc.p(f"Reproduction of Erdem & Üre (2025), \"Learning to Balance Mixed Adversarial Attacks for Robust RL\" "
           f"(ASA-PPO). Generated {prov['generated']} from {prov['runs']} runs and {prov['evaluations']} "
@@ -197,8 +214,9 @@ def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, po
             doc.figure(relpath(f.path, out), f.caption, f"{prefix} {f.task or ''}".strip(), "empty" if f.empty else None)
 
     add_stats(doc, iqms, worst, pois)
+    add_stability(doc, stability if stability is not None else pd.DataFrame(columns=stab.COLUMNS))
     doc.p("Also in [stats.md](stats.md), [stats_iqm.csv](stats_iqm.csv), [stats_worst.csv](stats_worst.csv), "
-          "[stats_poi.csv](stats_poi.csv).", "note")
+          "[stats_poi.csv](stats_poi.csv), [stats_stability.csv](stats_stability.csv).", "note")
 
     doc.h(3, "Training diagnostics")
     diag = [f for f in fig_files if f.figure == "diagnostics"]
