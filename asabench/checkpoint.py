@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -64,13 +65,15 @@ class _StrayReadFilter:
 
     def filter(self, record) -> bool:
         exc = record.exc_info[1] if record.exc_info else None
-        if exc is None or not record.getMessage().startswith("Task exception was never retrieved"):
+        # asyncio says "Task exception ..." or "Future exception was never retrieved".
+        if exc is None or "exception was never retrieved" not in record.getMessage():
             return True
         return not _names_a_failed_restore(str(exc))
 
 
 def _names_a_failed_restore(text: str) -> bool:
-    return any(p in text for p in _FAILED_RESTORES)
+    # A failed path must not match a longer name: ".../policy" is not ".../policy2".
+    return any(re.search(re.escape(p) + r"(?![\w.-])", text) for p in _FAILED_RESTORES)
 
 
 def _quiet_stray_reads() -> None:
@@ -109,7 +112,7 @@ def _restore_tree(path: Path, template):
         with _checkpointer() as ckptr:
             got = ckptr.restore(path.absolute(), wanted)
     except Exception as e:  # orbax raises many types; the user needs the path and the reason
-        _FAILED_RESTORES.add(str(path.absolute()))
+        _FAILED_RESTORES.update({str(path.absolute()), os.path.realpath(path)})  # as given, and as resolved
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         reason = reason if len(reason) <= 160 else reason[:160] + "..."
         raise CheckpointError(f"checkpoint {path} is unreadable or does not match this config ({reason}); "

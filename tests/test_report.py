@@ -414,42 +414,57 @@ def test_diagnostics_figure_only_for_tasks_that_stored_diagnostics(tmp_path):
 
 def test_training_stability_counts_each_seed_from_its_clean_eval_curve(tmp_path):
     """Hand-made curves with known outcomes: learned and kept, never learned, learned and dropped,
-    and an unfinished run. An attacker's curve (far higher) and a 'train' curve must not count."""
+    paused, failed, a second config of one seed, and a task where nothing learned. An attacker's
+    curve (far higher), 'train' curves and non-finite points must not count."""
+    from asabench import runner
     from asabench.report import build_report
     from asabench.report.stability import stability_frame
 
     reg = Registry(tmp_path / "results")
 
-    def run(method, seed, eval_curve, complete=True, kind="train", parent=None):
+    def run(method, seed, eval_curve, end="completed", kind="train", parent=None, task=PEND, steps=3000):
         eta = 0.0 if method == "ppo" else 0.05
-        cfg = {"env": PEND, "method": method, "eta": eta, "kappa": eta, "seed": seed, "parent": parent}
+        cfg = {"env": task, "method": method, "eta": eta, "kappa": eta, "seed": seed, "parent": parent,
+               "num_timesteps": steps}
         rid = make_run_id(kind, cfg, seed)
-        reg.claim_run(rid, kind=kind, task=PEND, method=method, eta=eta, kappa=eta, seed=seed, config=cfg,
-                      code_version="test-abc", packages={}, device="cpu:test", num_timesteps=3000, parent=parent)
-        reg.add_curve(rid, "eval", list(zip([0, 1000, 2000, 3000][:len(eval_curve)], eval_curve)))
+        reg.claim_run(rid, kind=kind, task=task, method=method, eta=eta, kappa=eta, seed=seed, config=cfg,
+                      code_version="test-abc", packages={}, device="cpu:test", num_timesteps=steps, parent=parent)
+        reg.add_curve(rid, "eval", list(zip(range(0, 1000 * len(eval_curve), 1000), eval_curve)))
         reg.add_curve(rid, "train", [(0, 0.0), (3000, 9999.0)])
-        if complete:
-            reg.complete_run(rid, 3000)
+        if end == "completed":
+            reg.complete_run(rid, steps)
+        elif end is not None:
+            reg.fail_run(rid, end)
         return rid
 
-    ppo = run("ppo", 0, [0.0, 400.0, 900.0])  # the task's best peak: 900, so "learned" means a peak >= 450
+    ppo = run("ppo", 0, [0.0, 400.0, 900.0])  # the task's best completed peak: 900; learned means >= 450
     run("asa", 0, [0.0, 800.0, 820.0])  # learned and kept
     run("asa", 1, [0.0, 100.0, 200.0])  # never learned
     run("asa", 2, [0.0, 850.0, 300.0])  # learned, then ended below half its peak
-    run("asa", 3, [0.0, 500.0], complete=False)  # paused: learned, not final
+    run("asa", 3, [0.0, 1900.0], end=runner.PAUSED)  # paused: not final, and not the task's bar either
+    run("asa", 4, [0.0, 600.0, float("nan")], end="diverged: non-finite parameters")
+    run("asa", 0, [0.0, 10.0], steps=6000)  # seed 0 of another config: its own row
     run("asa", 0, [5000.0], kind="attack", parent=ppo)  # an attacker's curve would raise the bar to 2500
+    run("ppo", 0, [0.0, 30.0, float("inf"), 50.0], task=CHEE)  # nothing learned: 50 < a tenth of 1000
 
     frame = stability_frame(reg.curves_frame(), reg.runs_frame())
-    assert list(frame["method"]) == ["ppo", "asa"]
-    asa = frame[frame["method"] == "asa"].iloc[0]
-    assert asa["n_seeds"] == 4 and asa["finals"] == [820.0, 200.0, 300.0, 500.0]
-    assert asa["peaks"] == [820.0, 200.0, 850.0, 500.0]
-    assert (asa["n_not_learned"], asa["n_dropped"], asa["n_unfinished"]) == (1, 1, 1)
-    assert asa["iqm_final"] == pytest.approx(400.0)  # mean of the middle two of 200, 300, 500, 820
-    assert frame[frame["method"] == "ppo"].iloc[0][["n_seeds", "n_not_learned", "n_dropped"]].tolist() == [1, 0, 0]
+    assert list(zip(frame["task"], frame["method"], frame["num_timesteps"])) == [
+        (PEND, "ppo", 3000), (PEND, "asa", 3000), (PEND, "asa", 6000), (CHEE, "ppo", 3000)]
+    asa = frame.iloc[1]
+    assert (asa["n_seeds"], asa["n_completed"]) == (5, 3)
+    assert json.loads(asa["seeds"]) == [0, 1, 2, 3, 4]
+    assert json.loads(asa["finals"]) == [820.0, 200.0, 300.0, 1900.0, 600.0]
+    assert json.loads(asa["peaks"]) == [820.0, 200.0, 850.0, 1900.0, 600.0]
+    assert (asa["n_not_learned"], asa["n_dropped"], asa["n_unfinished"], asa["n_failed"]) == (1, 1, 1, 1)
+    assert asa["iqm_final"] == pytest.approx(440.0)  # completed seeds only; with 3 the IQM is their mean
+    assert frame.iloc[2][["n_seeds", "n_not_learned"]].tolist() == [1, 1]  # 10 < 450
+    assert frame.iloc[0][["n_seeds", "n_not_learned", "n_dropped"]].tolist() == [1, 0, 0]
+    assert frame.iloc[3]["n_not_learned"] == 1 and json.loads(frame.iloc[3]["peaks"]) == [50.0]
 
     out = tmp_path / "report"
     build_report(tmp_path / "results", out)
-    assert len(pd.read_csv(out / "stats_stability.csv")) == 2
-    row = _row((out / "index.md").read_text(), PEND + " | ASA-PPO")
-    assert "820 (820), 200 (200), 300 (850), 500 (500)" in row and row.endswith("| 1 | 1 | 1 |")
+    assert len(pd.read_csv(out / "stats_stability.csv")) == 4
+    rows = [ln for ln in (out / "index.md").read_text().splitlines() if ln.startswith(f"| {PEND} | ASA-PPO |")]
+    assert len(rows) == 2
+    assert ("s0: 820 (820); s1: 200 (200); s2: 300 (850); s3: 1900 (1900, paused at 1e+03 steps); "
+            "s4: 600 (600, failed at 1e+03 steps)") in rows[0] and rows[0].endswith("| 1 | 1 | 1 | 1 |")

@@ -210,6 +210,8 @@ def test_stray_reads_of_a_failed_restore_are_not_reported_but_others_are(tmp_pat
         assert records == []
         unretrieved_failure(f'FAILED_PRECONDITION: Error reading local file "{tmp_path / "other"}/d/0"')
         assert len(records) == 1 and records[0].getMessage().startswith("Task exception was never retrieved")
+        unretrieved_failure(f'FAILED_PRECONDITION: Error reading local file "{path.absolute()}2/d/0"')  # a sibling
+        assert len(records) == 2
     finally:
         logging.getLogger("asyncio").removeHandler(handler)
 

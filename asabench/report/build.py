@@ -54,11 +54,12 @@ POI_TEXT = (
     "comparison fair the minimum is taken over the attack kinds evaluated for both methods on that task, "
     "excluding 'none' and 'co-trained' (each method's own adversary). Values above 0.5 favour ASA-PPO.")
 STABILITY_TEXT = (
-    "How each seed's training ended, from its clean deterministic evaluations during training (the median seed of "
-    "the tables hides the others). Final: the last evaluation's return; peak: the best one. Not learned: seeds whose "
-    f"peak stayed below {stab.LEARNED_SHARE:g} of the best peak any seed reached on the task. Dropped: seeds that "
-    f"learned but ended below {stab.DROP_SHARE:g} of their own peak. Unfinished: runs not completed, whose last "
-    "evaluation is not final.")
+    "How each seed's training ended, from its clean deterministic evaluations during training (the tables' median "
+    "seed hides the others). Final: the last evaluation's return; peak: the best one. Not learned: completed seeds "
+    "whose peak stayed below half of the best peak any completed seed reached on the task, or below a tenth of the "
+    "task's largest possible return. Dropped: seeds that learned but ended below half of their own peak. Paused, "
+    "running and failed runs are listed with their state and left out of the IQM and those counts, since their "
+    "last evaluation is not a final one. With fewer than four seeds the IQM is the mean.")
 
 
 def _tasks(runs, curves, evals) -> list[str]:
@@ -76,10 +77,10 @@ def _title(suite_name) -> str:
     return f"asabench report — suite {name}"
 
 
-def add_stability(doc: Doc, stability: pd.DataFrame, level: int = 3) -> None:
+def add_stability(doc: Doc, table: pd.DataFrame, level: int = 3) -> None:
     doc.h(level, "Training stability", "stability")
     doc.p(STABILITY_TEXT)
-    doc.table(stab.stability_display(stability), "Per training cell: seeds in seed order. Files: "
+    doc.table(table, "Per training cell, each seed's final (peak) return. File: "
               "[stats_stability.csv](stats_stability.csv).")
 
 
@@ -139,8 +140,8 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     pois = agg.poi_frame(cells, tasks, tbud)
     stats_doc = Doc(_title(suite_name) + ": statistics")
     add_stats(stats_doc, iqms, worst, pois)
-    stability = stab.stability_frame(curves, runs)
-    add_stability(stats_doc, stability)
+    stability, stability_table = stab.stability_frame(curves, runs), stab.stability_display(curves, runs)
+    add_stability(stats_doc, stability_table)
     stats_md = out / "stats.md"
     stats_md.write_text(stats_doc.to_markdown(), encoding="utf-8")
     stat_files = [stats_md]
@@ -161,7 +162,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
 
     prov = provenance(runs, curves, evals, cells.notes, registry_label or reg.db_path, segments)
     doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois, missing,
-                 runs, evals, segments, stability)
+                 runs, evals, segments, stability_table)
     index_md, index_html = out / "index.md", out / "index.html"
     index_md.write_text(doc.to_markdown(), encoding="utf-8")
     index_html.write_text(doc.to_html(), encoding="utf-8")
@@ -179,7 +180,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
 
 
 def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, missing, runs, evals,
-           segments=None, stability=None) -> Doc:
+           segments=None, stability_table=None) -> Doc:
     doc = Doc(_title(suite_name))
     doc.p(f"Reproduction of Erdem & Üre (2025), \"Learning to Balance Mixed Adversarial Attacks for Robust RL\" "
           f"(ASA-PPO). Generated {prov['generated']} from {prov['runs']} runs and {prov['evaluations']} "
@@ -214,7 +215,7 @@ def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, po
             doc.figure(relpath(f.path, out), f.caption, f"{prefix} {f.task or ''}".strip(), "empty" if f.empty else None)
 
     add_stats(doc, iqms, worst, pois)
-    add_stability(doc, stability if stability is not None else pd.DataFrame(columns=stab.COLUMNS))
+    add_stability(doc, stability_table if stability_table is not None else pd.DataFrame({"result": [MISSING]}))
     doc.p("Also in [stats.md](stats.md), [stats_iqm.csv](stats_iqm.csv), [stats_worst.csv](stats_worst.csv), "
           "[stats_poi.csv](stats_poi.csv), [stats_stability.csv](stats_stability.csv).", "note")
 

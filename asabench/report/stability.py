@@ -1,86 +1,128 @@
 """Training stability, beyond the paper: how each seed's clean training-time evaluation ended.
 
 The paper's tables report the median seed, which hides whether the other seeds learned. Here,
-per (task, method, training budget), from the 'eval' curve of every protagonist (clean
-deterministic evaluation during training):
+per training cell (task, method, training budget, config), from the 'eval' curve of every
+protagonist (clean deterministic evaluation during training):
 
 * final: the last evaluation's return; peak: the best evaluation's return;
-* not learned: seeds whose peak stayed below half of the best peak that any seed of any method
-  reached on the task (so the bar rises with what the task allows, not a fixed number);
+* not learned: seeds whose peak stayed below half of the best peak that any completed seed of
+  any method reached on the task (the bar rises with what the task allows), or below a tenth of
+  the task's largest possible return (so that when nothing learned, nothing counts as learned);
 * dropped: seeds that learned but ended below half of their own peak (a collapse not recovered
   from by the end of training);
-* unfinished: seeds whose run is not completed (paused or failed), whose final is not final.
+* unfinished (paused or still running) and failed (diverged or crashed) runs are listed with their seed but kept out
+  of the IQM and of the two counts above: their last evaluation is not a final one.
 """
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 
-from asabench.report.common import MISSING, fmt_budget, label, order_methods, order_tasks, prepare_curves, unfinished_runs
+from asabench.report.common import (MISSING, fmt_budget, label, max_return, order_methods, order_tasks,
+                                    prepare_curves)
 from asabench.stats import iqm
 
-LEARNED_SHARE = 0.5  # of the task's best peak
+LEARNED_SHARE = 0.5  # of the best completed peak on the task
+LEARNED_FLOOR = 0.1  # of the task's largest possible return
 DROP_SHARE = 0.5  # of the seed's own peak
-COLUMNS = ["task", "method", "eta", "kappa", "n_seeds", "iqm_final", "median_final", "finals", "peaks",
-           "n_not_learned", "n_dropped", "n_unfinished"]
+SEED_COLUMNS = ["task", "method", "eta", "kappa", "config_hash", "num_timesteps", "seed", "run_id", "status",
+                "final", "peak", "last_step", "learned", "dropped"]
+COLUMNS = ["task", "method", "eta", "kappa", "config_hash", "num_timesteps", "n_seeds", "n_completed",
+           "iqm_final", "median_final", "seeds", "finals", "peaks", "n_not_learned", "n_dropped",
+           "n_unfinished", "n_failed"]
 
 
-def per_seed(curves: pd.DataFrame, runs: pd.DataFrame | None = None) -> pd.DataFrame:
-    """One row per protagonist run with an 'eval' curve: task, method, eta, kappa, seed, run_id,
-    final, peak, last_step, learned, dropped, unfinished."""
+def _state(run: pd.Series) -> str:
+    """completed, running, paused (stopped at a checkpoint, resumable) or failed (diverged, crashed).
+    The registry stores a pause as 'failed' with the runner's message, so the message tells them apart."""
+    status, message = str(run["status"]), str(run.get("message") or "")
+    if status == "failed" and message.startswith(("paused", "stopped", "not started")):
+        return "paused"
+    return status
+
+
+def per_seed(curves: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
+    """One row per protagonist run with a finite 'eval' curve (columns SEED_COLUMNS)."""
     df = prepare_curves(curves, runs)
-    cols = ["task", "method", "eta", "kappa", "seed", "run_id", "final", "peak", "last_step", "learned", "dropped",
-            "unfinished"]
-    if df.empty or not (df["kind"] == "eval").any():
-        return pd.DataFrame(columns=cols)
-    df = df[df["kind"] == "eval"]
-    open_ = unfinished_runs(runs)
+    if df.empty or runs is None or runs.empty:
+        return pd.DataFrame(columns=SEED_COLUMNS)
+    df = df[(df["kind"] == "eval") & np.isfinite(df["value"].to_numpy(float))]
+    info = runs.set_index(runs["run_id"].astype(str))
     rows = []
     for run_id, g in df.groupby("run_id", sort=False):
         g = g.sort_values("step")
-        first = g.iloc[0]
-        rows.append({"task": first["task"], "method": first["method"], "eta": first["eta"], "kappa": first["kappa"],
-                     "seed": int(first["seed"]) if pd.notna(first["seed"]) else -1, "run_id": str(run_id),
-                     "final": float(g["value"].iloc[-1]), "peak": float(g["value"].max()),
-                     "last_step": int(g["step"].iloc[-1]), "unfinished": str(run_id) in open_})
-    out = pd.DataFrame(rows)
-    best = out.groupby("task")["peak"].transform("max")
-    out["learned"] = out["peak"] >= LEARNED_SHARE * best
+        r = info.loc[str(run_id)]
+        rows.append({"task": g["task"].iloc[0], "method": g["method"].iloc[0], "eta": g["eta"].iloc[0],
+                     "kappa": g["kappa"].iloc[0], "config_hash": r.get("config_hash"),
+                     "num_timesteps": r.get("num_timesteps"), "seed": int(r["seed"]) if pd.notna(r["seed"]) else -1,
+                     "run_id": str(run_id), "status": _state(r), "final": float(g["value"].iloc[-1]),
+                     "peak": float(g["value"].max()), "last_step": int(g["step"].iloc[-1])})
+    out = pd.DataFrame(rows, columns=SEED_COLUMNS[:-2])
+    if out.empty:
+        return pd.DataFrame(columns=SEED_COLUMNS)
+    done = out["status"] == "completed"
+    best = out[done].groupby("task")["peak"].max()
+    floor = {t: LEARNED_FLOOR * max_return(runs, t) for t in out["task"].unique()}
+    bar = [max(LEARNED_SHARE * best.get(t, np.inf), floor[t]) for t in out["task"]]
+    out["learned"] = done & (out["peak"] >= np.asarray(bar))
     out["dropped"] = out["learned"] & (out["final"] < DROP_SHARE * out["peak"])
-    return out[cols]
+    return out
 
 
-def stability_frame(curves: pd.DataFrame, runs: pd.DataFrame | None = None) -> pd.DataFrame:
-    """Per (task, method, eta, kappa): seeds, IQM and median of finals, per-seed finals and peaks
-    (seed order), and the counts of seeds not learned, dropped and unfinished."""
+def stability_frame(curves: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
+    """Per training cell: seeds, IQM and median of the completed seeds' finals, each seed's final
+    and peak (seed order), and the counts of seeds not learned, dropped, unfinished and failed."""
     seeds = per_seed(curves, runs)
     if seeds.empty:
         return pd.DataFrame(columns=COLUMNS)
     rows = []
-    for (task, method, eta, kappa), g in seeds.groupby(["task", "method", "eta", "kappa"], sort=False):
+    keys = ["task", "method", "eta", "kappa", "config_hash", "num_timesteps"]
+    for key, g in seeds.groupby(keys, sort=False, dropna=False):
         g = g.sort_values("seed")
-        finals = g["final"].to_numpy(float)
-        rows.append({"task": task, "method": method, "eta": eta, "kappa": kappa, "n_seeds": len(g),
-                     "iqm_final": float(iqm(finals)), "median_final": float(np.median(finals)),
-                     "finals": [float(x) for x in finals], "peaks": [float(x) for x in g["peak"]],
-                     "n_not_learned": int((~g["learned"]).sum()), "n_dropped": int(g["dropped"].sum()),
-                     "n_unfinished": int(g["unfinished"].sum())})
+        done = g["status"] == "completed"
+        finals = g.loc[done, "final"].to_numpy(float)
+        rows.append({**dict(zip(keys, key)), "n_seeds": len(g), "n_completed": int(done.sum()),
+                     "iqm_final": float(iqm(finals)) if len(finals) else np.nan,
+                     "median_final": float(np.median(finals)) if len(finals) else np.nan,
+                     "seeds": json.dumps([int(s) for s in g["seed"]]),
+                     "finals": json.dumps([round(float(x), 1) for x in g["final"]]),
+                     "peaks": json.dumps([round(float(x), 1) for x in g["peak"]]),
+                     "n_not_learned": int((done & ~g["learned"]).sum()), "n_dropped": int(g["dropped"].sum()),
+                     "n_unfinished": int(g["status"].isin(["running", "paused"]).sum()),
+                     "n_failed": int((g["status"] == "failed").sum())})
     out = pd.DataFrame(rows, columns=COLUMNS)
-    t_order = {t: i for i, t in enumerate(order_tasks(out["task"]))}
-    m_order = {m: i for i, m in enumerate(order_methods(out["method"]))}
-    key = out.apply(lambda r: (t_order[r["task"]], m_order[r["method"]], max(r["eta"], r["kappa"]), r["eta"]), axis=1)
-    return out.iloc[sorted(range(len(out)), key=lambda i: key.iloc[i])].reset_index(drop=True)
+    out["_t"] = out["task"].map({t: i for i, t in enumerate(order_tasks(out["task"]))})
+    out["_m"] = out["method"].map({m: i for i, m in enumerate(order_methods(out["method"]))})
+    out["_b"] = out[["eta", "kappa"]].max(axis=1)
+    return out.sort_values(["_t", "_m", "_b", "eta", "num_timesteps"]).drop(columns=["_t", "_m", "_b"]) \
+        .reset_index(drop=True)
 
 
-def stability_display(frame: pd.DataFrame) -> pd.DataFrame:
+def _seed_text(seed_rows: pd.DataFrame) -> str:
+    parts = []
+    for r in seed_rows.itertuples(index=False):
+        note = "" if r.status == "completed" else f", {r.status} at {r.last_step:.2g} steps"
+        parts.append(f"s{r.seed}: {r.final:.0f} ({r.peak:.0f}{note})")
+    return "; ".join(parts)
+
+
+def stability_display(curves: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
+    frame, seeds = stability_frame(curves, runs), per_seed(curves, runs)
     if frame.empty:
         return pd.DataFrame({"result": [MISSING]})
     rows = []
     for r in frame.itertuples(index=False):
+        cell = seeds[(seeds["task"] == r.task) & (seeds["method"] == r.method) & (seeds["eta"] == r.eta)
+                     & (seeds["kappa"] == r.kappa) & (seeds["config_hash"].fillna("") == (r.config_hash or ""))
+                     & (seeds["num_timesteps"].fillna(-1) == (-1 if pd.isna(r.num_timesteps) else r.num_timesteps))]
         rows.append({"Task": r.task, "Method": label(r.method), "budget": fmt_budget(r.eta, r.kappa),
-                     "seeds": r.n_seeds, "final: IQM": f"{r.iqm_final:.0f}",
-                     "final (peak) per seed": ", ".join(f"{f:.0f} ({p:.0f})" for f, p in zip(r.finals, r.peaks)),
+                     "steps": MISSING if pd.isna(r.num_timesteps) else f"{float(r.num_timesteps):.2g}",
+                     "seeds": r.n_seeds,
+                     "final: IQM": MISSING if not np.isfinite(r.iqm_final) else f"{r.iqm_final:.0f}",
+                     "final (peak) per seed": _seed_text(cell.sort_values("seed")),
                      "not learned": r.n_not_learned, "dropped": r.n_dropped,
-                     "unfinished": r.n_unfinished})
+                     "unfinished": r.n_unfinished, "failed": r.n_failed})
     return pd.DataFrame(rows)
