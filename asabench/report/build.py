@@ -140,7 +140,8 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     pois = agg.poi_frame(cells, tasks, tbud)
     stats_doc = Doc(_title(suite_name) + ": statistics")
     add_stats(stats_doc, iqms, worst, pois)
-    stability, stability_table = stab.stability_frame(curves, runs), stab.stability_display(curves, runs)
+    stability = stab.stability_frame(curves, runs)
+    stability_table = stab.stability_display(stability)
     add_stability(stats_doc, stability_table)
     stats_md = out / "stats.md"
     stats_md.write_text(stats_doc.to_markdown(), encoding="utf-8")

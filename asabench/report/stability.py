@@ -31,8 +31,8 @@ DROP_SHARE = 0.5  # of the seed's own peak
 SEED_COLUMNS = ["task", "method", "eta", "kappa", "config_hash", "num_timesteps", "seed", "run_id", "status",
                 "final", "peak", "last_step", "learned", "dropped"]
 COLUMNS = ["task", "method", "eta", "kappa", "config_hash", "num_timesteps", "n_seeds", "n_completed",
-           "iqm_final", "median_final", "seeds", "finals", "peaks", "n_not_learned", "n_dropped",
-           "n_unfinished", "n_failed"]
+           "iqm_final", "median_final", "seeds", "finals", "peaks", "states", "last_steps", "n_not_learned",
+           "n_dropped", "n_unfinished", "n_failed"]
 
 
 def _state(run: pd.Series) -> str:
@@ -90,6 +90,7 @@ def stability_frame(curves: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
                      "seeds": json.dumps([int(s) for s in g["seed"]]),
                      "finals": json.dumps([round(float(x), 1) for x in g["final"]]),
                      "peaks": json.dumps([round(float(x), 1) for x in g["peak"]]),
+                     "states": json.dumps(list(g["status"])), "last_steps": json.dumps([int(x) for x in g["last_step"]]),
                      "n_not_learned": int((done & ~g["learned"]).sum()), "n_dropped": int(g["dropped"].sum()),
                      "n_unfinished": int(g["status"].isin(["running", "paused"]).sum()),
                      "n_failed": int((g["status"] == "failed").sum())})
@@ -101,28 +102,26 @@ def stability_frame(curves: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
         .reset_index(drop=True)
 
 
-def _seed_text(seed_rows: pd.DataFrame) -> str:
+def _seed_text(r) -> str:
     parts = []
-    for r in seed_rows.itertuples(index=False):
-        note = "" if r.status == "completed" else f", {r.status} at {r.last_step:.2g} steps"
-        parts.append(f"s{r.seed}: {r.final:.0f} ({r.peak:.0f}{note})")
+    for seed, final, peak, state, step in zip(*(json.loads(getattr(r, c)) for c in
+                                               ("seeds", "finals", "peaks", "states", "last_steps"))):
+        note = "" if state == "completed" else f", {state} at {step:.2g} steps"
+        parts.append(f"s{seed}: {final:.0f} ({peak:.0f}{note})")
     return "; ".join(parts)
 
 
-def stability_display(curves: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
-    frame, seeds = stability_frame(curves, runs), per_seed(curves, runs)
+def stability_display(frame: pd.DataFrame) -> pd.DataFrame:
+    """`stability_frame`'s rows for people: one line per training cell."""
     if frame.empty:
         return pd.DataFrame({"result": [MISSING]})
     rows = []
     for r in frame.itertuples(index=False):
-        cell = seeds[(seeds["task"] == r.task) & (seeds["method"] == r.method) & (seeds["eta"] == r.eta)
-                     & (seeds["kappa"] == r.kappa) & (seeds["config_hash"].fillna("") == (r.config_hash or ""))
-                     & (seeds["num_timesteps"].fillna(-1) == (-1 if pd.isna(r.num_timesteps) else r.num_timesteps))]
         rows.append({"Task": r.task, "Method": label(r.method), "budget": fmt_budget(r.eta, r.kappa),
                      "steps": MISSING if pd.isna(r.num_timesteps) else f"{float(r.num_timesteps):.2g}",
                      "seeds": r.n_seeds,
                      "final: IQM": MISSING if not np.isfinite(r.iqm_final) else f"{r.iqm_final:.0f}",
-                     "final (peak) per seed": _seed_text(cell.sort_values("seed")),
+                     "final (peak) per seed": _seed_text(r),
                      "not learned": r.n_not_learned, "dropped": r.n_dropped,
                      "unfinished": r.n_unfinished, "failed": r.n_failed})
     return pd.DataFrame(rows)
