@@ -11,23 +11,34 @@ PACKAGES = ("asabench", "jax", "jaxlib", "mujoco", "mujoco-mjx", "playground", "
             "orbax-checkpoint", "dm-control", "numpy")
 
 
+# What produces results. Edits elsewhere (READMEs, the shipped reports themselves) do not make a
+# result's code "-dirty": a report regenerated into a tracked folder would otherwise mark itself.
+CODE_PATHS = ("asabench", "tools", "suites", "pyproject.toml")
+
+
 @functools.cache
 def code_version() -> str:
     """$ASABENCH_COMMIT when set (a copied tree, e.g. on a GPU machine, may hold no .git or a
-    stale one), else `git describe --always --dirty` of the source tree, else the package version."""
+    stale one), else the commit (`git describe --always`) with "-dirty" when CODE_PATHS hold
+    uncommitted changes or new files, else the package version."""
     import os
 
     if os.environ.get("ASABENCH_COMMIT"):
         return os.environ["ASABENCH_COMMIT"]
-    here = Path(__file__).resolve().parent
+    return git_version(Path(__file__).resolve().parent.parent) or "v" + package_versions().get("asabench", "unknown")
+
+
+def git_version(root: Path) -> str | None:
+    """The commit of the checkout at `root`, "-dirty" when CODE_PATHS differ from it; None without git."""
+    git = lambda *a: subprocess.run(["git", *a], cwd=root, capture_output=True, text=True, timeout=10)  # noqa: E731
     try:
-        out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=10"], cwd=here,
-                             capture_output=True, text=True, timeout=10)
-        if out.returncode == 0 and out.stdout.strip():
-            return out.stdout.strip()
+        out = git("describe", "--always", "--abbrev=10")
+        if out.returncode != 0 or not out.stdout.strip():
+            return None
+        changed = git("status", "--porcelain", "--", *CODE_PATHS)
     except (OSError, subprocess.SubprocessError):
-        pass
-    return "v" + package_versions().get("asabench", "unknown")
+        return None
+    return out.stdout.strip() + ("-dirty" if changed.returncode != 0 or changed.stdout.strip() else "")
 
 
 @functools.cache
