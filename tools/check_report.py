@@ -6,13 +6,14 @@ from pathlib import Path
 
 FIGURES = [f"fig{n}" for n in range(3, 9)]
 TABLES = [f"table{n}.{ext}" for n in range(2, 6) for ext in ("md", "tex", "csv")]
+STATS = ["stats_iqm.csv", "stats_worst.csv", "stats_poi.csv", "stats_stability.csv"]
 
 
 def main(out: str) -> int:
     root = Path(out)
     manifest = json.loads((root / "manifest.json").read_text())
     problems = []
-    for name in ["index.md", "index.html", "stats.md", *TABLES]:
+    for name in ["index.md", "index.html", "stats.md", *TABLES, *STATS]:
         if not (root / name).is_file() or (root / name).stat().st_size == 0:
             problems.append(f"missing or empty: {name}")
     pngs = {p.name for p in root.glob("*.png")}
@@ -23,7 +24,7 @@ def main(out: str) -> int:
     for path in manifest.get("figures", []):
         if not (root / path).is_file():
             problems.append(f"manifest names a missing figure: {path}")
-    print(f"report {root}: {len(pngs)} figures, {len(TABLES)} table files checked, {len(empty)} empty figure(s)")
+    print(f"report {root}: {len(pngs)} figures, {len(TABLES) + len(STATS)} table files checked, {len(empty)} empty figure(s)")
     for e in empty:
         print(f"  empty figure: {e}")
     if problems:
