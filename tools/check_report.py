@@ -24,7 +24,8 @@ def main(out: str) -> int:
     for path in manifest.get("figures", []):
         if not (root / path).is_file():
             problems.append(f"manifest names a missing figure: {path}")
-    print(f"report {root}: {len(pngs)} figures, {len(TABLES) + len(STATS)} table files checked, {len(empty)} empty figure(s)")
+    print(f"report {root}: {len(pngs)} figures, {len(TABLES) + len(STATS)} table files checked, "
+          f"{len(empty)} empty figure(s)")
     for e in empty:
         print(f"  empty figure: {e}")
     if problems:

@@ -162,8 +162,8 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     diag_files = figs.diagnostics_figures(curves, out, ftasks, runs)  # beyond the paper: never "missing"
 
     prov = provenance(runs, curves, evals, cells.notes, registry_label or reg.db_path, segments)
-    doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois, missing,
-                 runs, evals, segments, stability_table)
+    doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois,
+                 stability_table, missing, runs, evals, segments)
     index_md, index_html = out / "index.md", out / "index.html"
     index_md.write_text(doc.to_markdown(), encoding="utf-8")
     index_html.write_text(doc.to_html(), encoding="utf-8")
@@ -180,8 +180,8 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     return manifest
 
 
-def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, missing, runs, evals,
-           segments=None, stability_table=None) -> Doc:
+def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, stability_table, missing,
+           runs, evals, segments=None) -> Doc:
     doc = Doc(_title(suite_name))
     doc.p(f"Reproduction of Erdem & Üre (2025), \"Learning to Balance Mixed Adversarial Attacks for Robust RL\" "
           f"(ASA-PPO). Generated {prov['generated']} from {prov['runs']} runs and {prov['evaluations']} "
@@ -216,7 +216,7 @@ def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, po
             doc.figure(relpath(f.path, out), f.caption, f"{prefix} {f.task or ''}".strip(), "empty" if f.empty else None)
 
     add_stats(doc, iqms, worst, pois)
-    add_stability(doc, stability_table if stability_table is not None else pd.DataFrame({"result": [MISSING]}))
+    add_stability(doc, stability_table)
     doc.p("Also in [stats.md](stats.md), [stats_iqm.csv](stats_iqm.csv), [stats_worst.csv](stats_worst.csv), "
           "[stats_poi.csv](stats_poi.csv), [stats_stability.csv](stats_stability.csv).", "note")
 

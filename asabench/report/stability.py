@@ -10,8 +10,9 @@ protagonist (clean deterministic evaluation during training):
   the task's largest possible return (so that when nothing learned, nothing counts as learned);
 * dropped: seeds that learned but ended below half of their own peak (a collapse not recovered
   from by the end of training);
-* unfinished (paused or still running) and failed (diverged or crashed) runs are listed with their seed but kept out
-  of the IQM and of the two counts above: their last evaluation is not a final one.
+* unfinished (paused or still running) and failed (diverged or crashed) runs are listed with
+  their seed but kept out of the IQM and of the two counts above: their last evaluation is not
+  a final one.
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ COLUMNS = ["task", "method", "eta", "kappa", "config_hash", "num_timesteps", "n_
 
 def _state(run: pd.Series) -> str:
     """completed, running, paused (stopped at a checkpoint, resumable) or failed (diverged, crashed).
-    The registry stores a pause as 'failed' with the runner's message, so the message tells them apart."""
+    The registry stores a pause as 'failed' with the runner's message (runner.PAUSED and the two
+    next to it), so the message tells them apart."""
     status, message = str(run["status"]), str(run.get("message") or "")
     if status == "failed" and message.startswith(("paused", "stopped", "not started")):
         return "paused"
