@@ -542,7 +542,7 @@ def report(
     suite: Optional[Path] = typer.Option(None, help="Suite TOML: its name and table budgets label the report."),
     out: Optional[Path] = typer.Option(None, help="Report directory (default: RESULTS/report)."),
 ):
-    """Regenerate Figures 3-8, Tables 2-5 and the statistics from the registry alone."""
+    """Regenerate Figures 3-8, Tables 2-5, the statistics and the training-stability table from the registry alone."""
     from asabench.report.build import build_report
 
     root = registry_for(results, must_exist=True).root

@@ -88,7 +88,8 @@ def test_eval_stage_skips_runs_whose_weights_were_not_carried(monkeypatch, tmp_p
 
 def test_every_shipped_suite_loads_and_plans_work(tmp_path):
     """A suite file that no test reads can rot: each one under suites/ must load and, on an empty
-    registry, plan training for every method it names (building each cell's config validates it)."""
+    registry, plan training for every method it names (building each cell's config validates it) and
+    an evaluation for every seed."""
     files = sorted((ROOT / "suites").glob("*.toml"))
     assert {f.stem for f in files} >= {"smoke", "quick", "paper", "stability"}
     for f in files:
@@ -97,3 +98,8 @@ def test_every_shipped_suite_loads_and_plans_work(tmp_path):
         cells = suites.protagonists(suite).cells
         assert plan["train"] == {"cells": len(cells), "todo": len(cells)} and cells, f.name
         assert {m for _, m, *_ in cells} == set(suite.methods), f.name
+        # Before training nothing can be evaluated, but every protagonist seed waits for a clean cell.
+        assert plan["eval"]["cells"] == 0 and plan["eval"]["waiting"] >= len(cells) * len(suite.seeds), f.name
+    stability = suites.load_suite(ROOT / "suites" / "stability.toml")
+    plan = suites.sweep(stability, Registry(tmp_path / "again"), dry_run=True, progress=False, log=lambda *_: None)
+    assert plan["attack"]["groups"] == 0 and plan["eval"]["waiting"] == 3 * 10  # clean only, no attackers
