@@ -72,6 +72,14 @@ FLOAT_TOL = 1e-9
 
 RUN_KINDS = ("train", "attack")
 RUN_STATUSES = ("running", "completed", "failed")
+# A resumable stop is stored as 'failed' with one of the runner's messages, which begin with these
+# words ("paused at a checkpoint; ...", "stopped; waiting for --resume", "not started: ...").
+PAUSED_MESSAGE_PREFIXES = ("paused", "stopped", "not started")
+
+
+def is_paused(status: str, message: str | None) -> bool:
+    """A 'failed' run that was stopped on purpose and resumes from its checkpoint."""
+    return status == "failed" and str(message or "").startswith(PAUSED_MESSAGE_PREFIXES)
 # Per-player PPO diagnostics, stored as curves on the iterations where that player learned
 # (the README's metric table documents them).
 PLAYER_METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "total_loss", "grad_norm")

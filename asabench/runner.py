@@ -27,8 +27,7 @@ class RunStoppedError(RuntimeError):
     """A run was stopped earlier and needs --resume or --force."""
 
 
-# The report tells a pause from a failure by these messages' first words (report/stability.py),
-# as it does for "stopped; waiting for --resume" and "not started: ..." below.
+# Stored with status 'failed'; registry.is_paused reads the first word (as for the two messages below).
 PAUSED = "paused at a checkpoint; continue with --resume"
 
 

@@ -22,6 +22,7 @@ import json
 import numpy as np
 import pandas as pd
 
+from asabench.registry import is_paused
 from asabench.report.common import (MISSING, fmt_budget, label, max_return, order_methods, order_tasks,
                                     prepare_curves)
 from asabench.stats import iqm
@@ -37,13 +38,9 @@ COLUMNS = ["task", "method", "eta", "kappa", "config_hash", "num_timesteps", "n_
 
 
 def _state(run: pd.Series) -> str:
-    """completed, running, paused (stopped at a checkpoint, resumable) or failed (diverged, crashed).
-    The registry stores a pause as 'failed' with the runner's message (runner.PAUSED and the two
-    next to it), so the message tells them apart."""
-    status, message = str(run["status"]), str(run.get("message") or "")
-    if status == "failed" and message.startswith(("paused", "stopped", "not started")):
-        return "paused"
-    return status
+    """completed, running, paused (stopped at a checkpoint, resumable) or failed (diverged, crashed)."""
+    status = str(run["status"])
+    return "paused" if is_paused(status, run.get("message")) else status
 
 
 def per_seed(curves: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
