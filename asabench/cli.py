@@ -10,6 +10,7 @@ from typing import List, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 app = typer.Typer(
     help="Adversarially robust RL benchmarks: ASA-PPO and its baselines on MuJoCo Playground (MJX).",
@@ -36,7 +37,9 @@ def _known_errors():
     from asabench.registry import RegistryError
     from asabench.runner import RunStoppedError, TrainingDiverged
 
-    errors = [ConfigError, RegistryError, CheckpointError, RunStoppedError, TrainingDiverged]
+    from asabench.dmc_backend import DMCError
+
+    errors = [ConfigError, RegistryError, CheckpointError, RunStoppedError, TrainingDiverged, DMCError]
     try:
         from asabench.attacks import AttackError
 
@@ -60,7 +63,9 @@ def command(fn):
             raise
         except _known_errors() as e:
             msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            err.print(f"[red]error:[/red] {msg}", highlight=False, soft_wrap=True)
+            # escape: messages quote TOML sections and extras ([suite], asabench[ray]) that rich
+            # would otherwise swallow as markup
+            err.print(f"[red]error:[/red] {escape(msg)}", highlight=False, soft_wrap=True)
             raise typer.Exit(2)
 
     return wrapper
@@ -99,10 +104,11 @@ def registry_for(results: Optional[Path], must_exist: bool = False):
 """)
 @command
 def train(
-    env: str = typer.Option("PendulumSwingup", help="Playground task, e.g. PendulumSwingup, FingerSpin, CheetahRun."),
-    method: str = typer.Option("ppo", help="ppo, na, nr, atla, nhybrid or asa."),
-    eta: float = typer.Option(0.0, help="Action-perturbation budget."),
-    kappa: float = typer.Option(0.0, help="Observation-perturbation budget."),
+    env: Optional[str] = typer.Option(None, help="Playground task, e.g. PendulumSwingup, FingerSpin, CheetahRun "
+                                      "[default: the --config file's, else PendulumSwingup]."),
+    method: Optional[str] = typer.Option(None, help="ppo, na, nr, atla, nhybrid or asa [default: the --config file's, else ppo]."),
+    eta: Optional[float] = typer.Option(None, help="Action-perturbation budget [default: the --config file's, else 0]."),
+    kappa: Optional[float] = typer.Option(None, help="Observation-perturbation budget [default: the --config file's, else 0]."),
     seeds: str = typer.Option("0", help="Seeds, trained together in one vmapped program: 0-4 or 0,2,5."),
     steps: Optional[float] = typer.Option(None, help="Environment steps (num_timesteps); default from the task."),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML file of config keys (brax names)."),
@@ -117,20 +123,18 @@ def train(
     from asabench import config as config_mod
     from asabench import runner
 
-    overrides = config_mod.parse_overrides(set_)
-    overrides.update(env=env, method=method, eta=eta, kappa=kappa)
-    if steps is not None:
-        if steps <= 0:
-            raise config_mod.ConfigError(f"--steps must be positive (got {steps:g})")
-        overrides["num_timesteps"] = steps
+    if time_limit is not None and time_limit <= 0:
+        raise config_mod.ConfigError(f"--time-limit must be positive minutes (got {time_limit:g})")
+    if steps is not None and steps <= 0:
+        raise config_mod.ConfigError(f"--steps must be positive (got {steps:g})")
+    overrides = config_mod.with_options(config_mod.parse_overrides(set_), env=env, method=method, eta=eta,
+                                        kappa=kappa, num_timesteps=steps)
     cfg = config_mod.resolve(overrides, file=config)
     seed_list = config_mod.parse_seeds(seeds)
     reg = registry_for(results)
     setup_jax()
     console.print(f"training {cfg.env} / {cfg.method} for {cfg.num_iterations} iterations "
                   f"({cfg.num_iterations * cfg.env_steps_per_iteration:,} env steps), seeds {seed_list}, registry {reg.root}")
-    if time_limit is not None and time_limit <= 0:
-        raise config_mod.ConfigError(f"--time-limit must be positive minutes (got {time_limit:g})")
     ids = runner.train(cfg, seed_list, reg, resume=resume, force=force, progress=progress, log=console.print,
                        time_limit_s=None if time_limit is None else 60 * time_limit)
     for run_id in ids:
@@ -455,8 +459,8 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
   asabench config --env FingerSpin --set num_envs=512     (the resolved config)
 """)
 @command
-def config_cmd(env: str = typer.Option("PendulumSwingup", help="Task whose defaults to apply."),
-               method: str = typer.Option("ppo", help="Method."),
+def config_cmd(env: Optional[str] = typer.Option(None, help="Task whose defaults to apply [default: the --config file's, else PendulumSwingup]."),
+               method: Optional[str] = typer.Option(None, help="Method [default: the --config file's, else ppo]."),
                set_: Optional[List[str]] = typer.Option(None, "--set", help="key=value overrides."),
                file: Optional[Path] = typer.Option(None, "--config", help="TOML file.")):
     """Print the resolved training config, with each key's documentation."""
@@ -464,11 +468,10 @@ def config_cmd(env: str = typer.Option("PendulumSwingup", help="Task whose defau
 
     from asabench import config as config_mod
 
-    overrides = config_mod.parse_overrides(set_)
-    overrides.update(env=env, method=method)
+    overrides = config_mod.with_options(config_mod.parse_overrides(set_), env=env, method=method)
     cfg = config_mod.resolve(overrides, file=file)
     docs = config_mod.field_docs()
-    table = Table(title=f"config for {env} / {method}")
+    table = Table(title=f"config for {cfg.env} / {cfg.method}")
     table.add_column("key")
     table.add_column("value")
     table.add_column("meaning")
@@ -594,7 +597,8 @@ def main():
     except BaseException as e:  # last resort: still one line, never a traceback
         if os.environ.get("ASABENCH_DEBUG"):
             raise
-        err.print(f"[red]error:[/red] {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} "
+        first = escape(str(e).splitlines()[0]) if str(e) else ""
+        err.print(f"[red]error:[/red] {type(e).__name__}: {first} "
                   "(set ASABENCH_DEBUG=1 for the traceback)", highlight=False)
         sys.exit(1)
 

@@ -162,6 +162,23 @@ def unknown_key_error(key: str) -> ConfigError:
     return ConfigError(f"unknown config key '{key}'{hint}; valid keys: {', '.join(FIELD_NAMES)}")
 
 
+INTERNAL_KEYS = ("frozen_protagonist",)
+"""Keys that commands set themselves; a user who sets one gets an error naming the command."""
+
+
+def with_options(overrides: dict[str, Any], **options: Any) -> dict[str, Any]:
+    """`overrides` plus the command-line options the user gave (None: not given). An option and a
+    --set of the same key must agree, so that neither silently wins."""
+    out = dict(overrides)
+    for key, value in options.items():
+        if value is None:
+            continue
+        if key in out and _coerce(key, out[key]) != _coerce(key, value):
+            raise ConfigError(f"--{key.replace('_', '-')} {value} and --set {key}={out[key]} disagree; give one of them")
+        out[key] = value
+    return out
+
+
 def parse_overrides(items: list[str] | None) -> dict[str, str]:
     """`["a=1", "b=x"]` -> `{"a": "1", "b": "x"}`, rejecting malformed items and unknown keys."""
     out: dict[str, str] = {}
@@ -209,6 +226,10 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
             raise unknown_key_error(key)
         if value is not None:
             layered[key] = value
+    for key in INTERNAL_KEYS:
+        if layered.get(key):
+            raise ConfigError(f"config key '{key}' is set by `asabench attack`, not by hand; "
+                              "train an attacker with asabench attack")
     env = str(layered.get("env", TrainConfig.env))
     tasks.check_task(env)
     values: dict[str, Any] = dict(tasks.task_defaults(env))
@@ -228,6 +249,9 @@ def from_dict(d: Mapping[str, Any]) -> TrainConfig:
     return cfg
 
 
+MATMUL_PRECISIONS = ("highest", "high", "default", "float32", "tensorfloat32", "bfloat16")
+
+
 def validate(cfg: TrainConfig) -> None:
     from asabench import methods, tasks
 
@@ -241,6 +265,11 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"method '{cfg.method}' does not perturb actions, so eta must be 0 (got {cfg.eta})")
     if cfg.kappa > 0 and not method.perturbs_observation:
         raise ConfigError(f"method '{cfg.method}' does not perturb observations, so kappa must be 0 (got {cfg.kappa})")
+    # A zero budget makes the adversary a no-op: the run would be plain PPO under another label.
+    if method.perturbs_action and cfg.eta <= 0:
+        raise ConfigError(f"method '{cfg.method}' perturbs actions, so it needs a positive budget eta (e.g. --eta 0.05)")
+    if method.perturbs_observation and cfg.kappa <= 0:
+        raise ConfigError(f"method '{cfg.method}' perturbs observations, so it needs a positive budget kappa (e.g. --kappa 0.05)")
     positive = ("num_timesteps", "episode_length", "action_repeat", "num_envs", "batch_size",
                 "unroll_length", "num_minibatches", "num_updates_per_batch", "num_eval_envs",
                 "checkpoint_every", "protagonist_phase")
@@ -257,10 +286,17 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError("discounting must be in (0, 1] and gae_lambda in [0, 1]")
     if cfg.learning_rate <= 0:
         raise ConfigError(f"learning_rate must be positive (got {cfg.learning_rate})")
+    if not (0.0 < cfg.clipping_epsilon <= 1.0):
+        raise ConfigError(f"clipping_epsilon must be in (0, 1] (got {cfg.clipping_epsilon})")
+    for name in ("vf_cost", "max_grad_norm", "reward_scaling"):
+        if getattr(cfg, name) <= 0:
+            raise ConfigError(f"config key '{name}' must be positive (got {getattr(cfg, name)})")
+    if cfg.entropy_cost < 0:
+        raise ConfigError(f"entropy_cost must be >= 0 (got {cfg.entropy_cost})")
     if cfg.impl not in ("jax", "warp"):
         raise ConfigError(f"impl must be 'jax' or 'warp' (got '{cfg.impl}')")
-    if cfg.matmul_precision not in ("highest", "high", "default", "float32", "tensorfloat32", "bfloat16"):
-        raise ConfigError(f"matmul_precision '{cfg.matmul_precision}' is not one of highest, high, default")
+    if cfg.matmul_precision not in MATMUL_PRECISIONS:
+        raise ConfigError(f"matmul_precision '{cfg.matmul_precision}' is not one of {', '.join(MATMUL_PRECISIONS)}")
     for name in ("policy_hidden_layer_sizes", "value_hidden_layer_sizes", "adversary_hidden_layer_sizes"):
         if not getattr(cfg, name) or min(getattr(cfg, name)) <= 0:
             raise ConfigError(f"config key '{name}' must be a non-empty list of positive sizes")

@@ -144,6 +144,14 @@ class PolicyCache:
         return self._cache[run_id]
 
 
+def require_completed(run: dict, role: str = "run") -> None:
+    """Only a finished policy is evaluated or used as an attacker: a paused run's checkpoint would
+    be stored under the same evaluation identity as the final policy and outlive it."""
+    if run["status"] != "completed":
+        raise AttackError(f"{role} {run['run_id']} is {run['status']}, not completed; finish it first "
+                          f"(asabench train --resume, or asabench attack --resume for an attacker)")
+
+
 def _adversary_for(cell: EvalCell, cfg, policies: PolicyCache, d_s: int, d_a: int, protagonist: Protagonist):
     """-> (adversary network, its PlayerState) for one cell."""
     kind = get_attack(cell.attack)
@@ -161,13 +169,23 @@ def _adversary_for(cell: EvalCell, cfg, policies: PolicyCache, d_s: int, d_a: in
         method = get_method(owner_cfg.method)
         if not method.learned:
             raise AttackError(f"run {cell.run_id} ({owner_cfg.method}) has no learned adversary to use as an attacker")
+        unused = [f"{name}={v:g}" for name, v, used in (("eta", cell.eta, method.perturbs_action),
+                                                         ("kappa", cell.kappa, method.perturbs_observation))
+                  if v > 0 and not used]
+        if unused:
+            raise AttackError(f"the co-trained adversary of {cell.run_id} ({method.label}) cannot use "
+                              f"{', '.join(unused)}; it perturbs "
+                              f"{'actions (eta)' if method.perturbs_action else 'observations (kappa)'} only")
         net = Adversary(method.adversary, d_s, d_a, owner_cfg.adversary_hidden_layer_sizes, owner_cfg.value_hidden_layer_sizes)
         return net, PlayerState(policy["adversary"]["params"], None, policy["adversary"]["stats"])
     if not cell.attacker:
         raise AttackError(f"attack '{cell.attack}' is learned: name the attacker run (asabench attack trains one)")
+    require_completed(policies.registry.get_run(cell.attacker), "attacker")
     a_cfg, a_policy, a_desc = policies.get(cell.attacker)
-    if a_desc.get("parent") and a_desc["parent"] != cell.run_id:
-        pass  # transfer attacks (an attacker trained against another victim) are allowed
+    # An attacker trained against another victim (a transfer attack) is allowed, on the same task.
+    if a_cfg.env != cfg.env or (a_desc["obs_size"], a_desc["action_size"]) != (d_s, d_a):
+        raise AttackError(f"attacker run {cell.attacker} was trained on {a_cfg.env}, but run {cell.run_id} "
+                          f"is {cfg.env}; use an attacker of the same task")
     if get_method(a_cfg.method).adversary != get_method(kind.method).adversary:
         raise AttackError(f"attacker run {cell.attacker} is a '{a_cfg.method}' adversary, not a '{cell.attack}' attacker")
     net = Adversary(get_method(a_cfg.method).adversary, d_s, d_a, a_cfg.adversary_hidden_layer_sizes,
@@ -190,11 +208,13 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
         run = registry.get_run(cell.run_id)
         if run["kind"] != "train":
             raise AttackError(f"run {run['run_id']} is an attacker; evaluate a protagonist (a 'train' run)")
+        require_completed(run)
         cell = replace(cell, run_id=run["run_id"])
         if cell.backend != "mjx":
             raise AttackError(f"backend '{cell.backend}' is served by evaluate_dmc, not the MJX grid")
         if not (MASS_RANGE[0] - 1e-9 <= cell.mass_scale <= 4.0 and 0.0 < cell.damping_scale <= 4.0):
-            raise AttackError("mass and damping scales must be positive (the paper's range is 0.25-2.0)")
+            raise AttackError(f"--mass-scale must lie in [{MASS_RANGE[0]:g}, 4] and --damping-scale in (0, 4] "
+                              f"(got {cell.mass_scale:g}, {cell.damping_scale:g}); the paper's range is 0.25-2.0")
         if cell.episodes <= 0:
             raise AttackError(f"--episodes must be positive (got {cell.episodes})")
         ids.append(make_eval_id(cell.spec()))

@@ -517,11 +517,12 @@ class Registry:
           steps_done 0.  Also returned for ``force=True`` on any run not held by a
           live process (completed, failed or stale): the row is reset to running
           with steps_done 0 and the given config, and the caller must train from
-          scratch.  Nothing on disk is deleted; clearing old checkpoints is the
-          caller's decision.
+          scratch.  Its curves and evaluations are deleted from the registry;
+          nothing on disk is, clearing old checkpoints is the caller's decision.
         * ``'resume'``: the row was 'failed' or a stale 'running'; it is now
           'running' under this process (steps_done kept) and the caller should
-          continue from its latest checkpoint.
+          continue from its latest checkpoint.  Evaluations of the run (as
+          protagonist or attacker) are deleted: they were of an unfinished policy.
         * ``'completed'``: already completed and ``force`` is False; nothing changed,
           the caller should skip the run.
 
@@ -591,8 +592,12 @@ class Registry:
                 fields["steps_done"] = 0
                 outcome = "new"
                 conn.execute("DELETE FROM run_segments WHERE run_id = ?", (run_id,))
+                # the curves describe the training being thrown away
+                conn.execute("DELETE FROM curves WHERE run_id = ?", (run_id,))
             else:
                 outcome = "resume"
+            # Evaluations are of a finished policy; the one about to be (re)trained replaces it.
+            conn.execute("DELETE FROM evaluations WHERE run_id = ? OR attacker = ?", (run_id, run_id))
             sets = ", ".join(f"{k} = ?" for k in fields)
             conn.execute(f"UPDATE runs SET {sets} WHERE run_id = ?", (*fields.values(), run_id))
             self._add_segment(conn, run_id, int(row["steps_done"] or 0) if outcome == "resume" else 0, fields)

@@ -14,7 +14,7 @@ from typing import Any
 
 from asabench import config as config_mod
 from asabench import checkpoint, grids, runner, tasks
-from asabench.attacks import get_attack
+from asabench.attacks import AttackError, get_attack
 from asabench.config import ConfigError
 from asabench.evaluation import EvalCell, evaluate_cells
 from asabench.methods import get_method
@@ -65,6 +65,15 @@ def _check_keys(table: dict, allowed: set, where: str):
 def load_suite(path: str | Path) -> Suite:
     p = Path(path)
     raw = config_mod.read_toml(p, "suite file", "; suites live in suites/ (smoke, quick, paper)", SuiteError)
+    try:
+        return _parse_suite(p, raw)
+    except (ConfigError, AttackError):
+        raise
+    except (TypeError, ValueError) as e:  # a number given as text, a list where a table goes, ...
+        raise SuiteError(f"suite file '{p}' has a value of the wrong type: {e}") from None
+
+
+def _parse_suite(p: Path, raw: dict) -> Suite:
     _check_keys(raw, _TOP, "top level")
     s = raw.get("suite", {})
     _check_keys(s, {"name", "description", "tasks", "seeds", "budgets", "table_budget"}, "suite")
@@ -76,12 +85,17 @@ def load_suite(path: str | Path) -> Suite:
         if t not in table_budget:
             raise SuiteError(f"task '{t}' needs a table budget: [suite] table_budget = {{ {t} = 0.05 }}")
     methods = dict(raw.get("methods", {}))
+    if not methods:
+        raise SuiteError(f"suite file '{p}' names no methods: add a [methods] table, e.g. ppo = \"clean\", asa = \"table\"")
     for m, mode in methods.items():
         get_method(m)
         if mode not in METHOD_MODES:
             raise SuiteError(f"method '{m}' has mode '{mode}'; valid modes: {', '.join(METHOD_MODES)}")
     train = dict(raw.get("train", {}))
     by_task = {k: train.pop(k) for k in list(train) if isinstance(train[k], dict)}
+    for t in by_task:
+        if t not in names:
+            raise SuiteError(f"[train.{t}] names no task of this suite; its tasks: {', '.join(names)}")
     for k in list(train) + [k for d in by_task.values() for k in d]:
         if k not in config_mod.FIELD_NAMES or k in ("env", "method", "eta", "kappa"):
             raise config_mod.unknown_key_error(k) if k not in config_mod.FIELD_NAMES else SuiteError(

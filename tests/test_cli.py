@@ -49,6 +49,13 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["ls", "--kind", "attacker"], "unknown --kind 'attacker'; valid: train, attack"),
     (["ls", "--method", "asappo"], "unknown method 'asappo'"),
     (["ls", "--task", "NoSuchTask"], "unknown task 'NoSuchTask'"),
+    (["train", "--method", "nr"], "method 'nr' perturbs actions, so it needs a positive budget eta"),
+    (["train", "--method", "asa", "--eta", "0.1"], "needs a positive budget kappa"),
+    (["train", "--method", "nr", "--eta", "0.1", "--set", "eta=0.2"], "--eta 0.1 and --set eta=0.2 disagree"),
+    (["train", "--set", "frozen_protagonist=x"], "'frozen_protagonist' is set by `asabench attack`"),
+    (["train", "--set", "clipping_epsilon=-1"], "clipping_epsilon must be in (0, 1]"),
+    (["train", "--set", "matmul_precision=fast"], "not one of highest, high, default, float32"),
+    (["train", "--time-limit", "0"], "--time-limit must be positive"),
 ])
 def test_bad_input_is_one_clear_line(args, expect, tmp_path):
     from asabench.registry import Registry
@@ -110,6 +117,43 @@ def test_ls_keeps_run_ids_whole_on_a_narrow_terminal(tmp_path):
     assert result.exit_code == 0, result.output
     out = cap.get()
     assert run_id in out and "attack" in out and "nhybrid" in out and max(map(len, out.splitlines())) <= 80
+
+
+def test_config_file_values_are_kept_unless_an_option_names_them(tmp_path):
+    cfg = tmp_path / "nr.toml"
+    cfg.write_text('env = "CartpoleBalance"\nmethod = "nr"\neta = 0.1\nnum_envs = 64\n')
+    result = runner.invoke(app, ["config", "--config", str(cfg)], env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    assert "config for CartpoleBalance / nr" in result.output
+    cells = [[c.strip() for c in line.split("│")[1:3]] for line in result.output.splitlines() if "│" in line]
+    rows = {k: v for k, v in cells if k in ("eta", "num_envs", "method")}
+    assert rows == {"method": "nr", "eta": "0.1", "num_envs": "64"}, rows
+    result = runner.invoke(app, ["config", "--config", str(cfg), "--method", "ppo"], env={"COLUMNS": "300"})
+    assert result.exit_code == 2 and "'ppo' does not perturb actions" in " ".join(result.output.split())
+    # train resolves the same way: the file's method (nr) meets an observation budget it cannot use
+    result = runner.invoke(app, ["train", "--config", str(cfg), "--kappa", "0.1", "--results", str(tmp_path / "r")])
+    assert result.exit_code == 2 and "method 'nr' does not perturb observations" in " ".join(result.output.split())
+    assert not (tmp_path / "r").exists()  # refused before a registry was made
+
+
+def test_error_text_in_square_brackets_is_printed(tmp_path):
+    suite = tmp_path / "s.toml"
+    suite.write_text("[suite]\nbogus = 1\n")
+    result = runner.invoke(app, ["sweep", str(suite), "--dry-run"], env={"COLUMNS": "300"})
+    assert result.exit_code == 2 and "[suite]" in result.output, result.output
+
+
+def test_only_completed_runs_are_evaluated(tmp_path):
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path)
+    reg.claim_run("t-ppo-aaaa-s0", kind="train", task="PendulumSwingup", method="ppo", eta=0.0, kappa=0.0, seed=0,
+                  config={}, code_version=None, packages=None, device=None, num_timesteps=100)
+    reg.fail_run("t-ppo-aaaa-s0", "paused at a checkpoint by --time-limit")
+    result = runner.invoke(app, ["eval", "--run", "t-ppo-aaaa-s0", "--results", str(tmp_path)], env={"COLUMNS": "300"})
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2 and "run t-ppo-aaaa-s0 is failed, not completed" in text, text
+    assert reg.find_evaluations() == []
 
 
 def test_corrupt_registry_is_one_clear_line(tmp_path):

@@ -418,3 +418,27 @@ def test_corrupt_registry_file(tmp_path):
         Registry(tmp_path)
     msg = str(err.value)
     assert "\n" not in msg and str(tmp_path / "registry.sqlite") in msg
+
+
+def test_retraining_or_resuming_a_run_drops_its_evaluations_and_force_its_curves(tmp_path):
+    r = Registry(tmp_path)
+    victim, attacker, other = "victim-s0", "attacker-s0", "other-s0"
+    for rid in (victim, attacker, other):
+        _claim(r, rid)
+        r.complete_run(rid, 1000)
+        r.add_curve(rid, "eval", [(0, 1.0), (1000, 2.0)])
+    r.put_evaluation({**_spec(victim), "returns": [1.0]})
+    r.put_evaluation({**_spec(other, attacker=attacker), "returns": [2.0]})  # attacker used on another run
+    r.put_evaluation({**_spec(other, i=1), "returns": [3.0]})
+
+    assert _claim(r, victim) == "completed"  # a skipped claim changes nothing
+    assert len(r.find_evaluations()) == 3
+    assert _claim(r, victim, force=True) == "new"
+    assert r.get_curve(victim, "eval") == []
+    assert [e["run_id"] for e in r.find_evaluations()] == [other, other]
+
+    r.fail_run(attacker, "stopped; waiting for --resume")  # as a pause leaves it
+    assert _claim(r, attacker) == "resume"
+    assert [e["returns"] for e in r.find_evaluations()] == [[3.0]]  # what the attacker did is gone
+    assert r.get_curve(attacker, "eval") == [(0, 1.0), (1000, 2.0)]  # a resume keeps its curve
+    assert r.get_curve(other, "eval") == [(0, 1.0), (1000, 2.0)]

@@ -1,6 +1,9 @@
 """Several sweeps on one registry: a cell held by a live process is skipped, not fatal."""
 
+import re
 from pathlib import Path
+
+import pytest
 
 from asabench import runner, suites
 from asabench.registry import Registry, RunBusyError
@@ -103,3 +106,23 @@ def test_every_shipped_suite_loads_and_plans_work(tmp_path):
     stability = suites.load_suite(ROOT / "suites" / "stability.toml")
     plan = suites.sweep(stability, Registry(tmp_path / "again"), dry_run=True, progress=False, log=lambda *_: None)
     assert plan["attack"]["groups"] == 0 and plan["eval"]["waiting"] == 3 * 10  # clean only, no attackers
+
+
+@pytest.mark.parametrize("text,expect", [
+    ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n', "names no methods"),
+    ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n[methods]\nppo = "clean"\n'
+     '[train.CartpolBalance]\nnum_envs = 8\n', "[train.CartpolBalance] names no task of this suite"),
+    ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = "a tenth" }\n[methods]\nppo = "clean"\n',
+     "has a value of the wrong type"),
+    ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n[methods]\nnr = "clean"\n',
+     "needs a positive budget eta"),
+    ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n[methods]\nppo = "clean"\n'
+     '[attack]\nkinds = ["fgsm"]\n', "unknown attack 'fgsm'"),
+])
+def test_a_malformed_suite_is_one_clear_error(text, expect, tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    # every one of these is a ConfigError or AttackError: the CLI prints it as one line, exit 2
+    with pytest.raises(ValueError, match=re.escape(expect)):
+        suite = suites.load_suite(path)
+        suites.sweep(suite, Registry(tmp_path / "reg"), dry_run=True, progress=False, log=lambda *_: None)
