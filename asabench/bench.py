@@ -262,18 +262,31 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
         cache rows) or 'task' (one task after another, in that order).
     """
     t_start = time.monotonic()
+    from asabench.config import ConfigError
+    from asabench.methods import get_method
+    from asabench.tasks import check_task
+
+    # Everything is checked before the first row: a typo must not cost a compile, nor write a
+    # results file of error rows.
+    for task in tasks:
+        check_task(task)
+    for m in list(methods) + list(seeds_methods):
+        get_method(m)
     wanted = list(ALL_PARTS if parts is None else parts)
     bad = [p for p in wanted if p not in ALL_PARTS]
     if bad:
-        raise ValueError(f"unknown parts {bad}; valid: {', '.join(ALL_PARTS)}")
+        raise ConfigError(f"unknown parts {bad}; valid: {', '.join(ALL_PARTS)}")
+    if not tasks or any(int(k) <= 0 for k in seeds_list):
+        raise ConfigError(f"bench needs at least one task and positive seed counts (got tasks {list(tasks)}, "
+                          f"seeds {list(seeds_list)})")
     if not include_brax and "brax" in wanted:
         wanted.remove("brax")
     if not include_eval and "eval" in wanted:
         wanted.remove("eval")
     if scale not in SCALES:
-        raise ValueError(f"unknown scale '{scale}'; valid: {', '.join(SCALES)}")
+        raise ConfigError(f"unknown scale '{scale}'; valid: {', '.join(SCALES)}")
     if order not in ("priority", "task"):
-        raise ValueError(f"unknown order '{order}'; valid: priority, task")
+        raise ConfigError(f"unknown order '{order}'; valid: priority, task")
     eff = dict(EFFORT[scale], **(effort or {}))
     seeds_list = [int(k) for k in seeds_list]
     methods = list(methods)

@@ -56,18 +56,23 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["train", "--set", "clipping_epsilon=-1"], "clipping_epsilon must be in (0, 1]"),
     (["train", "--set", "matmul_precision=fast"], "not one of highest, high, default, float32"),
     (["train", "--time-limit", "0"], "--time-limit must be positive"),
+    (["bench", "--tasks", "Nope", "--parts", "floor"], "unknown task 'Nope'"),
+    (["bench", "--methods", "bogus", "--parts", "ours"], "unknown method 'bogus'"),
+    (["bench", "--scale", "huge"], "unknown scale 'huge'; valid: paper, cpu"),
 ])
 def test_bad_input_is_one_clear_line(args, expect, tmp_path):
     from asabench.registry import Registry
 
     Registry(tmp_path / "reg")  # an empty registry, for the commands that read one
     where = tmp_path / ("empty" if args[0] == "report" else "reg")
-    result = runner.invoke(app, args + (["--results", str(where)] if args[0] in ("show", "eval", "report", "ls") else []),
-                           env={"COLUMNS": "300"})
+    extra = {"show": ["--results", str(where)], "eval": ["--results", str(where)], "report": ["--results", str(where)],
+             "ls": ["--results", str(where)], "bench": ["--out", str(tmp_path / "bench")]}.get(args[0], [])
+    result = runner.invoke(app, args + extra, env={"COLUMNS": "300"})
     assert result.exit_code == 2, result.output
     text = " ".join(result.output.split())
     assert expect in text, text
     assert "Traceback" not in result.output
+    assert not (tmp_path / "bench").exists()  # refused before any row ran or any file was written
 
 
 @pytest.mark.parametrize("args", [["ls"], ["ls", "--evals"], ["show", "x"], ["eval", "--run", "x"],
