@@ -104,7 +104,7 @@ def registry_for(results: Optional[Path], must_exist: bool = False):
 """)
 @command
 def train(
-    env: Optional[str] = typer.Option(None, help="Playground task, e.g. PendulumSwingup, FingerSpin, CheetahRun "
+    env: Optional[str] = typer.Option(None, "--env", "--task", help="Playground task, e.g. PendulumSwingup, FingerSpin, CheetahRun "
                                       "[default: the --config file's, else PendulumSwingup]."),
     method: Optional[str] = typer.Option(None, help="ppo, na, nr, atla, nhybrid or asa [default: the --config file's, else ppo]."),
     eta: Optional[float] = typer.Option(None, help="Action-perturbation budget [default: the --config file's, else 0]."),
@@ -334,15 +334,19 @@ def ls(
     kind: Optional[str] = typer.Option(None, help="train or attack."),
     status: Optional[str] = typer.Option(None, help="running, completed or failed."),
     evals: bool = typer.Option(False, "--evals", help="List evaluations instead of runs."),
-    limit: int = typer.Option(50, help="Rows to show."),
+    limit: int = typer.Option(50, help="Rows to show (the newest)."),
     results: Optional[Path] = typer.Option(None, help=RESULTS_HELP),
 ):
     """List runs (or evaluations) in the registry."""
     from rich import box
     from rich.table import Table
 
+    from asabench.config import ConfigError
     from asabench.methods import get_method
     from asabench.registry import RUN_KINDS, RUN_STATUSES, RegistryError
+
+    if limit <= 0:
+        raise ConfigError(f"--limit must be a positive number of rows (got {limit})")
 
     # A filter value nothing could match is a typo, not an empty result.
     for label, value, valid in (("--kind", kind, RUN_KINDS), ("--status", status, RUN_STATUSES)):
@@ -459,7 +463,7 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
   asabench config --env FingerSpin --set num_envs=512     (the resolved config)
 """)
 @command
-def config_cmd(env: Optional[str] = typer.Option(None, help="Task whose defaults to apply [default: the --config file's, else PendulumSwingup]."),
+def config_cmd(env: Optional[str] = typer.Option(None, "--env", "--task", help="Task whose defaults to apply [default: the --config file's, else PendulumSwingup]."),
                method: Optional[str] = typer.Option(None, help="Method [default: the --config file's, else ppo]."),
                set_: Optional[List[str]] = typer.Option(None, "--set", help="key=value overrides."),
                file: Optional[Path] = typer.Option(None, "--config", help="TOML file.")):

@@ -49,6 +49,7 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["ls", "--kind", "attacker"], "unknown --kind 'attacker'; valid: train, attack"),
     (["ls", "--method", "asappo"], "unknown method 'asappo'"),
     (["ls", "--task", "NoSuchTask"], "unknown task 'NoSuchTask'"),
+    (["ls", "--limit", "0"], "--limit must be a positive number of rows"),
     (["train", "--method", "nr"], "method 'nr' perturbs actions, so it needs a positive budget eta"),
     (["train", "--method", "asa", "--eta", "0.1"], "needs a positive budget kappa"),
     (["train", "--method", "nr", "--eta", "0.1", "--set", "eta=0.2"], "--eta 0.1 and --set eta=0.2 disagree"),
