@@ -213,7 +213,7 @@ def eval_cmd(
     reg = registry_for(results, must_exist=True)
     setup_jax()
     cells = []
-    for run_id in dict.fromkeys(rid for r in run for rid in reg.resolve_group(r)):
+    for run_id in dict.fromkeys(rid for r in run for rid in reg.resolve_group(r, kind="train")):
         who = attacker
         if kind.family == "learned" and who is None:
             who = grids.find_attacker(reg, run_id, kind.name, eta, kappa)

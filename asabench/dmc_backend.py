@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asabench.evaluation import (MASS_RANGE, EvalCell, PolicyCache, _adversary_for, _identity_stats, _key_for,
-                                 require_completed)
+                                 resolve_cell)
 from asabench.networks import Protagonist
 from asabench.perturbation import perturb_action, perturb_observation
 from asabench.ppo import PlayerState
@@ -515,9 +515,7 @@ def _prepare(registry, cell: EvalCell, policies: PolicyCache):
     if cell.backend == "mjx":
         cell = replace(cell, backend=BACKEND)
     _check_cell(cell)
-    run = registry.get_run(cell.run_id)
-    require_completed(run)
-    cell = replace(cell, run_id=run["run_id"])
+    cell = resolve_cell(registry, cell)
     cfg, policy, desc = policies.get(cell.run_id)
     _check_task(cfg.env)
     d_s, d_a = desc["obs_size"], desc["action_size"]

@@ -152,6 +152,23 @@ def require_completed(run: dict, role: str = "run") -> None:
                           f"(asabench train --resume, or asabench attack --resume for an attacker)")
 
 
+def resolve_cell(registry, cell: EvalCell) -> EvalCell:
+    """The cell with full run ids (prefixes resolved among protagonists and attackers), checked to
+    name a completed protagonist and, if any, a completed attacker."""
+    run = registry.get_run(cell.run_id, kind="train")
+    if run["kind"] != "train":
+        raise AttackError(f"run {run['run_id']} is an attacker; evaluate a protagonist (a 'train' run)")
+    require_completed(run)
+    cell = replace(cell, run_id=run["run_id"])
+    if cell.attacker:
+        attacker = registry.get_run(cell.attacker, kind="attack")
+        if attacker["kind"] != "attack":
+            raise AttackError(f"--attacker {attacker['run_id']} is a protagonist; name an attacker (asabench attack trains one)")
+        require_completed(attacker, "attacker")
+        cell = replace(cell, attacker=attacker["run_id"])
+    return cell
+
+
 def _adversary_for(cell: EvalCell, cfg, policies: PolicyCache, d_s: int, d_a: int, protagonist: Protagonist):
     """-> (adversary network, its PlayerState) for one cell."""
     kind = get_attack(cell.attack)
@@ -180,7 +197,6 @@ def _adversary_for(cell: EvalCell, cfg, policies: PolicyCache, d_s: int, d_a: in
         return net, PlayerState(policy["adversary"]["params"], None, policy["adversary"]["stats"])
     if not cell.attacker:
         raise AttackError(f"attack '{cell.attack}' is learned: name the attacker run (asabench attack trains one)")
-    require_completed(policies.registry.get_run(cell.attacker), "attacker")
     a_cfg, a_policy, a_desc = policies.get(cell.attacker)
     # An attacker trained against another victim (a transfer attack) is allowed, on the same task.
     if a_cfg.env != cfg.env or (a_desc["obs_size"], a_desc["action_size"]) != (d_s, d_a):
@@ -205,11 +221,7 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
     policies = PolicyCache(registry)
     todo, ids = [], []
     for cell in cells:
-        run = registry.get_run(cell.run_id)
-        if run["kind"] != "train":
-            raise AttackError(f"run {run['run_id']} is an attacker; evaluate a protagonist (a 'train' run)")
-        require_completed(run)
-        cell = replace(cell, run_id=run["run_id"])
+        cell = resolve_cell(registry, cell)
         if cell.backend != "mjx":
             raise AttackError(f"backend '{cell.backend}' is served by evaluate_dmc, not the MJX grid")
         if not (MASS_RANGE[0] - 1e-9 <= cell.mass_scale <= 4.0 and 0.0 < cell.damping_scale <= 4.0):

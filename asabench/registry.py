@@ -703,37 +703,41 @@ class Registry:
             msg += f"; did you mean {', '.join(suggestions)}"
         return RunNotFoundError(msg)
 
-    def get_run(self, run_id: str) -> dict:
+    def get_run(self, run_id: str, kind: str | None = None) -> dict:
         """The run's row as a dict, with 'config' and 'packages' parsed from JSON.
 
         ``run_id`` may be a unique prefix of a stored id (matched case-insensitively
-        if no exact match).  Raises :class:`RunNotFoundError` otherwise.
+        if no exact match), among the runs of ``kind`` if given: attackers share their
+        victim's ``<task>-<method>`` prefix.  Raises :class:`RunNotFoundError` otherwise.
         """
         with self._connect() as conn:
             row = conn.execute("SELECT * FROM runs WHERE run_id = ?", (run_id,)).fetchone()
             if row is not None:
                 return self._run_dict(row)
-            rows = self._prefix_matches(conn, run_id)
+            rows = self._prefix_matches(conn, run_id, kind)
             if len(rows) == 1 and run_id:
                 return self._run_dict(conn.execute("SELECT * FROM runs WHERE run_id = ?", (rows[0],)).fetchone())
             raise self._not_found(conn, run_id, rows if run_id else ())
 
     @staticmethod
-    def _prefix_matches(conn: sqlite3.Connection, prefix: str) -> list[str]:
-        """Ids starting with `prefix` (case-insensitively), in seed order within each config."""
+    def _prefix_matches(conn: sqlite3.Connection, prefix: str, kind: str | None = None) -> list[str]:
+        """Ids starting with `prefix` (case-insensitively), of `kind` if given, in seed order within each config."""
         escaped = prefix.lower().replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
-        rows = [r[0] for r in conn.execute("SELECT run_id FROM runs WHERE lower(run_id) LIKE ? ESCAPE '\\'",
-                                           (escaped + "%",)).fetchall()]
+        sql, args = "SELECT run_id FROM runs WHERE lower(run_id) LIKE ? ESCAPE '\\'", [escaped + "%"]
+        if kind is not None:
+            sql, args = sql + " AND kind = ?", args + [kind]
+        rows = [r[0] for r in conn.execute(sql, args).fetchall()]
         return sorted(rows, key=_seed_order)
 
-    def resolve_group(self, run_id: str) -> list[str]:
+    def resolve_group(self, run_id: str, kind: str | None = None) -> list[str]:
         """An exact id or a unique prefix -> [that run]; a prefix that only the seeds of one config
-        share -> their ids, in seed order. Otherwise RunNotFoundError (ambiguous or unknown)."""
+        share -> their ids, in seed order. Otherwise RunNotFoundError (ambiguous or unknown).
+        Prefixes match among the runs of `kind` if given."""
         try:
-            return [self.get_run(run_id)["run_id"]]
+            return [self.get_run(run_id, kind)["run_id"]]
         except RunNotFoundError:
             with self._connect() as conn:
-                rows = self._prefix_matches(conn, run_id)
+                rows = self._prefix_matches(conn, run_id, kind)
             if run_id and rows and len({group_of(r) for r in rows}) == 1:
                 return rows
             raise

@@ -442,3 +442,14 @@ def test_retraining_or_resuming_a_run_drops_its_evaluations_and_force_its_curves
     assert [e["returns"] for e in r.find_evaluations()] == [[3.0]]  # what the attacker did is gone
     assert r.get_curve(attacker, "eval") == [(0, 1.0), (1000, 2.0)]  # a resume keeps its curve
     assert r.get_curve(other, "eval") == [(0, 1.0), (1000, 2.0)]
+
+
+def test_a_prefix_resolves_among_the_runs_of_one_kind(tmp_path):
+    r = Registry(tmp_path)
+    _claim(r, "t-nr-aaaa-s0")
+    _claim(r, "t-nr-a025bbbb-s0", kind="attack", parent="t-nr-aaaa-s0")  # an attacker shares the prefix
+    with pytest.raises(RunNotFoundError, match="ambiguous"):
+        r.get_run("t-nr-a")
+    assert r.get_run("t-nr-a", kind="train")["run_id"] == "t-nr-aaaa-s0"
+    assert r.resolve_group("t-nr", kind="attack") == ["t-nr-a025bbbb-s0"]
+    assert r.get_run("t-nr-a025bbbb-s0", kind="train")["kind"] == "attack"  # an exact id is never filtered

@@ -36,7 +36,7 @@ def attacker_config(victim_cfg, attack: str, eta: float, kappa: float, steps: in
 def group_victims(registry, victims: list[str]) -> list[tuple[object, dict[int, str]]]:
     """Victim runs -> [(victim config, {seed: victim run id})], one group per victim config."""
     groups: dict[str, tuple[object, dict[int, str]]] = {}
-    expanded = [rid for v in victims for rid in registry.resolve_group(v)]
+    expanded = [rid for v in victims for rid in registry.resolve_group(v, kind="train")]
     for victim in dict.fromkeys(expanded):
         run = registry.get_run(victim)
         if run["kind"] != "train":
