@@ -49,6 +49,16 @@ def load_env(name: str, impl: str = "jax"):
     from mujoco_playground._src import dm_control_suite
 
     check_task(name)
+    if impl == "warp":
+        import importlib.util
+
+        import jax
+
+        # Without this, MuJoCo Warp fails deep inside model loading with pages of warp logs.
+        if importlib.util.find_spec("warp") is None or jax.default_backend() != "gpu":
+            raise ConfigError(f"impl='warp' needs warp-lang installed and a GPU (this machine: warp-lang "
+                              f"{'missing' if importlib.util.find_spec('warp') is None else 'present'}, JAX backend "
+                              f"{jax.default_backend()}); use --set impl=jax")
     return dm_control_suite.load(name, config_overrides={"impl": impl})
 
 
