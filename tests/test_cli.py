@@ -57,6 +57,7 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["train", "--set", "clipping_epsilon=-1"], "clipping_epsilon must be in (0, 1]"),
     (["train", "--set", "matmul_precision=fast"], "not one of highest, high, default, float32"),
     (["train", "--time-limit", "0"], "--time-limit must be positive"),
+    (["train", "--env", "CartpoleBalance", "--set", "impl=warp", "--no-progress"], "impl='warp' needs warp-lang installed and a GPU"),
     (["bench", "--tasks", "Nope", "--parts", "floor"], "unknown task 'Nope'"),
     (["bench", "--methods", "bogus", "--parts", "ours"], "unknown method 'bogus'"),
     (["bench", "--scale", "huge"], "unknown scale 'huge'; valid: paper, cpu"),
@@ -67,7 +68,8 @@ def test_bad_input_is_one_clear_line(args, expect, tmp_path):
     Registry(tmp_path / "reg")  # an empty registry, for the commands that read one
     where = tmp_path / ("empty" if args[0] == "report" else "reg")
     extra = {"show": ["--results", str(where)], "eval": ["--results", str(where)], "report": ["--results", str(where)],
-             "ls": ["--results", str(where)], "bench": ["--out", str(tmp_path / "bench")]}.get(args[0], [])
+             "ls": ["--results", str(where)], "bench": ["--out", str(tmp_path / "bench")],
+             "train": ["--results", str(where)]}.get(args[0], [])
     result = runner.invoke(app, args + extra, env={"COLUMNS": "300"})
     assert result.exit_code == 2, result.output
     text = " ".join(result.output.split())
