@@ -175,7 +175,9 @@ def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, 
     todo = [r for r in runs if r.claim != "completed"]
     for r in runs:
         if r.claim == "completed":
-            log(f"{r.run_id}: already completed, reusing (pass --force to retrain)")
+            gone = checkpoint.latest(registry.run_dir(r.run_id)) is None
+            log(f"{r.run_id}: already completed, reusing (pass --force to retrain)"
+                + ("; its checkpoints are not here, so it cannot be evaluated or attacked" if gone else ""))
     if not todo:
         return [r.run_id for r in runs]
     try:
