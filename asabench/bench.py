@@ -616,11 +616,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         res = probe_compile(a.task, a.method, a.scale, a.seeds, a.cache_dir, json.loads(a.overrides))
         print("PROBE " + json.dumps(res), flush=True)
         return 0
-    bench_command(tasks=a.tasks, methods=a.methods, scale=a.scale, out_dir=a.out_dir, seeds=a.seeds,
-                  parts=a.parts, seeds_methods=a.seeds_methods, cache_dir=a.cache_dir, grid_size=a.grid_size,
-                  grid_episodes=a.grid_episodes, grid_seeds=a.grid_seeds, overrides=a.overrides, tag=a.tag,
-                  deadline_s=a.deadline_s, order=a.order,
-                  command_line="python -m asabench.bench " + shlex.join(list(argv if argv is not None else sys.argv[1:])))
+    from asabench.config import ConfigError
+
+    try:
+        bench_command(tasks=a.tasks, methods=a.methods, scale=a.scale, out_dir=a.out_dir, seeds=a.seeds,
+                      parts=a.parts, seeds_methods=a.seeds_methods, cache_dir=a.cache_dir, grid_size=a.grid_size,
+                      grid_episodes=a.grid_episodes, grid_seeds=a.grid_seeds, overrides=a.overrides, tag=a.tag,
+                      deadline_s=a.deadline_s, order=a.order,
+                      command_line="python -m asabench.bench " + shlex.join(list(argv if argv is not None else sys.argv[1:])))
+    except ConfigError as e:  # bad input, found before any row ran
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -163,8 +163,10 @@ def attack(
 ):
     """Train a fresh attacker against frozen protagonist(s); only the adversary learns."""
     from asabench import config as config_mod
+    from asabench.attacks import check_budgets, get_attack
     from asabench.attacks.learned import train_attackers
 
+    check_budgets(get_attack(attack), eta, kappa)  # bad input first, before the registry is read
     overrides = config_mod.parse_overrides(set_)
     reg = registry_for(results, must_exist=True)
     setup_jax()

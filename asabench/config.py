@@ -174,7 +174,10 @@ def with_options(overrides: dict[str, Any], **options: Any) -> dict[str, Any]:
         if value is None:
             continue
         if key in out and _coerce(key, out[key]) != _coerce(key, value):
-            raise ConfigError(f"--{key.replace('_', '-')} {value} and --set {key}={out[key]} disagree; give one of them")
+            flag = {"num_timesteps": "steps"}.get(key, key).replace("_", "-")
+            raise ConfigError(f"--{flag} {value:g} and --set {key}={out[key]} disagree; give one of them"
+                              if isinstance(value, float) else
+                              f"--{flag} {value} and --set {key}={out[key]} disagree; give one of them")
         out[key] = value
     return out
 
@@ -236,7 +239,21 @@ def resolve(overrides: Mapping[str, Any] | None = None, file: str | Path | None 
     values.update(layered)
     cfg = TrainConfig(**{k: _coerce(k, v) for k, v in values.items()})
     validate(cfg)
+    require_budgets(cfg)
     return cfg
+
+
+def require_budgets(cfg: TrainConfig) -> None:
+    """A new run of a perturbing method needs its budgets: at zero the adversary is a no-op and the
+    run would be plain PPO under another label. (Not part of `validate`, so that runs stored before
+    this check still load.)"""
+    from asabench import methods
+
+    method = methods.get_method(cfg.method)
+    if method.perturbs_action and cfg.eta <= 0:
+        raise ConfigError(f"method '{cfg.method}' perturbs actions, so it needs a positive budget eta (e.g. --eta 0.05)")
+    if method.perturbs_observation and cfg.kappa <= 0:
+        raise ConfigError(f"method '{cfg.method}' perturbs observations, so it needs a positive budget kappa (e.g. --kappa 0.05)")
 
 
 def from_dict(d: Mapping[str, Any]) -> TrainConfig:
@@ -265,11 +282,6 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"method '{cfg.method}' does not perturb actions, so eta must be 0 (got {cfg.eta})")
     if cfg.kappa > 0 and not method.perturbs_observation:
         raise ConfigError(f"method '{cfg.method}' does not perturb observations, so kappa must be 0 (got {cfg.kappa})")
-    # A zero budget makes the adversary a no-op: the run would be plain PPO under another label.
-    if method.perturbs_action and cfg.eta <= 0:
-        raise ConfigError(f"method '{cfg.method}' perturbs actions, so it needs a positive budget eta (e.g. --eta 0.05)")
-    if method.perturbs_observation and cfg.kappa <= 0:
-        raise ConfigError(f"method '{cfg.method}' perturbs observations, so it needs a positive budget kappa (e.g. --kappa 0.05)")
     positive = ("num_timesteps", "episode_length", "action_repeat", "num_envs", "batch_size",
                 "unroll_length", "num_minibatches", "num_updates_per_batch", "num_eval_envs",
                 "checkpoint_every", "protagonist_phase")

@@ -149,7 +149,7 @@ def require_completed(run: dict, role: str = "run") -> None:
     be stored under the same evaluation identity as the final policy and outlive it."""
     if run["status"] != "completed":
         raise AttackError(f"{role} {run['run_id']} is {run['status']}, not completed; finish it first "
-                          f"(asabench train --resume, or asabench attack --resume for an attacker)")
+                          f"(asabench train --resume; for an attacker, rerun asabench attack)")
 
 
 def resolve_cell(registry, cell: EvalCell) -> EvalCell:

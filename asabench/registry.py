@@ -707,14 +707,18 @@ class Registry:
         """The run's row as a dict, with 'config' and 'packages' parsed from JSON.
 
         ``run_id`` may be a unique prefix of a stored id (matched case-insensitively
-        if no exact match), among the runs of ``kind`` if given: attackers share their
-        victim's ``<task>-<method>`` prefix.  Raises :class:`RunNotFoundError` otherwise.
+        if no exact match), among the runs of ``kind`` if given (attackers share their
+        victim's ``<task>-<method>`` prefix) and among all runs if none of ``kind``
+        matches.  Raises :class:`RunNotFoundError` otherwise.
         """
         with self._connect() as conn:
             row = conn.execute("SELECT * FROM runs WHERE run_id = ?", (run_id,)).fetchone()
             if row is not None:
                 return self._run_dict(row)
             rows = self._prefix_matches(conn, run_id, kind)
+            if kind is not None and not rows:
+                # none of that kind: match every kind, so that the caller can say what the prefix names
+                rows = self._prefix_matches(conn, run_id)
             if len(rows) == 1 and run_id:
                 return self._run_dict(conn.execute("SELECT * FROM runs WHERE run_id = ?", (rows[0],)).fetchone())
             raise self._not_found(conn, run_id, rows if run_id else ())
@@ -737,7 +741,7 @@ class Registry:
             return [self.get_run(run_id, kind)["run_id"]]
         except RunNotFoundError:
             with self._connect() as conn:
-                rows = self._prefix_matches(conn, run_id, kind)
+                rows = self._prefix_matches(conn, run_id, kind) or self._prefix_matches(conn, run_id)
             if run_id and rows and len({group_of(r) for r in rows}) == 1:
                 return rows
             raise

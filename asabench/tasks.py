@@ -58,7 +58,7 @@ def load_env(name: str, impl: str = "jax"):
         if importlib.util.find_spec("warp") is None or jax.default_backend() != "gpu":
             raise ConfigError(f"impl='warp' needs warp-lang installed and a GPU (this machine: warp-lang "
                               f"{'missing' if importlib.util.find_spec('warp') is None else 'present'}, JAX backend "
-                              f"{jax.default_backend()}); use --set impl=jax")
+                              f"{jax.default_backend()}); train with impl=jax (--set impl=jax)")
     return dm_control_suite.load(name, config_overrides={"impl": impl})
 
 

@@ -58,6 +58,10 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["train", "--set", "matmul_precision=fast"], "not one of highest, high, default, float32"),
     (["train", "--time-limit", "0"], "--time-limit must be positive"),
     (["train", "--env", "CartpoleBalance", "--set", "impl=warp", "--no-progress"], "impl='warp' needs warp-lang installed and a GPU"),
+    (["train", "--method", "nr", "--steps", "1e6", "--set", "num_timesteps=2e6", "--eta", "0.1"],
+     "--steps 1e+06 and --set num_timesteps=2e6 disagree"),
+    (["attack", "--victim", "x", "--attack", "hybrid", "--eta", "0.1", "--kappa", "0"],
+     "learned attack 'hybrid' needs a positive kappa"),
     (["bench", "--tasks", "Nope", "--parts", "floor"], "unknown task 'Nope'"),
     (["bench", "--methods", "bogus", "--parts", "ours"], "unknown method 'bogus'"),
     (["bench", "--scale", "huge"], "unknown scale 'huge'; valid: paper, cpu"),
@@ -69,7 +73,7 @@ def test_bad_input_is_one_clear_line(args, expect, tmp_path):
     where = tmp_path / ("empty" if args[0] == "report" else "reg")
     extra = {"show": ["--results", str(where)], "eval": ["--results", str(where)], "report": ["--results", str(where)],
              "ls": ["--results", str(where)], "bench": ["--out", str(tmp_path / "bench")],
-             "train": ["--results", str(where)]}.get(args[0], [])
+             "train": ["--results", str(where)], "attack": ["--results", str(where)]}.get(args[0], [])
     result = runner.invoke(app, args + extra, env={"COLUMNS": "300"})
     assert result.exit_code == 2, result.output
     text = " ".join(result.output.split())
@@ -238,3 +242,12 @@ def test_show_lists_who_trained_which_steps_and_the_last_diagnostics(tmp_path):
     assert "trained from step 0: code v1, gpu:NVIDIA H100 x1" in text
     assert "trained from step 40: code v2, gpu:NVIDIA H200 x1" in text
     assert "adversary/entropy 1.25" in text
+
+
+def test_runs_stored_before_the_budget_check_still_load():
+    from asabench import config
+
+    old = config.from_dict({**config.TrainConfig().to_dict(), "method": "nr", "eta": 0.0})  # as stored by 0.1.0
+    assert old.method == "nr" and old.eta == 0.0
+    with pytest.raises(config.ConfigError, match="positive budget eta"):
+        config.resolve({"method": "nr"})  # a new run of it is refused

@@ -453,3 +453,6 @@ def test_a_prefix_resolves_among_the_runs_of_one_kind(tmp_path):
     assert r.get_run("t-nr-a", kind="train")["run_id"] == "t-nr-aaaa-s0"
     assert r.resolve_group("t-nr", kind="attack") == ["t-nr-a025bbbb-s0"]
     assert r.get_run("t-nr-a025bbbb-s0", kind="train")["kind"] == "attack"  # an exact id is never filtered
+    # none of the kind: the other kind's match comes back, for the caller to say what it is
+    assert r.get_run("t-nr-a0", kind="train")["kind"] == "attack"
+    assert r.resolve_group("t-nr-aa", kind="attack") == ["t-nr-aaaa-s0"]

@@ -76,3 +76,8 @@ def check_budgets(attack: AttackKind, eta: float, kappa: float) -> None:
         raise AttackError(f"attack '{attack.name}' perturbs observations only, so eta must be 0 (got {eta:g})")
     if attack.target == "action" and kappa > 0:
         raise AttackError(f"attack '{attack.name}' perturbs actions only, so kappa must be 0 (got {kappa:g})")
+    if attack.family == "learned":  # an attacker trained at a zero budget learns nothing
+        for label, v, used in (("eta", eta, attack.target in ("action", "hybrid")),
+                               ("kappa", kappa, attack.target in ("obs", "hybrid"))):
+            if used and v <= 0:
+                raise AttackError(f"learned attack '{attack.name}' needs a positive {label} (got {v:g})")
