@@ -672,6 +672,26 @@ class Registry:
         self._update_run(run_id, {"status": "completed", "heartbeat": now, "updated": now,
                                   "steps_done": int(steps_done), "message": None})
 
+    def reset_run(self, run_id: str, message: str) -> bool:
+        """Forget what a run trained: status 'failed' with ``message``, steps_done 0, its segments,
+        curves and evaluations (as protagonist or attacker) deleted, so that its next claim trains it
+        from scratch. For an attacker whose victim was retrained. A run held by a live process is
+        left alone (returns False)."""
+        now = time.time()
+        host = socket.gethostname()
+        with self._write() as conn:
+            row = conn.execute("SELECT * FROM runs WHERE run_id = ?", (run_id,)).fetchone()
+            if row is None:
+                raise RunNotFoundError(f"no run '{_one_line(run_id)}' in registry {self.root}")
+            if row["status"] == "running" and not self._is_stale(row, now, host):
+                return False
+            conn.execute("UPDATE runs SET status = 'failed', steps_done = 0, message = ?, updated = ? WHERE run_id = ?",
+                         (str(message), now, run_id))
+            for table in ("run_segments", "curves"):
+                conn.execute(f"DELETE FROM {table} WHERE run_id = ?", (run_id,))
+            conn.execute("DELETE FROM evaluations WHERE run_id = ? OR attacker = ?", (run_id, run_id))
+        return True
+
     def fail_run(self, run_id: str, message: str) -> None:
         """Mark the run failed with a message (e.g. the exception's one-line summary).
 

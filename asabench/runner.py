@@ -135,6 +135,15 @@ def _claim(registry: Registry, cfg: TrainConfig, seed: int, run_id: str, victims
         parent=(victims or {}).get(int(seed)), force=force)
 
 
+def _reset_attackers_of(registry: Registry, victim: str) -> None:
+    """A retrained protagonist is a new policy: attackers trained against the old one keep their
+    ids (an attacker's config names its victim's config, not its weights), so they are reset to
+    train again from scratch, and every evaluation that used them goes."""
+    for attacker in registry.find_runs(kind="attack", parent=victim):
+        if registry.reset_run(attacker["run_id"], f"its victim {victim} was retrained; this attacker trains again"):
+            shutil.rmtree(registry.run_dir(attacker["run_id"]) / "checkpoints", ignore_errors=True)
+
+
 def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, force: bool,
                 victims: dict[int, str] | None = None) -> list[SeedRun]:
     runs: list[SeedRun] = []
@@ -149,6 +158,8 @@ def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, fo
         run_dir = registry.run_dir(run_id)
         if claim == "new" and force and (run_dir / "checkpoints").exists():
             shutil.rmtree(run_dir / "checkpoints")
+        if claim == "new" and force and not victims:
+            _reset_attackers_of(registry, run_id)
         if claim == "resume" and not resume and checkpoint.latest(run_dir) is not None:
             registry.fail_run(run_id, "stopped; waiting for --resume")
             for r in runs:

@@ -260,3 +260,36 @@ def test_behaviour_log_probs_are_what_the_loss_recomputes(method):
     cfg = tiny_config(method=method, eta=0.1, kappa=0.1, num_minibatches=1, num_updates_per_batch=1)
     _, _, metrics = _run(cfg, [0], 1)
     assert abs(float(np.asarray(metrics[0]["protagonist/approx_kl"]).mean())) > 1e-4
+
+
+def test_retraining_a_victim_resets_its_attackers_and_their_evaluations(tmp_path):
+    """An attacker's id names its victim's config, not its weights: after `train --force` it would
+    otherwise be reused against a policy it never saw."""
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path)
+    cfg = tiny_config()
+    (victim,) = [r.run_id for r in runner.claim_seeds(reg, cfg, [0], resume=False, force=False)]
+    reg.complete_run(victim, 100)
+    other = "other-victim-s0"
+    for rid, kind, parent in ((f"{victim}-atk", "attack", victim), (other, "train", None)):
+        reg.claim_run(rid, kind=kind, task=cfg.env, method="asa", eta=0.1, kappa=0.1, seed=0, config={},
+                      code_version=None, packages=None, device=None, num_timesteps=100, parent=parent)
+        reg.complete_run(rid, 100)
+    attacker = f"{victim}-atk"
+    (reg.run_dir(attacker) / "checkpoints" / "00000001").mkdir(parents=True)
+    spec = dict(attack="hybrid", eta=0.1, kappa=0.1, mass_scale=1.0, damping_scale=1.0, episodes=2,
+                deterministic=True, backend="mjx")
+    reg.put_evaluation({**spec, "run_id": victim, "attacker": attacker, "returns": [1.0, 2.0]})
+    reg.put_evaluation({**spec, "run_id": other, "attacker": attacker, "returns": [3.0, 4.0]})  # a transfer attack
+    reg.put_evaluation({**spec, "run_id": other, "attacker": None, "attack": "random-hybrid", "returns": [5.0, 6.0]})
+
+    runner.claim_seeds(reg, cfg, [0], resume=False, force=False)  # a plain re-claim of a completed run
+    assert reg.get_run(attacker)["status"] == "completed" and len(reg.find_evaluations()) == 3
+
+    runner.claim_seeds(reg, cfg, [0], resume=False, force=True)
+    run = reg.get_run(attacker)
+    assert run["status"] == "failed" and run["steps_done"] == 0 and "was retrained" in run["message"]
+    assert not (reg.run_dir(attacker) / "checkpoints").exists()
+    assert [e["attack"] for e in reg.find_evaluations()] == ["random-hybrid"]
+    assert reg.get_run(other)["status"] == "completed"
