@@ -168,14 +168,22 @@ def latest(run_dir: Path) -> Path | None:
     return found[-1] if found else None
 
 
+DESCRIPTION_KEYS = ("config", "obs_size", "action_size")
+"""What loading a policy reads from a description.json."""
+
+
 def read_description(path: Path) -> dict:
     f = Path(path) / DESCRIPTION
     try:
-        return json.loads(f.read_text())
+        desc = json.loads(f.read_text())
     except FileNotFoundError:
         raise CheckpointError(f"no checkpoint description at {f}") from None
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise CheckpointError(f"checkpoint description {f} is corrupt (not JSON)") from None
+    missing = [k for k in DESCRIPTION_KEYS if not isinstance(desc, dict) or k not in desc]
+    if missing:
+        raise CheckpointError(f"checkpoint description {f} is incomplete: it lacks {', '.join(missing)}")
+    return desc
 
 
 def restore_state(path: Path, template):

@@ -293,3 +293,12 @@ def test_retraining_a_victim_resets_its_attackers_and_their_evaluations(tmp_path
     assert not (reg.run_dir(attacker) / "checkpoints").exists()
     assert [e["attack"] for e in reg.find_evaluations()] == ["random-hybrid"]
     assert reg.get_run(other)["status"] == "completed"
+
+
+def test_a_description_without_what_loading_needs_is_a_checkpoint_error(tmp_path):
+    (tmp_path / checkpoint.DESCRIPTION).write_text('{"obs_size": 3}')
+    with pytest.raises(checkpoint.CheckpointError, match="lacks config, action_size"):
+        checkpoint.read_description(tmp_path)
+    (tmp_path / checkpoint.DESCRIPTION).write_text("[1, 2]")
+    with pytest.raises(checkpoint.CheckpointError, match="lacks config, obs_size, action_size"):
+        checkpoint.read_description(tmp_path)
