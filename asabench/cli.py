@@ -533,6 +533,8 @@ def sweep(
     spec = suites.load_suite(suite)
     if only is not None and only not in suites.STAGES:
         raise suites.SuiteError(f"unknown stage '{only}'; valid stages: {', '.join(suites.STAGES)}")
+    if time_limit is not None and time_limit <= 0:
+        raise suites.SuiteError(f"--time-limit must be positive minutes (got {time_limit:g})")
     reg = registry_for(results)
     setup_jax()
     suites.sweep(spec, reg, dry_run=dry_run, only=only, progress=progress, launcher=launcher,

@@ -57,6 +57,7 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["train", "--set", "clipping_epsilon=-1"], "clipping_epsilon must be in (0, 1]"),
     (["train", "--set", "matmul_precision=fast"], "not one of highest, high, default, float32"),
     (["train", "--time-limit", "0"], "--time-limit must be positive"),
+    (["sweep", "suites/smoke.toml", "--time-limit", "-1"], "--time-limit must be positive"),
     (["train", "--env", "CartpoleBalance", "--set", "impl=warp", "--no-progress"], "impl='warp' needs warp-lang installed and a GPU"),
     (["train", "--method", "nr", "--steps", "1e6", "--set", "num_timesteps=2e6", "--eta", "0.1"],
      "--steps 1e+06 and --set num_timesteps=2e6 disagree"),
