@@ -203,7 +203,6 @@ def eval_cmd(
     force: bool = typer.Option(False, help="Re-evaluate even if the registry has this cell."),
 ):
     """Evaluate protagonist run(s) under one attack; the rows go into the registry."""
-    import numpy as np
 
     from asabench import grids
     from asabench.attacks import AttackError, get_attack
@@ -215,8 +214,9 @@ def eval_cmd(
     reg = registry_for(results, must_exist=True)
     setup_jax()
     cells = []
+    named = None if attacker is None else reg.get_run(attacker, kind="attack")["run_id"]
     for run_id in dict.fromkeys(rid for r in run for rid in reg.resolve_group(r, kind="train")):
-        who = attacker
+        who = named
         if kind.family == "learned" and who is None:
             who = grids.find_attacker(reg, run_id, kind.name, eta, kappa)
             if who is None:
@@ -233,10 +233,9 @@ def eval_cmd(
         ids = evaluate_cells(reg, cells, force=force, log=console.print)
     for cell, eval_id in zip(cells, ids):
         row = reg.get_evaluation(eval_id)
-        r = np.asarray(row["returns"] if "returns" in row else __import__("json").loads(row["returns_json"]))
         dynamics = "" if (mass_scale, damping_scale) == (1.0, 1.0) else f" mass={mass_scale:g} damping={damping_scale:g}"
         console.print(f"{cell.run_id}  {kind.name} eta={eta:g} kappa={kappa:g}{dynamics}: "
-                      f"[bold]{row['mean']:.1f} ± {row['std']:.1f}[/bold] over {len(r)} episodes ({backend})"
+                      f"[bold]{row['mean']:.1f} ± {row['std']:.1f}[/bold] over {len(row['returns'])} episodes ({backend})"
                       + (" [dim](stored earlier; --force recomputes)[/dim]" if cell in stored else ""))
 
 
