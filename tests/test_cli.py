@@ -84,7 +84,8 @@ def test_bad_input_is_one_clear_line(args, expect, tmp_path):
 
 
 @pytest.mark.parametrize("args", [["ls"], ["ls", "--evals"], ["show", "x"], ["eval", "--run", "x"],
-                                  ["attack", "--victim", "x", "--attack", "hybrid", "--eta", "0.1", "--kappa", "0.1"], ["cross-evaluate", "--method", "ppo"], ["report"]])
+                                  ["attack", "--victim", "x", "--attack", "hybrid", "--eta", "0.1", "--kappa", "0.1"],
+                                  ["cross-evaluate", "--method", "ppo"], ["report"]])
 def test_commands_that_read_the_registry_do_not_create_one_at_a_mistyped_path(args, tmp_path):
     typo = tmp_path / "reslts"
     result = runner.invoke(app, args + ["--results", str(typo)], env={"COLUMNS": "300"})
