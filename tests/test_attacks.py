@@ -121,3 +121,40 @@ def test_grid_is_idempotent_and_scales_change_dynamics(registry):
     assert clean["returns"] != heavy["returns"]  # a doubled mass changes the episode
     with pytest.raises(AttackError, match="attacker"):
         evaluation.evaluate_cells(registry, [evaluation.EvalCell(run_id, "hybrid", 0.1, 0.1)], log=lambda *_: None)
+
+
+class _StubPolicies:
+    """PolicyCache stand-in: each run id -> (config, policy, description), nothing loaded from disk."""
+
+    def __init__(self, runs):
+        self.runs = runs
+
+    def get(self, run_id):
+        return self.runs[run_id]
+
+
+def _stored(env, method, eta, kappa, d_s=D_S, d_a=D_A):
+    from conftest import tiny_config
+
+    cfg = tiny_config(env=env, method=method, eta=eta, kappa=kappa)
+    player = {"params": {}, "stats": init_stats(d_s)}
+    return cfg, {"protagonist": player, "adversary": player}, {"obs_size": d_s, "action_size": d_a}
+
+
+def test_an_adversary_is_used_only_where_it_can_attack():
+    """A co-trained adversary only at the budgets its method perturbs; a learned attacker only on its own task."""
+    prot_net = Protagonist(D_S, D_A, (16,), (16,))
+    runs = {"nr-run": _stored("CartpoleBalance", "nr", 0.1, 0.0), "asa-run": _stored("CartpoleBalance", "asa", 0.1, 0.1),
+            "pend-atk": _stored("PendulumSwingup", "asa", 0.1, 0.1, d_s=3)}
+    policies = _StubPolicies(runs)
+    cfg = runs["nr-run"][0]
+
+    def adversary(cell):
+        return evaluation._adversary_for(cell, cfg, policies, D_S, D_A, prot_net)[0]
+
+    assert adversary(evaluation.EvalCell("nr-run", "co-trained", 0.2, 0.0)).kind == "action"
+    with pytest.raises(AttackError, match=r"cannot use kappa=0.1; it perturbs actions \(eta\) only"):
+        adversary(evaluation.EvalCell("nr-run", "co-trained", 0.2, 0.1))
+    assert adversary(evaluation.EvalCell("nr-run", "hybrid", 0.1, 0.1, "asa-run")).kind == "two_head"
+    with pytest.raises(AttackError, match="trained on PendulumSwingup, but run nr-run is CartpoleBalance"):
+        adversary(evaluation.EvalCell("nr-run", "hybrid", 0.1, 0.1, "pend-atk"))
