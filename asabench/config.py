@@ -175,9 +175,8 @@ def with_options(overrides: dict[str, Any], **options: Any) -> dict[str, Any]:
             continue
         if key in out and _coerce(key, out[key]) != _coerce(key, value):
             flag = {"num_timesteps": "steps"}.get(key, key).replace("_", "-")
-            raise ConfigError(f"--{flag} {value:g} and --set {key}={out[key]} disagree; give one of them"
-                              if isinstance(value, float) else
-                              f"--{flag} {value} and --set {key}={out[key]} disagree; give one of them")
+            shown = f"{value:g}" if isinstance(value, float) else value
+            raise ConfigError(f"--{flag} {shown} and --set {key}={out[key]} disagree; give one of them")
         out[key] = value
     return out
 

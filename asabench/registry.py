@@ -597,7 +597,7 @@ class Registry:
             else:
                 outcome = "resume"
             # Evaluations are of a finished policy; the one about to be (re)trained replaces it.
-            conn.execute("DELETE FROM evaluations WHERE run_id = ? OR attacker = ?", (run_id, run_id))
+            self._drop_evaluations(conn, run_id)
             sets = ", ".join(f"{k} = ?" for k in fields)
             conn.execute(f"UPDATE runs SET {sets} WHERE run_id = ?", (*fields.values(), run_id))
             self._add_segment(conn, run_id, int(row["steps_done"] or 0) if outcome == "resume" else 0, fields)
@@ -689,8 +689,13 @@ class Registry:
                          (str(message), now, run_id))
             for table in ("run_segments", "curves"):
                 conn.execute(f"DELETE FROM {table} WHERE run_id = ?", (run_id,))
-            conn.execute("DELETE FROM evaluations WHERE run_id = ? OR attacker = ?", (run_id, run_id))
+            self._drop_evaluations(conn, run_id)
         return True
+
+    @staticmethod
+    def _drop_evaluations(conn: sqlite3.Connection, run_id: str) -> None:
+        """Every evaluation of the run's policy: as the protagonist evaluated, or as the attacker."""
+        conn.execute("DELETE FROM evaluations WHERE run_id = ? OR attacker = ?", (run_id, run_id))
 
     def fail_run(self, run_id: str, message: str) -> None:
         """Mark the run failed with a message (e.g. the exception's one-line summary).

@@ -55,10 +55,11 @@ def load_env(name: str, impl: str = "jax"):
         import jax
 
         # Without this, MuJoCo Warp fails deep inside model loading with pages of warp logs.
-        if importlib.util.find_spec("warp") is None or jax.default_backend() != "gpu":
+        has_warp = importlib.util.find_spec("warp") is not None
+        if not has_warp or jax.default_backend() != "gpu":
             raise ConfigError(f"impl='warp' needs warp-lang installed and a GPU (this machine: warp-lang "
-                              f"{'missing' if importlib.util.find_spec('warp') is None else 'present'}, JAX backend "
-                              f"{jax.default_backend()}); train with impl=jax (--set impl=jax)")
+                              f"{'present' if has_warp else 'missing'}, JAX backend {jax.default_backend()}); "
+                              "train with impl=jax (--set impl=jax)")
     return dm_control_suite.load(name, config_overrides={"impl": impl})
 
 
