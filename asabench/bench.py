@@ -276,7 +276,8 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
     bad = [p for p in wanted if p not in ALL_PARTS]
     if bad:
         raise ConfigError(f"unknown parts {bad}; valid: {', '.join(ALL_PARTS)}")
-    if not tasks or any(int(k) <= 0 for k in seeds_list):
+    seeds_list = [int(k) for k in seeds_list]
+    if not tasks or any(k <= 0 for k in seeds_list):
         raise ConfigError(f"bench needs at least one task and positive seed counts (got tasks {list(tasks)}, "
                           f"seeds {list(seeds_list)})")
     if not include_brax and "brax" in wanted:
@@ -288,7 +289,6 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
     if order not in ("priority", "task"):
         raise ConfigError(f"unknown order '{order}'; valid: priority, task")
     eff = dict(EFFORT[scale], **(effort or {}))
-    seeds_list = [int(k) for k in seeds_list]
     methods = list(methods)
     with compilation_cache(cache_dir) as cache_path:
         return _run_bench(tasks, methods, scale, Path(out_dir), seeds_list, wanted, log, seeds_methods,
