@@ -333,9 +333,9 @@ def ls(
     task: Optional[str] = typer.Option(None, help="Only this task."),
     method: Optional[str] = typer.Option(None, help="Only this method (an attacker run: the method whose adversary it uses)."),
     kind: Optional[str] = typer.Option(None, help="train or attack."),
-    status: Optional[str] = typer.Option(None, help="running, completed or failed."),
+    status: Optional[str] = typer.Option(None, help="running, completed or failed; or stale (a running row whose process is gone) or paused."),
     evals: bool = typer.Option(False, "--evals", help="List evaluations instead of runs."),
-    limit: int = typer.Option(50, help="Rows to show (the newest)."),
+    limit: int = typer.Option(50, help="Rows to show: the newest, listed oldest first."),
     results: Optional[Path] = typer.Option(None, help=RESULTS_HELP),
 ):
     """List runs (or evaluations) in the registry."""
@@ -344,13 +344,13 @@ def ls(
 
     from asabench.config import ConfigError
     from asabench.methods import get_method
-    from asabench.registry import RUN_KINDS, RUN_STATUSES, RegistryError
+    from asabench.registry import RUN_KINDS, RUN_STATUSES, SHOWN_STATUSES, RegistryError
 
     if limit <= 0:
         raise ConfigError(f"--limit must be a positive number of rows (got {limit})")
 
     # A filter value nothing could match is a typo, not an empty result.
-    for label, value, valid in (("--kind", kind, RUN_KINDS), ("--status", status, RUN_STATUSES)):
+    for label, value, valid in (("--kind", kind, RUN_KINDS), ("--status", status, RUN_STATUSES + SHOWN_STATUSES)):
         if value is not None and value not in valid:
             raise RegistryError(f"unknown {label} '{value}'; valid: {', '.join(valid)}")
     if method is not None:
@@ -375,22 +375,35 @@ def ls(
                   "episodes": str(r["episodes"]),
                   "mean ± std": f"{r['mean']:.1f} ± {r['std']:.1f}", "backend": r["backend"]} for r in rows[-limit:]]
     else:
-        rows = reg.find_runs(kind=kind, task=task, method=method, status=status)
+        stored = {"stale": "running", "paused": "failed"}.get(status, status)
+        rows = reg.find_runs(kind=kind, task=task, method=method, status=stored)
+        for r in rows:
+            r["shown"] = reg.shown_status(r)
+        if status is not None:  # as shown: 'running' leaves out the stale, 'failed' the paused
+            rows = [r for r in rows if r["shown"] == status]
         cols = ("run id", "kind", "task", "method", "eta", "kappa", "seed", "status", "steps", "parent") if wide else \
             ("run id", "kind", "method", "eta/kappa", "status", "done")
         title = f"runs in {reg.root} ({len(rows)})"
         cells = [{"run id": r["run_id"], "kind": r["kind"], "task": r["task"], "method": r["method"],
                   "eta": f"{r['eta']:g}", "kappa": f"{r['kappa']:g}", "eta/kappa": f"{r['eta']:g}/{r['kappa']:g}",
-                  "seed": str(r["seed"]), "status": r["status"],
+                  "seed": str(r["seed"]), "status": r["shown"],
                   "steps": f"{r['steps_done'] or 0:,}/{r['num_timesteps'] or 0:,}",
                   "done": f"{100 * (r['steps_done'] or 0) / max(r['num_timesteps'] or 1, 1):.0f}%",
                   "parent": r["parent"] or ""} for r in rows[-limit:]]
-    table = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1, 0, 0), show_edge=False)
+    caption = f"the newest {limit} of {len(rows)}, oldest first; --limit {len(rows)} shows all" if len(rows) > limit else None
+    table = Table(title=title, caption=caption, box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1, 0, 0),
+                  show_edge=False)
     for i, col in enumerate(cols):  # the id column is as wide as its longest id: the others shrink first
         table.add_column(col, no_wrap=True, min_width=max([len(c[col]) for c in cells] + [len(col)]) if i == 0 else None)
     for cell in cells:
         table.add_row(*[cell[c] for c in cols])
     (console if console.is_terminal else Console(width=width)).print(table)
+
+
+def _utc(unix_s: float) -> str:
+    import datetime
+
+    return datetime.datetime.fromtimestamp(float(unix_s), datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
 def _show_group(reg, ids: list[str]) -> None:
@@ -405,7 +418,7 @@ def _show_group(reg, ids: list[str]) -> None:
     for run_id in ids:
         r = reg.get_run(run_id)
         curve = reg.get_curve(run_id, "eval")
-        table.add_row(run_id, r["kind"], r["status"], f"{r['steps_done'] or 0:,}/{r['num_timesteps'] or 0:,}",
+        table.add_row(run_id, r["kind"], reg.shown_status(r), f"{r['steps_done'] or 0:,}/{r['num_timesteps'] or 0:,}",
                       f"{curve[-1][1]:.1f}" if curve else "-", str(len(reg.find_evaluations(run_id=run_id))))
     (console if console.is_terminal else Console(width=200)).print(table)  # piped: ids whole, as in ls
     console.print(f"config: [bold]asabench show {ids[0]}[/bold] (the seeds share it but for the seed)")
@@ -431,7 +444,15 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
         return _show_group(reg, ids)
     run = reg.get_run(ids[0])
     cfg = run.pop("config")
-    console.print_json(json.dumps({k: v for k, v in run.items()}, default=str))
+    shown = reg.shown_status(run)
+    for key in ("created", "updated", "heartbeat"):  # Unix seconds, for a person to read
+        if run.get(key) is not None:
+            run[key] = _utc(run[key])
+    console.print_json(json.dumps(run, default=str))
+    if shown in ("stale", "paused"):  # what to do next; a failed run's message already says why
+        why = "its process is gone" if shown == "stale" else "it was stopped"
+        console.print(f"[bold]{shown}[/bold]: {why}; rerun the command that trained it with --resume to carry on "
+                      "from its last checkpoint, or --force to start again")
     console.print("[bold]config[/bold]")
     console.print_json(json.dumps(cfg))
     for seg in reg.segments(run["run_id"]):  # who trained which steps, when the run was resumed elsewhere

@@ -72,6 +72,8 @@ FLOAT_TOL = 1e-9
 
 RUN_KINDS = ("train", "attack")
 RUN_STATUSES = ("running", "completed", "failed")
+# What `ls` and `show` print in place of a stored status (Registry.shown_status).
+SHOWN_STATUSES = ("stale", "paused")
 # A resumable stop is stored as 'failed' with one of the runner's messages, which begin with these
 # words ("paused at a checkpoint; ...", "stopped; waiting for --resume", "not started: ...").
 PAUSED_MESSAGE_PREFIXES = ("paused", "stopped", "not started")
@@ -643,7 +645,14 @@ class Registry:
             conn.execute("DELETE FROM run_segments WHERE run_id = ? AND rowid < ? AND from_step >= ?",
                          (run_id, last["rowid"], int(from_step)))
 
-    def _is_stale(self, row: sqlite3.Row, now: float, host: str) -> bool:
+    def shown_status(self, run: dict) -> str:
+        """The status a person should read: 'stale' for a 'running' row whose process is gone (its
+        next claim resumes it), 'paused' for a run stopped on purpose, else the stored status."""
+        if run["status"] == "running" and self._is_stale(run, time.time(), socket.gethostname()):
+            return "stale"
+        return "paused" if is_paused(run["status"], run.get("message")) else run["status"]
+
+    def _is_stale(self, row: sqlite3.Row | dict, now: float, host: str) -> bool:
         if row["host"] == host and not _pid_alive(row["pid"]):
             return True
         heartbeat = row["heartbeat"]

@@ -45,7 +45,7 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["eval", "--run", "x", "--attack", "fgsm"], "unknown attack 'fgsm'"),
     (["sweep", "suites/none.toml"], "suite file 'suites/none.toml' does not exist"),
     (["report"], "no registry at"),
-    (["ls", "--status", "done"], "unknown --status 'done'; valid: running, completed, failed"),
+    (["ls", "--status", "done"], "unknown --status 'done'; valid: running, completed, failed, stale, paused"),
     (["ls", "--kind", "attacker"], "unknown --kind 'attacker'; valid: train, attack"),
     (["ls", "--method", "asappo"], "unknown method 'asappo'"),
     (["ls", "--task", "NoSuchTask"], "unknown task 'NoSuchTask'"),
@@ -109,6 +109,34 @@ def test_show_takes_the_prefix_one_configs_seeds_share(tmp_path):
     result = runner.invoke(app, ["show", "t-asa", "--results", str(tmp_path)], env={"COLUMNS": "300"})
     text = " ".join(result.output.split())
     assert result.exit_code == 2 and "'t-asa' is ambiguous" in text and "2 runs of 2 configs" in text, text
+
+
+def test_a_killed_run_reads_stale_and_times_read_as_dates(tmp_path):
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path)
+    for seed in (0, 1):
+        reg.claim_run(f"t-ppo-aaaa-s{seed}", kind="train", task="T", method="ppo", eta=0.0, kappa=0.0, seed=seed,
+                      config={}, code_version=None, packages=None, device=None, num_timesteps=100)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid of this host that no longer runs: the process that held s1 was killed
+    import sqlite3
+
+    with sqlite3.connect(tmp_path / "registry.sqlite") as conn:
+        conn.execute("UPDATE runs SET pid = ? WHERE run_id = 't-ppo-aaaa-s1'", (dead.pid,))
+    args = ["--results", str(tmp_path)]
+    result = runner.invoke(app, ["ls", "--status", "stale"] + args, env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    assert "t-ppo-aaaa-s1" in result.output and "stale" in result.output and "t-ppo-aaaa-s0" not in result.output
+    result = runner.invoke(app, ["ls", "--status", "running"] + args, env={"COLUMNS": "300"})
+    assert "t-ppo-aaaa-s0" in result.output and "t-ppo-aaaa-s1" not in result.output
+    result = runner.invoke(app, ["show", "t-ppo-aaaa-s1"] + args, env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    assert "stale: its process is gone; rerun the command that trained it with --resume" in " ".join(result.output.split())
+    assert " UTC" in result.output and time.strftime("%Y-", time.gmtime()) in result.output
+    result = runner.invoke(app, ["ls", "--limit", "1"] + args, env={"COLUMNS": "300"})
+    text = " ".join(result.output.split())
+    assert "the newest 1 of 2, oldest first; --limit 2 shows all" in text and "t-ppo-aaaa-s0" not in text, text
 
 
 def test_ls_keeps_run_ids_whole_on_a_narrow_terminal(tmp_path):
