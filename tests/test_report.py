@@ -253,6 +253,38 @@ def test_table_budget_override_and_figure_functions_on_raw_frames(built, tmp_pat
     assert [f.empty for f in files] == [False, True]
 
 
+def test_figure8_says_when_a_scale_changes_no_return(built, tmp_path):
+    from asabench.report import figures
+
+    root, _, _ = built
+    reg = Registry(root)
+    runs, evals = reg.runs_frame(), reg.evaluations_frame()
+    (fig,) = figures.fig8_model_change(evals, tmp_path, tasks=[PEND], runs=runs)
+    assert not fig.empty and "changed no method's return" not in fig.caption  # the synthetic returns move
+    # A model with nothing to damp: every damping-scaled evaluation returns what the nominal one does.
+    flat = evals.copy()
+    nominal = flat[(flat.mass_scale == 1.0) & (flat.damping_scale == 1.0) & (flat.attack == "none")]
+    for i in flat.index[(flat.damping_scale != 1.0)]:
+        same = nominal[nominal.run_id == flat.at[i, "run_id"]].iloc[0]
+        for col in ("mean", "std", "returns"):
+            flat.at[i, col] = same[col]
+    (fig,) = figures.fig8_model_change(flat, tmp_path, tasks=[PEND], runs=runs)
+    assert "Scaling the damping changed no method's return by 0.1%" in fig.caption
+    assert "mass" not in fig.caption.split("Scaling the")[1]
+
+
+def test_figures_carry_their_provenance():
+    from asabench.report.sources import figure_stamp
+
+    prov = {"devices": ["gpu:NVIDIA H100 80GB HBM3 x1", "gpu:NVIDIA H200 x1"],
+            "code_versions": ["a8e37cf1484a5384c14773fdbe65dc25c443871d", "c027411-dirty"],
+            "generated": "2026-12-15T00:24:28+00:00", "report_code_version": "886cc5247d"}
+    assert figure_stamp(prov, "quick") == ("asabench · suite quick · on NVIDIA H100 80GB HBM3, NVIDIA H200 · "
+                                           "code a8e37cf, c027411-dirty · report 2026-12-15 (code 886cc52)")
+    assert figure_stamp({**prov, "devices": [], "code_versions": []}) == (
+        "asabench · on none recorded · code none recorded · report 2026-12-15 (code 886cc52)")
+
+
 def test_empty_registry(tmp_path):
     from asabench.report import build_report
 

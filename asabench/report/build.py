@@ -16,7 +16,7 @@ from asabench.report import tables as tab
 from asabench.report.common import (MISSING, PAPER_TASKS, CellIndex, budget_for, order_tasks,
                                     resolve_table_budget)
 from asabench.report.render import Doc
-from asabench.report.sources import add_provenance, config_table, provenance
+from asabench.report.sources import add_provenance, config_table, figure_stamp, provenance
 from asabench.report.style import relpath
 
 PROTOCOL_TEXT = (
@@ -152,16 +152,18 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
         stat_files.append(out / name)
 
     # figures
+    prov = provenance(runs, curves, evals, cells.notes, registry_label or reg.db_path, segments)
+    stamp = figure_stamp(prov, suite_name)
     ftasks = tasks or None
-    fig_files = (figs.fig3_learning_curves(curves, out, ftasks, runs) + figs.fig4_heatmaps(cells, out, ftasks, runs)
-                 + figs.fig5_transfer(cells, out, ftasks) + figs.fig6_vulnerability(cells, out, ftasks)
-                 + figs.fig7_hybrid_curves(curves, out, ftasks, runs)
-                 + figs.fig8_model_change(cells, out, ftasks, table_budget=tbud))
+    fig_files = (figs.fig3_learning_curves(curves, out, ftasks, runs, stamp)
+                 + figs.fig4_heatmaps(cells, out, ftasks, runs, stamp)
+                 + figs.fig5_transfer(cells, out, ftasks, stamp=stamp) + figs.fig6_vulnerability(cells, out, ftasks, stamp=stamp)
+                 + figs.fig7_hybrid_curves(curves, out, ftasks, runs, stamp)
+                 + figs.fig8_model_change(cells, out, ftasks, table_budget=tbud, stamp=stamp))
     empty = [f for f in fig_files if f.empty]
     missing += [f"figure {f.figure}{f' ({f.task})' if f.task else ''}: no data in registry" for f in empty]
-    diag_files = figs.diagnostics_figures(curves, out, ftasks, runs)  # beyond the paper: never "missing"
+    diag_files = figs.diagnostics_figures(curves, out, ftasks, runs, stamp)  # beyond the paper: never "missing"
 
-    prov = provenance(runs, curves, evals, cells.notes, registry_label or reg.db_path, segments)
     doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois,
                  stability_table, missing, runs, evals, segments)
     index_md, index_html = out / "index.md", out / "index.html"

@@ -15,6 +15,7 @@ import matplotlib.colors as mcolors
 import numpy as np
 import pandas as pd
 
+from asabench.methods import METHODS
 from asabench.report.common import (as_cells, fmt_budget, label, max_return, order_tasks, prepare_curves,
                                     resolve_table_budget, unfinished_runs)
 from asabench.report.series import (CROSS_TYPE, PPO_ATTACKS, SAME_TYPE, cross_type_grid, curve_kind,
@@ -23,6 +24,8 @@ from asabench.report.style import (ATTACK_STYLE, FigureFile, empty_panel, fig_na
                                    new_figure, placeholder, save, shades)
 
 PROTOCOL = "median-performing seed, mean ± std over its evaluation episodes"
+# Methods whose adversary learns in its own phases: their curves' steps count both players'.
+LEARNED_ADVERSARY = frozenset(m.name for m in METHODS.values() if m.learned)
 
 
 def _tasks(frame: pd.DataFrame, tasks) -> list[str]:
@@ -61,7 +64,7 @@ def _draw_runs(ax, x, y, color, ls, label):
                         color=color, alpha=0.18, lw=0)
 
 
-def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[FigureFile]:
+def _curves(curves, out_dir, prefix, methods, tasks, runs, title, stamp="") -> list[FigureFile]:
     df = prepare_curves(curves, runs)
     # A paused or failed run's curve ends early; draw it dashed so nobody reads it as final.
     unfinished = unfinished_runs(runs)
@@ -89,7 +92,7 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[Figure
                 dashed |= open_
                 _draw_runs(ax, x, y, color, "--" if open_ else "-",
                            f"{fmt_budget(eta, kappa)} (n={len(y)}{', unfinished' if open_ else ''})")
-            ax.set_xlabel("environment steps")
+            ax.set_xlabel("environment steps (both players')" if method in LEARNED_ADVERSARY else "environment steps")
             ax.set_ylabel("episode return" + (" (clean eval)" if kind == "eval" else " (training, attacked)"))
             ax.yaxis.set_tick_params(labelleft=True)
             ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
@@ -102,26 +105,31 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title) -> list[Figure
                    "75th percentile instead)")
         caption += (f"; {', '.join(train_only)}: no evaluation points, so training-episode returns under the "
                     "training adversary are shown." if train_only else ".")
+        learned = [label(m) for m in methods if m in LEARNED_ADVERSARY and m in kinds]
+        if learned:
+            caption += (f" For {', '.join(learned)} the steps count both players' phases, which alternate: the "
+                        "protagonist learned only in its own (half of the steps, at the default 1:1 schedule).")
         if dashed:
             caption += " Dashed: runs not completed (paused or failed), whose curves stop early."
-        return save(fig, path, prefix, task, caption)
+        return save(fig, path, prefix, task, caption, stamp)
 
     return _per_task(prefix, out_dir, _tasks(df, tasks), draw)
 
 
-def fig3_learning_curves(curves, out_dir, tasks=None, runs=None) -> list[FigureFile]:
+def fig3_learning_curves(curves, out_dir, tasks=None, runs=None, stamp="") -> list[FigureFile]:
     """Figure 3: PPO, NR-PPO and ATLA-PPO learning curves at each training budget."""
-    return _curves(curves, out_dir, "fig3", ("ppo", "nr", "atla"), tasks, runs, "Learning curves")
+    return _curves(curves, out_dir, "fig3", ("ppo", "nr", "atla"), tasks, runs, "Learning curves", stamp)
 
 
-def fig7_hybrid_curves(curves, out_dir, tasks=None, runs=None) -> list[FigureFile]:
+def fig7_hybrid_curves(curves, out_dir, tasks=None, runs=None, stamp="") -> list[FigureFile]:
     """Figure 7: N-HYBRID-PPO and ASA-PPO learning curves at each training budget."""
-    return _curves(curves, out_dir, "fig7", ("nhybrid", "asa"), tasks, runs, "Learning curves, hybrid adversaries")
+    return _curves(curves, out_dir, "fig7", ("nhybrid", "asa"), tasks, runs, "Learning curves, hybrid adversaries",
+                   stamp)
 
 
 # -- Figures 4 and 5: train budget x eval budget heatmaps --------------------------------------
 
-def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None) -> list[FigureFile]:
+def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list[FigureFile]:
     """Figure 4: NR-PPO and ATLA-PPO against same-type attacks, training × evaluation budget."""
     cells = as_cells(evaluations, runs)
 
@@ -146,12 +154,12 @@ def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None) -> list[FigureFil
         caption = (f"Figure 4, {task}: return of protagonists (rows: training budget) against an attack of the "
                    f"type they were trained for (columns: evaluation budget; attack used — {srcs}; 'co-trained' is "
                    f"the run's own adversary). Cell: {PROTOCOL} (mean shown). Hatched n/a: not evaluated.")
-        return save(fig, path, "fig4", task, caption)
+        return save(fig, path, "fig4", task, caption, stamp)
 
     return _per_task("fig4", out_dir, _tasks(cells.rows, tasks), draw)
 
 
-def fig5_transfer(evaluations, out_dir, tasks=None, runs=None) -> list[FigureFile]:
+def fig5_transfer(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list[FigureFile]:
     """Figure 5: NR-PPO under observation attacks and ATLA-PPO under action attacks, % vs Fig. 4."""
     cells = as_cells(evaluations, runs)
     def draw(task, path):
@@ -177,14 +185,14 @@ def fig5_transfer(evaluations, out_dir, tasks=None, runs=None) -> list[FigureFil
                    "(NR-PPO under a learned observation attacker, ATLA-PPO under a learned action attacker) with respect "
                    "to Figure 4's value at the same training budget and the same numeric evaluation budget; "
                    "negative (red) = worse. Hatched n/a: either value missing.")
-        return save(fig, path, "fig5", task, caption)
+        return save(fig, path, "fig5", task, caption, stamp)
 
     return _per_task("fig5", out_dir, _tasks(cells.rows, tasks), draw)
 
 
 # -- Figure 6: vulnerability of PPO ---------------------------------------------------------------
 
-def fig6_vulnerability(evaluations, out_dir, tasks=None, runs=None) -> list[FigureFile]:
+def fig6_vulnerability(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list[FigureFile]:
     """Figure 6: non-robust PPO's return against each attack type as the budget grows."""
     cells = as_cells(evaluations, runs)
 
@@ -197,7 +205,8 @@ def fig6_vulnerability(evaluations, out_dir, tasks=None, runs=None) -> list[Figu
         clean = cells.get(task, "ppo", (0.0, 0.0), "none", (0.0, 0.0))
         if clean:
             ax.axhline(clean["mean"], color="black", ls="--", lw=1, label="no attack")
-            ax.axhspan(clean["mean"] - clean["std"], clean["mean"] + clean["std"], color="black", alpha=0.07, lw=0)
+            ax.axhspan(clean["mean"] - clean["std"], clean["mean"] + clean["std"], color="black", alpha=0.07, lw=0,
+                       label="no attack ± std")
         n = len(series)
         for i, (attack, pts) in enumerate(series.items()):
             color, ls, marker = ATTACK_STYLE.get(attack, ("#7f7f7f", "-", "o"))
@@ -213,7 +222,7 @@ def fig6_vulnerability(evaluations, out_dir, tasks=None, runs=None) -> list[Figu
         caption = (f"Figure 6, {task}: return of non-robust PPO against each attack type vs. the attack budget "
                    f"({PROTOCOL}; lower means a stronger attacker). Points are dodged slightly along x for "
                    "readability; the dashed line and band are the clean return.")
-        return save(fig, path, "fig6", task, caption)
+        return save(fig, path, "fig6", task, caption, stamp)
 
     return _per_task("fig6", out_dir, _tasks(cells.rows, tasks), draw)
 
@@ -221,7 +230,7 @@ def fig6_vulnerability(evaluations, out_dir, tasks=None, runs=None) -> list[Figu
 # -- Figure 8: model changes -------------------------------------------------------------------
 
 def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
-                      table_budget: Mapping[str, float] | None = None) -> list[FigureFile]:
+                      table_budget: Mapping[str, float] | None = None, stamp="") -> list[FigureFile]:
     """Figure 8: return vs mass scale and vs damping scale (no attack), per method at the table budget."""
     cells = as_cells(evaluations, runs)
     tbud = resolve_table_budget(table_budget)
@@ -233,12 +242,18 @@ def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
         if not any(p for d in data.values() for p in d.values()):
             return None
         fig, axes = new_figure(2, width=3.5, height=3.0)
+        flat = []
         for ax, (scale, per) in zip(axes, data.items()):
             name = scale.split("_")[0]
             ax.set_title(f"{name} scale")
             if not any(per.values()):
                 empty_panel(ax, f"no {name}-scale evaluations")
                 continue
+            if _unchanged(per):  # e.g. CartpoleBalance, whose joints have almost no damping to scale
+                flat.append(name)
+                ax.text(0.5, 0.98, f"no return changes by 0.1% with the {name} scale", transform=ax.transAxes,
+                        ha="center", va="top", fontsize=7, color="#a00000",
+                        bbox=dict(facecolor="white", alpha=0.85, lw=0, pad=1.5))
             for method, pts in per.items():
                 if pts:
                     ax.errorbar([p[0] for p in pts], [p[1]["mean"] for p in pts], yerr=[p[1]["std"] for p in pts],
@@ -256,9 +271,19 @@ def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
         fig.suptitle(f"Model changes, no attack — {task}")
         caption = (f"Figure 8, {task}: return of each method (trained at the table budget) when body masses "
                    f"(left) or joint damping (right) are scaled, no attack; {PROTOCOL}.")
-        return save(fig, path, "fig8", task, caption)
+        if flat:
+            caption += (f" Scaling the {' and '.join(flat)} changed no method's return by 0.1%: the task's model has "
+                        "(almost) none of it to scale, so that panel says nothing about robustness.")
+        return save(fig, path, "fig8", task, caption, stamp)
+
 
     return _per_task("fig8", out_dir, _tasks(cells.rows, tasks), draw)
+
+
+def _unchanged(per: Mapping[str, list]) -> bool:
+    """Every method that has points scores within 0.1% of its own return at every scale."""
+    means = [[p[1]["mean"] for p in pts] for pts in per.values() if len(pts) > 1]
+    return bool(means) and all(np.ptp(m) <= 1e-3 * max(1.0, float(np.max(np.abs(m)))) for m in means)
 
 
 # -- Beyond the paper: the players' PPO diagnostics --------------------------------------------
@@ -267,11 +292,10 @@ def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
 DIAGNOSTICS = (("protagonist entropy", [("protagonist/entropy", "-")]),
                ("protagonist approx. KL", [("protagonist/approx_kl", "-")]),
                ("adversary entropy", [("adversary/entropy", "-")]),
-               ("budget used: obs —, action - -", [("attack/obs_budget_used", "-"),
-                                                   ("attack/action_budget_used", "--")]))
+               ("share of budget used", [("attack/obs_budget_used", "-"), ("attack/action_budget_used", "--")]))
 
 
-def diagnostics_figures(curves, out_dir, tasks=None, runs=None) -> list[FigureFile]:
+def diagnostics_figures(curves, out_dir, tasks=None, runs=None, stamp="") -> list[FigureFile]:
     """Per task with stored diagnostics: each method's players over training.
 
     Rows: protagonist entropy and KL, adversary entropy, and the share of each budget the
@@ -317,6 +341,12 @@ def diagnostics_figures(curves, out_dir, tasks=None, runs=None) -> list[FigureFi
                     ax.set_xlabel("environment steps")
                 if r == 0:
                     ax.legend(loc="best", frameon=False, fontsize=7)
+        if any(len(kinds) > 1 for _, kinds in rows):  # which line of a budget row is which attack
+            from matplotlib.lines import Line2D
+
+            fig.legend([Line2D([], [], color="black", ls=ls) for _, ls in DIAGNOSTICS[-1][1]],
+                       ["observation: mean |ā_s| (of κ)", "action: mean |ā_a| (of η)"],
+                       loc="outside lower center", ncols=2, frameon=False, title="share of budget used")
         fig.suptitle(f"Training diagnostics — {task}")
         caption = (f"Training diagnostics, {task} (beyond the paper): per method, each player's policy entropy and "
                    "the protagonist's approximate KL (means over an iteration's minibatch updates, at the iterations "
@@ -325,5 +355,5 @@ def diagnostics_figures(curves, out_dir, tasks=None, runs=None) -> list[FigureFi
                    f"than {SEED_LINES_MAX}, an interquartile band), the thick line their mean. A collapsing entropy "
                    "or a KL spike marks where a run became unstable; the budget rows show whether a hybrid "
                    "adversary balances its two attacks.")
-        files.append(save(fig, Path(out_dir) / fig_name("diagnostics", task), "diagnostics", task, caption))
+        files.append(save(fig, Path(out_dir) / fig_name("diagnostics", task), "diagnostics", task, caption, stamp))
     return files

@@ -117,6 +117,26 @@ def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, no
     }
 
 
+def figure_stamp(prov: dict, suite_name: str | None = None) -> str:
+    """One line for under every figure: the suite, the cards and code versions its runs and
+    evaluations were produced with, and when the report was made (the index's Provenance has all)."""
+    def listed(values, short=None):
+        values = [short(v) if short else v for v in values]
+        return ", ".join(dict.fromkeys(values)) if values else "none recorded"
+
+    def card(device: str) -> str:  # "gpu:NVIDIA H200 x1" -> "NVIDIA H200"
+        return device.split(":", 1)[-1].rsplit(" x", 1)[0]
+
+    def short(version: str) -> str:  # a commit as git log --oneline prints it, keeping "-dirty"
+        return str(version)[:7] + ("-dirty" if str(version).endswith("-dirty") else "")
+
+    parts = [f"suite {suite_name}" if suite_name else None,
+             f"on {listed(prov['devices'], card)}",
+             f"code {listed(prov['code_versions'], short)}",
+             f"report {prov['generated'][:10]} (code {short(prov['report_code_version'])})"]
+    return "asabench · " + " · ".join(p for p in parts if p)
+
+
 def add_provenance(doc: Doc, prov: dict, runs: pd.DataFrame, evals: pd.DataFrame, config_csv: str | None,
                    segments: pd.DataFrame | None = None) -> None:
     left = prov["evaluations_left_out"]

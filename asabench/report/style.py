@@ -74,11 +74,18 @@ def new_figure(ncols: int, width: float = 3.4, height: float = 2.9, nrows: int =
     return fig, list(axes.ravel())
 
 
-def save(fig, path: Path, figure: str, task: str | None, caption: str) -> FigureFile:
+def save(fig, path: Path, figure: str, task: str | None, caption: str, stamp: str = "") -> FigureFile:
+    """Write the PNG; ``stamp`` (where the numbers came from) goes under it in small grey type, so a
+    figure copied out of the report still says which cards and code versions produced it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with plt.rc_context(RC):
-        fig.savefig(path, dpi=DPI, facecolor="white")
+        if stamp:
+            # Below the constrained layout's area; the tight bounding box takes it in.
+            fig.text(0.995, 0.0, stamp, ha="right", va="top", fontsize=6, color="#777777")
+            fig.savefig(path, dpi=DPI, facecolor="white", bbox_inches="tight", pad_inches=0.06)
+        else:
+            fig.savefig(path, dpi=DPI, facecolor="white")
     plt.close(fig)
     return FigureFile(path, figure, task, False, caption)
 
