@@ -105,10 +105,10 @@ def registry_for(results: Optional[Path], must_exist: bool = False):
 @command
 def train(
     env: Optional[str] = typer.Option(None, "--env", "--task", help="Playground task, e.g. PendulumSwingup, FingerSpin, CheetahRun "
-                                      "[default: the --config file's, else PendulumSwingup]."),
-    method: Optional[str] = typer.Option(None, help="ppo, na, nr, atla, nhybrid or asa [default: the --config file's, else ppo]."),
-    eta: Optional[float] = typer.Option(None, help="Action-perturbation budget [default: the --config file's, else 0]."),
-    kappa: Optional[float] = typer.Option(None, help="Observation-perturbation budget [default: the --config file's, else 0]."),
+                                      "\\[default: the --config file's, else PendulumSwingup]."),
+    method: Optional[str] = typer.Option(None, help="ppo, na, nr, atla, nhybrid or asa \\[default: the --config file's, else ppo]."),
+    eta: Optional[float] = typer.Option(None, help="Action-perturbation budget \\[default: the --config file's, else 0]."),
+    kappa: Optional[float] = typer.Option(None, help="Observation-perturbation budget \\[default: the --config file's, else 0]."),
     seeds: str = typer.Option("0", help="Seeds, trained together in one vmapped program: 0-4 or 0,2,5."),
     steps: Optional[float] = typer.Option(None, help="Environment steps (num_timesteps); default from the task."),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML file of config keys (brax names)."),
@@ -205,10 +205,11 @@ def eval_cmd(
     """Evaluate protagonist run(s) under one attack; the rows go into the registry."""
 
     from asabench import grids
-    from asabench.attacks import AttackError, get_attack
+    from asabench.attacks import AttackError, check_budgets, get_attack
     from asabench.evaluation import EvalCell, evaluate_cells
 
     kind = get_attack(attack, target)
+    check_budgets(kind, eta, kappa)  # before the registry is read: a budget typo is not a missing attacker
     if backend not in ("mjx", "dm_control"):
         raise AttackError(f"unknown backend '{backend}'; valid backends: mjx, dm_control")
     reg = registry_for(results, must_exist=True)
@@ -236,6 +237,7 @@ def eval_cmd(
         dynamics = "" if (mass_scale, damping_scale) == (1.0, 1.0) else f" mass={mass_scale:g} damping={damping_scale:g}"
         console.print(f"{cell.run_id}  {kind.name} eta={eta:g} kappa={kappa:g}{dynamics}: "
                       f"[bold]{row['mean']:.1f} ± {row['std']:.1f}[/bold] over {len(row['returns'])} episodes ({backend})"
+                      + (f", attacker {row['attacker']}" if row.get("attacker") else "")
                       + (" [dim](stored earlier; --force recomputes)[/dim]" if cell in stored else ""))
 
 
@@ -366,14 +368,15 @@ def ls(
     wide = width >= 150
     if evals:
         rows = reg.find_evaluations(task=task, method=method)
-        cols = ("run", "attack", "eta", "kappa", "mass", "damping", "episodes", "mean ± std", "backend") if wide else \
+        cols = ("run", "attack", "eta", "kappa", "mass", "damping", "episodes", "mean ± std", "backend", "attacker") if wide else \
             ("run", "attack", "eta/kappa", "mass/damping", "mean ± std")
         title = f"evaluations in {reg.root} ({len(rows)})"
         cells = [{"run": r["run_id"], "attack": r["attack"], "eta": f"{r['eta']:g}", "kappa": f"{r['kappa']:g}",
                   "eta/kappa": f"{r['eta']:g}/{r['kappa']:g}", "mass": f"{r['mass_scale']:g}",
                   "damping": f"{r['damping_scale']:g}", "mass/damping": f"{r['mass_scale']:g}/{r['damping_scale']:g}",
                   "episodes": str(r["episodes"]),
-                  "mean ± std": f"{r['mean']:.1f} ± {r['std']:.1f}", "backend": r["backend"]} for r in rows[-limit:]]
+                  "mean ± std": f"{r['mean']:.1f} ± {r['std']:.1f}", "backend": r["backend"],
+                  "attacker": r.get("attacker") or ""} for r in rows[-limit:]]
     else:
         stored = {"stale": "running", "paused": "failed"}.get(status, status)
         rows = reg.find_runs(kind=kind, task=task, method=method, status=stored)
@@ -475,7 +478,8 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
     evs = reg.find_evaluations(run_id=run["run_id"])
     for e in evs:
         console.print(f"eval {e['attack']} eta={e['eta']:g} kappa={e['kappa']:g} mass={e['mass_scale']:g} "
-                      f"damping={e['damping_scale']:g}: {e['mean']:.1f} ± {e['std']:.1f} ({e['episodes']} episodes)")
+                      f"damping={e['damping_scale']:g}: {e['mean']:.1f} ± {e['std']:.1f} ({e['episodes']} episodes)"
+                      + (f", attacker {e['attacker']}" if e.get("attacker") else ""))
 
 
 @app.command("config", epilog="""[bold]Examples[/bold]
@@ -485,8 +489,8 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
   asabench config --env FingerSpin --set num_envs=512     (the resolved config)
 """)
 @command
-def config_cmd(env: Optional[str] = typer.Option(None, "--env", "--task", help="Task whose defaults to apply [default: the --config file's, else PendulumSwingup]."),
-               method: Optional[str] = typer.Option(None, help="Method [default: the --config file's, else ppo]."),
+def config_cmd(env: Optional[str] = typer.Option(None, "--env", "--task", help="Task whose defaults to apply \\[default: the --config file's, else PendulumSwingup]."),
+               method: Optional[str] = typer.Option(None, help="Method \\[default: the --config file's, else ppo]."),
                set_: Optional[List[str]] = typer.Option(None, "--set", help="key=value overrides."),
                file: Optional[Path] = typer.Option(None, "--config", help="TOML file.")):
     """Print the resolved training config, with each key's documentation."""
@@ -618,8 +622,24 @@ def bench(
 
 
 def main():
+    try:  # typer 0.22 and later vendor click; earlier releases raise click's own exceptions
+        from typer._click import exceptions as usage
+    except ImportError:  # pragma: no cover
+        from click import exceptions as usage
+    UsageError = usage.UsageError
+    NoArgsIsHelpError = getattr(usage, "NoArgsIsHelpError", ())  # click < 8.2 has none: catch nothing
+    Abort = typer.Abort
     try:
-        app()
+        rc = app(standalone_mode=False, prog_name="asabench")
+    except NoArgsIsHelpError:  # the help is already printed
+        sys.exit(2)
+    except UsageError as e:  # a missing argument, an unknown option or command: one line, as for our own errors
+        where = e.ctx.command_path if e.ctx is not None else "asabench"
+        err.print(f"[red]error:[/red] {escape(e.format_message())} (see {where} --help)", highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except Abort:
+        err.print("[red]interrupted[/red]")
+        sys.exit(130)
     except SystemExit:
         raise
     except BaseException as e:  # last resort: still one line, never a traceback
@@ -629,6 +649,7 @@ def main():
         err.print(f"[red]error:[/red] {type(e).__name__}: {first} "
                   "(set ASABENCH_DEBUG=1 for the traceback)", highlight=False)
         sys.exit(1)
+    sys.exit(rc if isinstance(rc, int) else 0)  # typer.Exit(n) comes back as n outside standalone mode
 
 
 if __name__ == "__main__":

@@ -155,11 +155,10 @@ def _coerce(name: str, value: Any) -> Any:
 
 
 def unknown_key_error(key: str) -> ConfigError:
-    import difflib
+    from asabench.hints import did_you_mean
 
-    near = difflib.get_close_matches(key, FIELD_NAMES, n=3)
-    hint = f" (did you mean {', '.join(near)}?)" if near else ""
-    return ConfigError(f"unknown config key '{key}'{hint}; valid keys: {', '.join(FIELD_NAMES)}")
+    return ConfigError(f"unknown config key '{key}'{did_you_mean(key, FIELD_NAMES, n=3)}; "
+                       f"valid keys: {', '.join(FIELD_NAMES)}")
 
 
 INTERNAL_KEYS = ("frozen_protagonist",)

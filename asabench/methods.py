@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import difflib
 from dataclasses import dataclass
 
 from asabench.config import ConfigError
@@ -45,7 +44,7 @@ METHODS: dict[str, Method] = {
 
 def get_method(name: str) -> Method:
     if name not in METHODS:
-        near = difflib.get_close_matches(name, METHODS, n=1)
-        hint = f" (did you mean {near[0]}?)" if near else ""
-        raise ConfigError(f"unknown method '{name}'{hint}; valid methods: {', '.join(METHODS)}")
+        from asabench.hints import did_you_mean
+
+        raise ConfigError(f"unknown method '{name}'{did_you_mean(name, METHODS)}; valid methods: {', '.join(METHODS)}")
     return METHODS[name]

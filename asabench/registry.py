@@ -732,7 +732,8 @@ class Registry:
             return RunNotFoundError(f"run id '{_one_line(run_id)}' is ambiguous in registry {self.root}: it matches "
                                     f"{len(matches)} runs of {len(groups)} configs: {', '.join(list(matches)[:10])}{more}")
         msg = f"no run '{_one_line(run_id)}' in registry {self.root}; known runs: {shown}"
-        suggestions = difflib.get_close_matches(run_id, known, n=3, cutoff=0.6)
+        # Ids share long prefixes (task-method-), so only a near-typo of a whole id is suggested.
+        suggestions = difflib.get_close_matches(run_id, known, n=3, cutoff=0.9)
         if suggestions:
             msg += f"; did you mean {', '.join(suggestions)}"
         return RunNotFoundError(msg)

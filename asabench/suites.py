@@ -64,7 +64,9 @@ def _check_keys(table: dict, allowed: set, where: str):
 
 def load_suite(path: str | Path) -> Suite:
     p = Path(path)
-    raw = config_mod.read_toml(p, "suite file", "; suites live in suites/ (smoke, quick, paper)", SuiteError)
+    shipped = sorted(f.stem for f in Path("suites").glob("*.toml"))  # those of the checkout it runs in
+    where = f"; suites live in suites/ ({', '.join(shipped)})" if shipped else "; suites live in the checkout's suites/"
+    raw = config_mod.read_toml(p, "suite file", where, SuiteError)
     try:
         return _parse_suite(p, raw)
     except (ConfigError, AttackError):

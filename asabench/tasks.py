@@ -7,7 +7,6 @@ the registry's exact spelling and a test checks that every key is a real task.
 
 from __future__ import annotations
 
-import difflib
 import functools
 from typing import Any
 
@@ -33,9 +32,9 @@ def available_tasks() -> tuple[str, ...]:
 def check_task(name: str) -> None:
     valid = available_tasks()
     if name not in valid:
-        near = difflib.get_close_matches(name, valid, n=1)
-        hint = f" (did you mean {near[0]}?)" if near else ""
-        raise ConfigError(f"unknown task '{name}'{hint}; valid tasks: {', '.join(valid)}")
+        from asabench.hints import did_you_mean
+
+        raise ConfigError(f"unknown task '{name}'{did_you_mean(name, valid)}; valid tasks: {', '.join(valid)}")
 
 
 def task_defaults(name: str) -> dict[str, Any]:

@@ -1,6 +1,7 @@
 """The command line: examples in every --help, one-line errors with exit code 2, kill and resume."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -27,6 +28,14 @@ def test_every_command_has_help_with_examples(command):
     assert "Examples" in result.output and "asabench " + command.split()[0] in result.output
 
 
+@pytest.mark.parametrize("command", COMMANDS)
+def test_no_help_text_is_swallowed_as_rich_markup(command):
+    # rich reads an unescaped "[default: ...]" as a markup tag and drops it, leaving "budget ."
+    result = runner.invoke(app, [command, "--help"], env={"COLUMNS": "200"})
+    text = " ".join(result.output.replace("│", " ").split())
+    assert not re.search(r"\w [.,](\s|$)", text), text
+
+
 def test_top_level_help_has_examples_and_names_every_command():
     result = runner.invoke(app, ["--help"], env={"COLUMNS": "200"})
     assert result.exit_code == 0 and "Examples" in result.output
@@ -47,7 +56,6 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["report"], "no registry at"),
     (["ls", "--status", "done"], "unknown --status 'done'; valid: running, completed, failed, stale, paused"),
     (["ls", "--kind", "attacker"], "unknown --kind 'attacker'; valid: train, attack"),
-    (["ls", "--method", "asappo"], "unknown method 'asappo'"),
     (["ls", "--task", "NoSuchTask"], "unknown task 'NoSuchTask'"),
     (["ls", "--limit", "0"], "--limit must be a positive number of rows"),
     (["train", "--method", "nr"], "method 'nr' perturbs actions, so it needs a positive budget eta"),
@@ -63,6 +71,9 @@ def test_top_level_help_has_examples_and_names_every_command():
      "--steps 1e+06 and --set num_timesteps=2e6 disagree"),
     (["attack", "--victim", "x", "--attack", "hybrid", "--eta", "0.1", "--kappa", "0"],
      "learned attack 'hybrid' needs a positive kappa"),
+    (["eval", "--run", "x", "--attack", "hybrid"], "learned attack 'hybrid' needs a positive eta (got 0)"),
+    (["ls", "--method", "asappo"], "unknown method 'asappo' (did you mean asa?)"),
+    (["sweep", "suites/smok.toml"], "suites live in suites/ (paper, quick, smoke, stability)"),
     (["bench", "--tasks", "Nope", "--parts", "floor"], "unknown task 'Nope'"),
     (["bench", "--methods", "bogus", "--parts", "ours"], "unknown method 'bogus'"),
     (["bench", "--scale", "huge"], "unknown scale 'huge'; valid: paper, cpu"),
@@ -91,6 +102,23 @@ def test_commands_that_read_the_registry_do_not_create_one_at_a_mistyped_path(ar
     result = runner.invoke(app, args + ["--results", str(typo)], env={"COLUMNS": "300"})
     assert result.exit_code == 2 and "no registry at" in " ".join(result.output.split()), result.output
     assert not typo.exists()
+
+
+@pytest.mark.parametrize("args,expect", [
+    (["show"], "error: Missing argument 'run_id'. (see asabench show --help)"),
+    (["attack", "--config", "x"], "error: No such option: --config (see asabench attack --help)"),
+    (["trian"], "error: No such command 'trian'. Did you mean 'train'? (see asabench --help)"),
+    (["ls", "--limit", "many"], "error: Invalid value for '--limit'"),
+])
+def test_usage_errors_from_the_console_script_are_one_line_too(args, expect):
+    # The console script (asabench.cli:main), not CliRunner: usage errors are raised before any
+    # command runs, so only main() can keep them to one line.
+    proc = subprocess.run([sys.executable, "-m", "asabench.cli", *args], capture_output=True, text=True,
+                          env={**os.environ, "COLUMNS": "300"}, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip() and "Warning" not in ln and "warnings.warn" not in ln]
+    assert len(lines) == 1 and lines[0].startswith(expect), proc.stderr
+    assert "Traceback" not in proc.stderr and "╭" not in proc.stderr
 
 
 def test_show_takes_the_prefix_one_configs_seeds_share(tmp_path):
