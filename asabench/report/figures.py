@@ -137,7 +137,8 @@ def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
         grids = {m: same_type_grid(cells, task, m) for m in SAME_TYPE}
         if not any(np.isfinite(g[3]).any() for g in grids.values()):
             return None
-        fig, axes = new_figure(2, width=3.4, height=3.0)
+        n_rows = max(len(g[1]) for g in grids.values())  # one training budget: a strip, not a tall square
+        fig, axes = new_figure(2, width=3.4, height=min(3.0, 1.8 + 0.4 * n_rows))
         norm = mcolors.Normalize(0, max_return(runs, task))  # CartpoleBalance's 200, not 1000
         im = None
         for ax, (method, (src, rows, cols, vals)) in zip(axes, grids.items()):
@@ -148,7 +149,7 @@ def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
                 continue
             im = heatmap(ax, vals, rows, cols, "viridis", norm, ".0f", f"training budget {sym}",
                          f"evaluation budget {sym}")
-        fig.colorbar(im, ax=axes, label="episode return (median seed)", shrink=0.9)
+        fig.colorbar(im, ax=axes, label="return (median seed)", shrink=0.9)
         fig.suptitle(f"Same-type attacks — {task}")
         srcs = ", ".join(f"{label(m)}: {g[0]}" for m, g in grids.items())
         caption = (f"Figure 4, {task}: return of protagonists (rows: training budget) against an attack of the "
@@ -169,7 +170,8 @@ def fig5_transfer(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
             return None
         lim = max(10.0, float(np.ceil(np.abs(finite).max() / 10.0) * 10.0))
         norm = mcolors.TwoSlopeNorm(vcenter=0.0, vmin=-lim, vmax=lim)
-        fig, axes = new_figure(2, width=3.4, height=3.0)
+        n_rows = max(len(g[1]) for g in grids.values())
+        fig, axes = new_figure(2, width=3.4, height=min(3.0, 1.8 + 0.4 * n_rows))
         im = None
         for ax, (method, (src, rows, cols, vals)) in zip(axes, grids.items()):
             tsym, esym = SAME_TYPE[method][1], CROSS_TYPE[method][1]
@@ -179,7 +181,7 @@ def fig5_transfer(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
                 continue
             im = heatmap(ax, vals, rows, cols, "RdBu", norm, lambda v: f"{v:+.0f}%", f"training budget {tsym}",
                          f"evaluation budget {esym}")
-        fig.colorbar(im, ax=axes, label="change vs same-type attack (%)", shrink=0.9)
+        fig.colorbar(im, ax=axes, label="change vs same type (%)", shrink=0.9)
         fig.suptitle(f"Cross-type attacks — {task}")
         caption = (f"Figure 5, {task}: relative change (%) of the median-seed mean return under the other attack type "
                    "(NR-PPO under a learned observation attacker, ATLA-PPO under a learned action attacker) with respect "
