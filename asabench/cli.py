@@ -559,6 +559,18 @@ def sweep(
         raise suites.SuiteError(f"unknown stage '{only}'; valid stages: {', '.join(suites.STAGES)}")
     if time_limit is not None and time_limit <= 0:
         raise suites.SuiteError(f"--time-limit must be positive minutes (got {time_limit:g})")
+    from asabench.registry import Registry, default_root
+
+    root = Path(results or default_root())
+    if dry_run and not (root / "registry.sqlite").is_file():
+        # A plan changes nothing: against a registry that does not exist yet, everything is to run.
+        import tempfile
+
+        console.print(f"(no registry at {root} yet: every cell is to run)")
+        with tempfile.TemporaryDirectory() as tmp:
+            suites.sweep(spec, Registry(tmp), dry_run=True, only=only, progress=progress, launcher=launcher,
+                         log=console.print)
+        return
     reg = registry_for(results)
     setup_jax()
     suites.sweep(spec, reg, dry_run=dry_run, only=only, progress=progress, launcher=launcher,

@@ -126,3 +126,16 @@ def test_a_malformed_suite_is_one_clear_error(text, expect, tmp_path):
     with pytest.raises(ValueError, match=re.escape(expect)):
         suite = suites.load_suite(path)
         suites.sweep(suite, Registry(tmp_path / "reg"), dry_run=True, progress=False, log=lambda *_: None)
+
+
+def test_a_dry_run_leaves_no_registry_behind(tmp_path):
+    from typer.testing import CliRunner
+
+    from asabench.cli import app
+
+    where = tmp_path / "not-yet"
+    result = CliRunner().invoke(app, ["sweep", "suites/smoke.toml", "--dry-run", "--results", str(where)],
+                                env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    assert "train 0/8 cells done" in result.output and "every cell is to run" in result.output
+    assert not where.exists()
