@@ -302,9 +302,14 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
     for r in todo:
         registry.complete_run(r.run_id, cfg.num_iterations * per_iter)
     rate = bar.rate(len(todo))
+    if cfg.frozen_protagonist:  # an attacker: the frozen victim's clean return says nothing of the attack
+        last = m["train_return"] if cfg.num_iterations > start else np.array([np.nan])
+        result = (f"; the victim's return under it {np.nanmean(last):.1f} in the last training episodes "
+                  "(mean over seeds; `asabench eval` measures it)" if np.any(np.isfinite(last)) else "")
+    else:
+        result = f"; final clean eval return {last_eval:.1f} (mean over seeds)" if last_eval is not None else ""
     log(f"completed {len(todo)} run(s): {', '.join(r.run_id for r in todo)}"
-        + (f"; {rate:,.0f} env steps/s over all seeds after the first iteration" if rate else "")
-        + (f"; final clean eval return {last_eval:.1f} (mean over seeds)" if last_eval is not None else ""))
+        + (f"; {rate:,.0f} env steps/s over all seeds after the first iteration" if rate else "") + result)
 
 
 def _learned(trainer: Trainer, iteration: int) -> set[str]:
