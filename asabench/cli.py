@@ -335,7 +335,7 @@ def ls(
     task: Optional[str] = typer.Option(None, help="Only this task."),
     method: Optional[str] = typer.Option(None, help="Only this method (an attacker run: the method whose adversary it uses)."),
     kind: Optional[str] = typer.Option(None, help="train or attack."),
-    status: Optional[str] = typer.Option(None, help="running, completed or failed; or stale (a running row whose process is gone) or paused."),
+    status: Optional[str] = typer.Option(None, help="As the status column shows it: running, completed, failed, stale (its process is gone) or paused (stopped on purpose; 'failed' leaves these out)."),
     evals: bool = typer.Option(False, "--evals", help="List evaluations instead of runs."),
     limit: int = typer.Option(50, help="Rows to show: the newest, listed oldest first."),
     results: Optional[Path] = typer.Option(None, help=RESULTS_HELP),
@@ -454,8 +454,10 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
     console.print_json(json.dumps(run, default=str))
     if shown in ("stale", "paused"):  # what to do next; a failed run's message already says why
         why = "its process is gone" if shown == "stale" else "it was stopped"
-        console.print(f"[bold]{shown}[/bold]: {why}; rerun the command that trained it with --resume to carry on "
-                      "from its last checkpoint, or --force to start again")
+        how = ("rerun its `asabench train` command with --resume" if run["kind"] == "train"
+               else "rerun its `asabench attack` command (attackers resume by themselves)")
+        console.print(f"[bold]{shown}[/bold]: {why}; {how}, or the suite's `asabench sweep`, to carry on from its "
+                      "last checkpoint")
     console.print("[bold]config[/bold]")
     console.print_json(json.dumps(cfg))
     for seg in reg.segments(run["run_id"]):  # who trained which steps, when the run was resumed elsewhere
@@ -661,7 +663,7 @@ def main():
         err.print(f"[red]error:[/red] {type(e).__name__}: {first} "
                   "(set ASABENCH_DEBUG=1 for the traceback)", highlight=False)
         sys.exit(1)
-    sys.exit(rc if isinstance(rc, int) else 0)  # typer.Exit(n) comes back as n outside standalone mode
+    sys.exit(rc if type(rc) is int else 0)  # typer.Exit(n) comes back as n outside standalone mode (not a bool)
 
 
 if __name__ == "__main__":

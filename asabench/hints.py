@@ -7,14 +7,20 @@ from typing import Iterable
 
 
 def near(name: str, valid: Iterable[str], n: int = 1, cutoff: float = 0.6) -> list[str]:
-    """Up to ``n`` valid names closest to ``name``. A valid name that the input begins with, or
-    that begins with the input, comes first: 'asappo' means asa, not the closer-spelt ppo."""
+    """Up to ``n`` valid names closest to ``name``, best first: the same name in other case; then
+    valid names that the input begins with, longest first ('asappo' means asa, not the closer-spelt
+    ppo); then valid names that begin with the input, shortest first; then difflib's closest. The
+    prefix rules need two characters: one letter begins too many names to mean any of them."""
     valid = list(valid)
     low = str(name).lower()
-    prefixed = sorted((v for v in valid if low.startswith(v.lower()) or v.lower().startswith(low)),
-                      key=lambda v: -len(v))
+    same = [v for v in valid if v.lower() == low]
+    typed_longer, typed_shorter = [], []
+    if len(low) >= 2:
+        typed_longer = sorted((v for v in valid if low.startswith(v.lower()) and v.lower() != low), key=len,
+                              reverse=True)
+        typed_shorter = sorted((v for v in valid if v.lower().startswith(low) and v.lower() != low), key=len)
     close = difflib.get_close_matches(str(name), valid, n=n, cutoff=cutoff)
-    return list(dict.fromkeys(prefixed + close))[:n]
+    return list(dict.fromkeys(same + typed_longer + typed_shorter + close))[:n]
 
 
 def did_you_mean(name: str, valid: Iterable[str], n: int = 1, cutoff: float = 0.6) -> str:

@@ -534,7 +534,8 @@ class Registry:
         unless ``force``.
 
         A 'running' row is stale when it was claimed on this host by a pid that no
-        longer exists, or its heartbeat is older than ``self.stale_after`` seconds.
+        longer exists, or on another host and its heartbeat is older than
+        ``self.stale_after`` seconds (a pid of another host cannot be asked).
         The whole check-and-set is one IMMEDIATE transaction, so of two processes
         claiming at once exactly one wins.
         """
@@ -578,10 +579,9 @@ class Registry:
             status = row["status"]
             if status == "running" and not self._is_stale(row, now, host):
                 age = now - (row["heartbeat"] or 0.0)
-                raise RunBusyError(
-                    f"run '{run_id}' is running under pid {row['pid']} on host {row['host']} "
-                    f"(last heartbeat {age:.0f} s ago; stale after {self.stale_after:.0f} s)"
-                )
+                why = ("that process is alive on this host" if row["host"] == host
+                       else f"last heartbeat {age:.0f} s ago; stale after {self.stale_after:.0f} s")
+                raise RunBusyError(f"run '{run_id}' is running under pid {row['pid']} on host {row['host']} ({why})")
             if not force and row["config_hash"] not in (None, chash):
                 raise RegistryError(
                     f"run '{run_id}' was registered with config hash {row['config_hash']}, "
@@ -653,8 +653,8 @@ class Registry:
         return "paused" if is_paused(run["status"], run.get("message")) else run["status"]
 
     def _is_stale(self, row: sqlite3.Row | dict, now: float, host: str) -> bool:
-        if row["host"] == host and not _pid_alive(row["pid"]):
-            return True
+        if row["host"] == host:  # the pid answers for itself: a first compile can outlast stale_after
+            return not _pid_alive(row["pid"])
         heartbeat = row["heartbeat"]
         return heartbeat is None or now - float(heartbeat) > self.stale_after
 
@@ -674,6 +674,11 @@ class Registry:
         """
         now = time.time()
         self._update_run(run_id, {"heartbeat": now, "updated": now, "steps_done": int(steps_done)})
+
+    def touch(self, run_id: str) -> None:
+        """Prove liveness between checkpoints (steps_done stays the step a resume starts from)."""
+        now = time.time()
+        self._update_run(run_id, {"heartbeat": now, "updated": now})
 
     def complete_run(self, run_id: str, steps_done: int) -> None:
         """Mark the run completed (clears any earlier failure message)."""
@@ -732,8 +737,11 @@ class Registry:
             return RunNotFoundError(f"run id '{_one_line(run_id)}' is ambiguous in registry {self.root}: it matches "
                                     f"{len(matches)} runs of {len(groups)} configs: {', '.join(list(matches)[:10])}{more}")
         msg = f"no run '{_one_line(run_id)}' in registry {self.root}; known runs: {shown}"
-        # Ids share long prefixes (task-method-), so only a near-typo of a whole id is suggested.
-        suggestions = difflib.get_close_matches(run_id, known, n=3, cutoff=0.9)
+        # Ids share long prefixes (task-method-), so only a near-typo is suggested: of a whole id, or
+        # of a prefix as long as the one typed (the README recommends prefixes).
+        cut = sorted({k[:len(run_id)] for k in known} - set(known))
+        suggestions = list(dict.fromkeys(difflib.get_close_matches(run_id, known, n=3, cutoff=0.9)
+                                         + difflib.get_close_matches(run_id, cut, n=3, cutoff=0.9)))[:3]
         if suggestions:
             msg += f"; did you mean {', '.join(suggestions)}"
         return RunNotFoundError(msg)

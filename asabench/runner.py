@@ -29,6 +29,9 @@ class RunStoppedError(RuntimeError):
 
 # Stored with status 'failed'; registry.is_paused reads the first word (as for the two messages below).
 PAUSED = "paused at a checkpoint; continue with --resume"
+INTERRUPTED = "stopped: interrupted; `train --resume`, or its `attack` or `sweep` command rerun, carries on from its last checkpoint"
+# Seconds between heartbeats when checkpoints are further apart, well inside Registry.stale_after.
+HEARTBEAT_EVERY_S = 60.0
 
 
 @dataclass
@@ -198,6 +201,8 @@ def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, 
                      max_iterations=max_iterations)
     except BaseException as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if isinstance(e, KeyboardInterrupt):  # resumable, and `ls` shows it as paused
+            msg = INTERRUPTED
         for r in todo:
             try:
                 if registry.get_run(r.run_id)["status"] == "running":
@@ -250,6 +255,7 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
     pending: dict[str, dict[str, list[tuple[int, float]]]] = {r.run_id: {} for r in todo}
     last_eval = None
     paused_at = None
+    beat = time.time()
     try:
         for it in range(start, cfg.num_iterations):
             if it > start and ((deadline is not None and time.time() > deadline)
@@ -282,6 +288,10 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
             bar.update(steps, float(np.nanmean(m["train_return"])) if np.any(np.isfinite(m["train_return"])) else float("nan"),
                        last_eval)
             done = it + 1 == cfg.num_iterations
+            if time.time() - beat > HEARTBEAT_EVERY_S:  # another host's claim reads a silent run as dead
+                for r in todo:
+                    registry.touch(r.run_id)
+                beat = time.time()
             if done or (it + 1) % cfg.checkpoint_every == 0:
                 if done and cfg.num_iterations in evals:
                     last_eval = _evaluate(trainer, state, todo, registry, seeds, it + 1, per_iter)

@@ -121,6 +121,17 @@ def test_usage_errors_from_the_console_script_are_one_line_too(args, expect):
     assert "Traceback" not in proc.stderr and "╭" not in proc.stderr
 
 
+def test_the_console_script_exits_0_for_help_and_2_with_no_command():
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "asabench.cli", *args], capture_output=True, text=True,
+                              env={**os.environ, "COLUMNS": "200"}, timeout=120)
+
+    helped = run("show", "--help")
+    assert helped.returncode == 0 and "Examples" in helped.stdout
+    bare = run()
+    assert bare.returncode == 2 and "Commands" in bare.stdout + bare.stderr  # the help, as click gives it
+
+
 def test_show_takes_the_prefix_one_configs_seeds_share(tmp_path):
     from asabench.registry import Registry
 
@@ -155,12 +166,13 @@ def test_a_killed_run_reads_stale_and_times_read_as_dates(tmp_path):
     args = ["--results", str(tmp_path)]
     result = runner.invoke(app, ["ls", "--status", "stale"] + args, env={"COLUMNS": "300"})
     assert result.exit_code == 0, result.output
-    assert "t-ppo-aaaa-s1" in result.output and "stale" in result.output and "t-ppo-aaaa-s0" not in result.output
+    rows = [ln.split() for ln in result.output.splitlines() if ln.startswith("t-ppo-")]
+    assert [(r[0], r[7]) for r in rows] == [("t-ppo-aaaa-s1", "stale")], result.output  # run id, status
     result = runner.invoke(app, ["ls", "--status", "running"] + args, env={"COLUMNS": "300"})
     assert "t-ppo-aaaa-s0" in result.output and "t-ppo-aaaa-s1" not in result.output
     result = runner.invoke(app, ["show", "t-ppo-aaaa-s1"] + args, env={"COLUMNS": "300"})
     assert result.exit_code == 0, result.output
-    assert "stale: its process is gone; rerun the command that trained it with --resume" in " ".join(result.output.split())
+    assert "stale: its process is gone; rerun its `asabench train` command with --resume" in " ".join(result.output.split())
     assert " UTC" in result.output and time.strftime("%Y-", time.gmtime()) in result.output
     result = runner.invoke(app, ["ls", "--limit", "1"] + args, env={"COLUMNS": "300"})
     text = " ".join(result.output.split())
@@ -259,7 +271,7 @@ def test_killed_training_and_evaluation_leave_a_consistent_resumable_registry(tm
     reg = Registry(results)
     assert reg.integrity_check() == "ok"
     (run,) = reg.find_runs()
-    assert run["status"] == "running"  # left by a dead process: stale, so resumable
+    assert run["status"] == "running" and reg.shown_status(run) == "stale"  # left by a dead process: resumable
     done = _cli(*args, "--resume", results=results)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "resuming" in done.stdout and reg.get_run(run["run_id"])["status"] == "completed"

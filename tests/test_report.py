@@ -251,6 +251,13 @@ def test_table_budget_override_and_figure_functions_on_raw_frames(built, tmp_pat
     assert all(os.path.isfile(f) for f in files)  # FigureFile is path-like
     files = figures.fig3_learning_curves(reg.curves_frame(), tmp_path, tasks=[PEND, "FingerSpin"], runs=runs)
     assert [f.empty for f in files] == [False, True]
+    # the synthetic runs keep the default 1:1 schedule; PPO has no adversary and is not named
+    assert "For NR-PPO, ATLA-PPO the steps count both players' phases, which alternate: the protagonist " \
+           "learned in 50% of them." in files[0].caption
+    two_to_one = runs.copy()
+    two_to_one["config_json"] = two_to_one["config_json"].str.replace("{", '{"protagonist_phase": 2, ', n=1, regex=False)
+    (fig,) = figures.fig3_learning_curves(reg.curves_frame(), tmp_path, tasks=[PEND], runs=two_to_one)
+    assert "learned in 67% of them." in fig.caption
 
 
 def test_figure8_says_when_a_scale_changes_no_return(built, tmp_path):
@@ -269,7 +276,7 @@ def test_figure8_says_when_a_scale_changes_no_return(built, tmp_path):
         for col in ("mean", "std", "returns"):
             flat.at[i, col] = same[col]
     (fig,) = figures.fig8_model_change(flat, tmp_path, tasks=[PEND], runs=runs)
-    assert "Scaling the damping changed no method's return by 0.1%" in fig.caption
+    assert "Scaling the damping changed no method's return by 0.1%: the model may have" in fig.caption
     assert "mass" not in fig.caption.split("Scaling the")[1]
 
 
@@ -283,6 +290,9 @@ def test_figures_carry_their_provenance():
                                            "code a8e37cf, c027411-dirty · report 2026-12-15 (code 886cc52)")
     assert figure_stamp({**prov, "devices": [], "code_versions": []}) == (
         "asabench · on none recorded · code none recorded · report 2026-12-15 (code 886cc52)")
+    # only commit hashes are shortened; more than three versions are counted, not listed
+    odd = {**prov, "code_versions": ["v0.10.12", "unknown", "v0.1.0-12-g886cc52", "abcdef0123456-dirty"]}
+    assert "code v0.10.12, unknown, v0.1.0-12-g886cc52 +1 more ·" in figure_stamp(odd)
 
 
 def test_empty_registry(tmp_path):

@@ -239,6 +239,21 @@ def test_divergence_stops_with_iteration_named(tmp_path, monkeypatch):
     assert run["status"] == "failed"
 
 
+def test_ctrl_c_leaves_a_paused_run_not_a_failed_one(tmp_path, monkeypatch):
+    from asabench.registry import Registry
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "_train_group", interrupted)
+    reg = Registry(tmp_path)
+    with pytest.raises(KeyboardInterrupt):
+        runner.train(tiny_config(method="ppo"), [0], reg, progress=False, log=lambda *_: None)
+    (run,) = reg.find_runs()
+    assert run["status"] == "failed" and run["message"] == runner.INTERRUPTED
+    assert reg.shown_status(run) == "paused"
+
+
 @pytest.mark.parametrize("method", ["asa", "nhybrid"])
 def test_behaviour_log_probs_are_what_the_loss_recomputes(method):
     """The log-probabilities stored at acting time are the ones the loss recomputes before any

@@ -105,15 +105,35 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title, stamp="") -> l
                    "75th percentile instead)")
         caption += (f"; {', '.join(train_only)}: no evaluation points, so training-episode returns under the "
                     "training adversary are shown." if train_only else ".")
-        learned = [label(m) for m in methods if m in LEARNED_ADVERSARY and m in kinds]
+        learned = [m for m in methods if m in LEARNED_ADVERSARY and m in kinds]
         if learned:
-            caption += (f" For {', '.join(learned)} the steps count both players' phases, which alternate: the "
-                        "protagonist learned only in its own (half of the steps, at the default 1:1 schedule).")
+            shares = sorted({sh for m in learned for sh in _protagonist_shares(runs, task, m)})
+            part = (f"{shares[0]:.0%} of them" if len(shares) == 1 else
+                    f"{' to '.join(f'{x:.0%}' for x in (shares[0], shares[-1]))} of them, by run" if shares
+                    else "its own phases only")
+            caption += (f" For {', '.join(label(m) for m in learned)} the steps count both players' phases, which "
+                        f"alternate: the protagonist learned in {part}.")
         if dashed:
             caption += " Dashed: runs not completed (paused or failed), whose curves stop early."
         return save(fig, path, prefix, task, caption, stamp)
 
     return _per_task(prefix, out_dir, _tasks(df, tasks), draw)
+
+
+def _protagonist_shares(runs, task, method) -> set[float]:
+    """The share of a run's steps in the protagonist's phases, per distinct config of the runs."""
+    if runs is None or runs.empty or "config_json" not in runs:
+        return set()
+    import json
+
+    sel = runs[(runs["kind"] == "train") & (runs["task"] == task) & (runs["method"] == method)]
+    shares = set()
+    for text in sel["config_json"].dropna():
+        cfg = json.loads(text)
+        p, a = int(cfg.get("protagonist_phase", 1)), int(cfg.get("adversary_phase", 1))
+        if p + a > 0:
+            shares.add(round(p / (p + a), 4))
+    return shares
 
 
 def fig3_learning_curves(curves, out_dir, tasks=None, runs=None, stamp="") -> list[FigureFile]:
@@ -274,8 +294,9 @@ def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
         caption = (f"Figure 8, {task}: return of each method (trained at the table budget) when body masses "
                    f"(left) or joint damping (right) are scaled, no attack; {PROTOCOL}.")
         if flat:
-            caption += (f" Scaling the {' and '.join(flat)} changed no method's return by 0.1%: the task's model has "
-                        "(almost) none of it to scale, so that panel says nothing about robustness.")
+            caption += (f" Scaling the {' and '.join(flat)} changed no method's return by 0.1%: the model may have "
+                        "(almost) none of it to scale (CartpoleBalance's joints have almost no damping), or no policy "
+                        "is sensitive to it.")
         return save(fig, path, "fig8", task, caption, stamp)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import platform
+import re
 from importlib import metadata
 from pathlib import Path
 
@@ -120,15 +121,19 @@ def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, no
 def figure_stamp(prov: dict, suite_name: str | None = None) -> str:
     """One line for under every figure: the suite, the cards and code versions its runs and
     evaluations were produced with, and when the report was made (the index's Provenance has all)."""
-    def listed(values, short=None):
-        values = [short(v) if short else v for v in values]
-        return ", ".join(dict.fromkeys(values)) if values else "none recorded"
+    def listed(values, short=None, most=3):  # a long list would widen the PNG to fit it
+        values = list(dict.fromkeys(short(v) if short else v for v in values))
+        if not values:
+            return "none recorded"
+        more = f" +{len(values) - most} more" if len(values) > most else ""
+        return ", ".join(values[:most]) + more
 
     def card(device: str) -> str:  # "gpu:NVIDIA H200 x1" -> "NVIDIA H200"
         return device.split(":", 1)[-1].rsplit(" x", 1)[0]
 
-    def short(version: str) -> str:  # a commit as git log --oneline prints it, keeping "-dirty"
-        return str(version)[:7] + ("-dirty" if str(version).endswith("-dirty") else "")
+    def short(version: str) -> str:  # a commit hash as git log --oneline prints it, keeping "-dirty"
+        m = re.fullmatch(r"([0-9a-f]{7,40})(-dirty)?", str(version))
+        return m.group(1)[:7] + (m.group(2) or "") if m else str(version)
 
     parts = [f"suite {suite_name}" if suite_name else None,
              f"on {listed(prov['devices'], card)}",
