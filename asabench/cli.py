@@ -595,13 +595,13 @@ def report(
     from asabench.report.build import build_report
 
     root = registry_for(results, must_exist=True).root
-    name, budgets = None, None
+    name, budgets, about = None, None, None
     if suite is not None:
         from asabench import suites
 
         spec = suites.load_suite(suite)
-        name, budgets = spec.name, spec.table_budget
-    manifest = build_report(root, out or root / "report", name, budgets)
+        name, budgets, about = spec.name, spec.table_budget, spec.description
+    manifest = build_report(root, out or root / "report", name, budgets, suite_description=about)
     console.print(f"report: {manifest['index']}  ({len(manifest['figures'])} figures, {len(manifest['tables'])} tables, "
                   f"{len(manifest['missing'])} with missing data)")
 

@@ -135,7 +135,7 @@ def built(tmp_path_factory):
     root = tmp_path_factory.mktemp("registry") / "results"
     make_registry(root)
     out = tmp_path_factory.mktemp("report") / "report"
-    manifest = build_report(root, out, suite_name="suites/synthetic.toml")
+    manifest = build_report(root, out, suite_name="suites/synthetic.toml", suite_description="synthetic, not a result")
     return root, out, manifest
 
 
@@ -278,6 +278,14 @@ def test_figure8_says_when_a_scale_changes_no_return(built, tmp_path):
     (fig,) = figures.fig8_model_change(flat, tmp_path, tasks=[PEND], runs=runs)
     assert "Scaling the damping changed no method's return by 0.1%: the model may have" in fig.caption
     assert "mass" not in fig.caption.split("Scaling the")[1]
+
+
+def test_the_index_says_what_the_suite_is_and_where_its_numbers_come_from(built):
+    _, out, _ = built
+    md = (out / "index.md").read_text()
+    head = md.split("## How the numbers are computed")[0]
+    assert "Suite: synthetic, not a result." in head
+    assert "(the line under every figure): asabench · suite synthetic · on test · code test-abc · report " in head
 
 
 def test_figures_carry_their_provenance():

@@ -120,7 +120,8 @@ def _ship(results: Path, tmp: Path, dest: Path, suite_file: Path, suite, max_mb:
     with sqlite3.connect(results / "registry.sqlite") as src:
         src.backup(dst)
     shutil.copy2(suite_file, tmp / "suite.toml")
-    build_report(tmp, tmp / "report", suite.name, suite.table_budget, registry_label=str(dest / "registry.sqlite"))
+    build_report(tmp, tmp / "report", suite.name, suite.table_budget, registry_label=str(dest / "registry.sqlite"),
+                 suite_description=suite.description)
     done = [r[0] for r in dst.execute("select run_id from runs where status='completed' order by run_id")]
     policies = {}
     for run_id in done:

@@ -16,7 +16,7 @@ from asabench.report import tables as tab
 from asabench.report.common import (MISSING, PAPER_TASKS, CellIndex, budget_for, order_tasks,
                                     resolve_table_budget)
 from asabench.report.render import Doc
-from asabench.report.sources import add_provenance, config_table, figure_stamp, provenance
+from asabench.report.sources import add_provenance, config_table, figure_stamp, provenance, suite_label
 from asabench.report.style import relpath
 
 PROTOCOL_TEXT = (
@@ -73,8 +73,7 @@ def _tasks(runs, curves, evals) -> list[str]:
 def _title(suite_name) -> str:
     if not suite_name:
         return "asabench report"
-    name = Path(str(suite_name)).stem if str(suite_name).endswith(".toml") else str(suite_name)
-    return f"asabench report — suite {name}"
+    return f"asabench report — suite {suite_label(suite_name)}"
 
 
 def add_stability(doc: Doc, table: pd.DataFrame, level: int = 3) -> None:
@@ -100,7 +99,8 @@ def add_stats(doc: Doc, iqms: pd.DataFrame, worst: pd.DataFrame, pois: pd.DataFr
 
 
 def build_report(results_root, out_dir, suite_name: str | None = None,
-                 table_budget: Mapping[str, float] | None = None, registry_label: str | None = None) -> dict:
+                 table_budget: Mapping[str, float] | None = None, registry_label: str | None = None,
+                 suite_description: str | None = None) -> dict:
     """Read the registry at ``results_root`` once and write the report into ``out_dir``.
 
     ``registry_label`` is the registry path the provenance names, when the report is built
@@ -165,7 +165,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     diag_files = figs.diagnostics_figures(curves, out, ftasks, runs, stamp)  # beyond the paper: never "missing"
 
     doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois,
-                 stability_table, missing, runs, evals, segments)
+                 stability_table, missing, runs, evals, segments, suite_description, stamp)
     index_md, index_html = out / "index.md", out / "index.html"
     index_md.write_text(doc.to_markdown(), encoding="utf-8")
     index_html.write_text(doc.to_html(), encoding="utf-8")
@@ -183,11 +183,15 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
 
 
 def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, stability_table, missing,
-           runs, evals, segments=None) -> Doc:
+           runs, evals, segments=None, suite_description=None, stamp="") -> Doc:
     doc = Doc(_title(suite_name))
     doc.p(f"Reproduction of Erdem & Üre (2025), \"Learning to Balance Mixed Adversarial Attacks for Robust RL\" "
           f"(ASA-PPO). Generated {prov['generated']} from {prov['runs']} runs and {prov['evaluations']} "
           f"evaluation rows. Tasks: {', '.join(tasks) if tasks else MISSING}.", "note")
+    if suite_description:  # e.g. the smoke suite's "tiny, not a result", before anyone reads a number
+        doc.p(f"Suite: {suite_description}.", "note")
+    if stamp:
+        doc.p(f"Where the numbers come from (the line under every figure): {stamp}.", "note")
     doc.items(["[How the numbers are computed](#protocol)", "[Headline](#headline)", "[Tables 2–5](#tables)",
                "[Figures 3–8](#figures)", "[Statistics](#statistics)", "[Missing results](#missing)",
                "[Provenance](#provenance)"])

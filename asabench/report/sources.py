@@ -118,6 +118,11 @@ def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, no
     }
 
 
+def suite_label(suite_name) -> str:
+    """A suite as the report names it: 'quick', also when given as suites/quick.toml."""
+    return Path(str(suite_name)).stem if str(suite_name).endswith(".toml") else str(suite_name)
+
+
 def figure_stamp(prov: dict, suite_name: str | None = None) -> str:
     """One line for under every figure: the suite, the cards and code versions its runs and
     evaluations were produced with, and when the report was made (the index's Provenance has all)."""
@@ -135,7 +140,7 @@ def figure_stamp(prov: dict, suite_name: str | None = None) -> str:
         m = re.fullmatch(r"([0-9a-f]{7,40})(-dirty)?", str(version))
         return m.group(1)[:7] + (m.group(2) or "") if m else str(version)
 
-    parts = [f"suite {suite_name}" if suite_name else None,
+    parts = [f"suite {suite_label(suite_name)}" if suite_name else None,
              f"on {listed(prov['devices'], card)}",
              f"code {listed(prov['code_versions'], short)}",
              f"report {prov['generated'][:10]} (code {short(prov['report_code_version'])})"]
