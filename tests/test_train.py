@@ -239,6 +239,19 @@ def test_divergence_stops_with_iteration_named(tmp_path, monkeypatch):
     assert run["status"] == "failed"
 
 
+def test_a_run_touches_its_heartbeat_between_checkpoints(tmp_path, monkeypatch):
+    from asabench.registry import Registry
+
+    touched = []
+    monkeypatch.setattr(runner, "HEARTBEAT_EVERY_S", -1.0)  # every iteration, as if each took minutes
+    monkeypatch.setattr(Registry, "touch", lambda self, run_id: touched.append(run_id))
+    reg = Registry(tmp_path)
+    (rid,) = runner.train(tiny_config(method="ppo", checkpoint_every=100), [0], reg, progress=False,
+                          log=lambda *_: None)
+    assert touched == [rid] * 4  # 4 iterations and one checkpoint, at the end
+    assert reg.get_run(rid)["status"] == "completed"
+
+
 def test_ctrl_c_leaves_a_paused_run_not_a_failed_one(tmp_path, monkeypatch):
     from asabench.registry import Registry
 
