@@ -88,6 +88,11 @@ class TrainConfig:
     """Episodes per evaluation during training (full length, deterministic policy)."""
     checkpoint_every: int = 20
     """Save a checkpoint every this many iterations (and always at the end)."""
+    entropy_estimator: str = "gaussian"
+    """The entropy in both players' bonus. 'gaussian': the unsquashed Gaussian's, which grows without
+    bound with the scale and so pulls toward saturated outputs (every stored result so far). 'tanh':
+    brax's sampled estimate for the tanh-squashed policy (bounded by log 2 per dimension); on the
+    CPU learning test it learned more slowly (README design notes)."""
     matmul_precision: str = "highest"
     """jax_default_matmul_precision. 'highest' is full float32: TF32 breaks Playground training."""
     frozen_protagonist: str = ""
@@ -265,6 +270,7 @@ def from_dict(d: Mapping[str, Any]) -> TrainConfig:
 
 
 MATMUL_PRECISIONS = ("highest", "high", "default", "float32", "tensorfloat32", "bfloat16")
+ENTROPY_ESTIMATORS = ("gaussian", "tanh")
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -307,6 +313,8 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"impl must be 'jax' or 'warp' (got '{cfg.impl}')")
     if cfg.matmul_precision not in MATMUL_PRECISIONS:
         raise ConfigError(f"matmul_precision '{cfg.matmul_precision}' is not one of {', '.join(MATMUL_PRECISIONS)}")
+    if cfg.entropy_estimator not in ENTROPY_ESTIMATORS:
+        raise ConfigError(f"entropy_estimator '{cfg.entropy_estimator}' is not one of {', '.join(ENTROPY_ESTIMATORS)}")
     for name in ("policy_hidden_layer_sizes", "value_hidden_layer_sizes", "adversary_hidden_layer_sizes"):
         if not getattr(cfg, name) or min(getattr(cfg, name)) <= 0:
             raise ConfigError(f"config key '{name}' must be a non-empty list of positive sizes")

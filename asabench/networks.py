@@ -2,7 +2,11 @@
 
 Every policy outputs the mean and (softplus) scale of a Gaussian over a raw vector u; the action
 is tanh(u), so it lies in [-1, 1] as the paper requires. Log-probabilities are those of u: the
-tanh Jacobian is the same under old and new parameters, so it cancels in PPO's ratio.
+tanh Jacobian is the same under old and new parameters, so it cancels in PPO's ratio. The entropy
+is the unsquashed Gaussian's, unless the loss hands in standard-normal ``noise``: then it is
+brax's estimate for the squashed policy (NormalTanhDistribution.entropy), the Gaussian's entropy
+plus log|d tanh/du| at one reparameterised sample (config ``entropy_estimator``). The Gaussian's
+grows without bound with the scale, so its bonus pulls toward saturated +-1 outputs.
 
 Adversary architectures (`kind`):
 - none:     no perturbation (PPO).
@@ -65,6 +69,20 @@ def gaussian_entropy(logits):
     return jnp.sum(0.5 + 0.5 * math.log(2 * math.pi) + jnp.log(scale), axis=-1)
 
 
+def tanh_gaussian_entropy(logits, noise):
+    """Entropy of tanh(u), u ~ N(loc, scale), as brax estimates it: the Gaussian's entropy plus
+    log|d tanh/du| at u = loc + scale * noise (noise ~ N(0, 1); the gradient reaches loc and scale)."""
+    loc, scale = _loc_scale(logits)
+    u = loc + scale * noise
+    log_det = 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))  # log(1 - tanh(u)^2), stable
+    return gaussian_entropy(logits) + jnp.sum(log_det, axis=-1)
+
+
+def policy_entropy(logits, noise=None):
+    """The unsquashed Gaussian's entropy, or with ``noise`` the squashed policy's (brax's estimate)."""
+    return gaussian_entropy(logits) if noise is None else tanh_gaussian_entropy(logits, noise)
+
+
 def gaussian_mode(logits):
     return _loc_scale(logits)[0]
 
@@ -96,9 +114,10 @@ class Protagonist:
         raw = gaussian_sample(logits, key)
         return jnp.tanh(raw), raw, gaussian_log_prob(logits, raw)
 
-    def log_prob_entropy(self, params, obs, raw):
+    def log_prob_entropy(self, params, obs, raw, noise=None):
+        """log pi(raw) and the entropy (see `policy_entropy`; ``noise``: N(0, 1) of raw's shape)."""
         logits = self._policy.apply(params["policy"], obs)
-        return gaussian_log_prob(logits, raw), gaussian_entropy(logits)
+        return gaussian_log_prob(logits, raw), policy_entropy(logits, noise)
 
     def mode(self, params, obs):
         return jnp.tanh(gaussian_mode(self._policy.apply(params["policy"], obs)))
@@ -219,15 +238,18 @@ class Adversary:
         raw = gaussian_sample(logits, key)
         return (*self.split(jnp.tanh(raw)), raw, gaussian_log_prob(logits, raw))
 
-    def log_prob_entropy(self, params, obs, raw):
+    def log_prob_entropy(self, params, obs, raw, noise=None):
+        """As Protagonist.log_prob_entropy; the two-head adversary's are the means over its heads."""
         if self.kind == "two_head":
             raw_s, raw_a = raw[..., : self.obs_size], raw[..., self.obs_size:]
+            noise_s, noise_a = (None, None) if noise is None else (noise[..., : self.obs_size],
+                                                                   noise[..., self.obs_size:])
             logits_s, logits_a = self._two.apply(params["policy"], obs, jnp.tanh(raw_s))
             logp = 0.5 * (gaussian_log_prob(logits_s, raw_s) + gaussian_log_prob(logits_a, raw_a))
-            ent = 0.5 * (gaussian_entropy(logits_s) + gaussian_entropy(logits_a))
+            ent = 0.5 * (policy_entropy(logits_s, noise_s) + policy_entropy(logits_a, noise_a))
             return logp, ent
         logits = self._single.apply(params["policy"], obs)
-        return gaussian_log_prob(logits, raw), gaussian_entropy(logits)
+        return gaussian_log_prob(logits, raw), policy_entropy(logits, noise)
 
     def mode(self, params, obs, key=None):
         """Deterministic perturbation (the means); a random adversary stays random (needs key)."""

@@ -51,8 +51,9 @@ def clipped_surrogate(log_prob, old_log_prob, advantages, epsilon):
 
 def ppo_loss(params, batch, *, log_prob_entropy: Callable, value: Callable, clipping_epsilon: float,
              vf_cost: float, entropy_cost: float, normalize_advantage: bool):
-    """Total loss for one minibatch; `batch` holds flat [N, ...] arrays."""
-    log_prob, entropy = log_prob_entropy(params, batch["obs"], batch["raw"])
+    """Total loss for one minibatch; `batch` holds flat [N, ...] arrays (and `noise`, N(0, 1) draws of
+    raw's shape, where the entropy is the squashed policy's sampled estimate)."""
+    log_prob, entropy = log_prob_entropy(params, batch["obs"], batch["raw"], batch.get("noise"))
     adv = batch["advantages"]
     if normalize_advantage:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
@@ -71,10 +72,12 @@ def make_optimizer(learning_rate: float, max_grad_norm: float) -> optax.Gradient
 
 
 def update(player: PlayerState, data: dict, key, *, optimizer, loss_fn: Callable, num_epochs: int,
-           num_minibatches: int):
+           num_minibatches: int, entropy_noise: bool = False):
     """All epochs and minibatches over `data` ([N, T, ...] trajectories), in one traced program.
 
     Trajectories are shuffled as wholes, as brax does; advantages were computed beforehand.
+    With `entropy_noise`, every epoch adds fresh N(0, 1) `noise` of `data["raw"]`'s shape, for the
+    sampled entropy of the squashed policy (brax draws one per minibatch step).
     """
     n = jax.tree_util.tree_leaves(data)[0].shape[0]
     grad_fn = jax.grad(loss_fn, has_aux=True)
@@ -89,9 +92,12 @@ def update(player: PlayerState, data: dict, key, *, optimizer, loss_fn: Callable
         return (params, opt_state), metrics
 
     def epoch(carry, k):
-        perm = jax.random.permutation(k, n)
+        perm = jax.random.permutation(k, n)  # as before entropy_noise existed: the default is unchanged
+        k_noise = jax.random.fold_in(k, 1)
+        noisy = data if not entropy_noise else {
+            **data, "noise": jax.random.normal(k_noise, data["raw"].shape, data["raw"].dtype)}
         shuffled = jax.tree_util.tree_map(
-            lambda x: x[perm].reshape((num_minibatches, n // num_minibatches) + x.shape[1:]), data)
+            lambda x: x[perm].reshape((num_minibatches, n // num_minibatches) + x.shape[1:]), noisy)
         # Keep minibatches split across devices (a no-op on one), so gradients are all-reduced.
         shuffled = sharding.constrain_batch(shuffled)
         return jax.lax.scan(minibatch, carry, shuffled)

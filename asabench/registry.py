@@ -247,8 +247,14 @@ def _sha256(text: str) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
+# Keys added after runs were stored, left out of the hash at the value those runs used, so that
+# their ids (and the registries that hold them) stay valid.
+HASH_OMITTED_AT = {"entropy_estimator": "gaussian"}
+
+
 def _without_seed(resolved_config: dict) -> dict:
-    return {k: v for k, v in dict(resolved_config).items() if k != "seed"}
+    return {k: v for k, v in dict(resolved_config).items()
+            if k != "seed" and not (k in HASH_OMITTED_AT and v == HASH_OMITTED_AT[k])}
 
 
 def config_hash(resolved_config: dict) -> str:

@@ -145,7 +145,8 @@ class Trainer:
             clipping_epsilon=cfg.clipping_epsilon, vf_cost=cfg.vf_cost, entropy_cost=cfg.entropy_cost,
             normalize_advantage=cfg.normalize_advantage)
         return ppo.update(player, data, key, optimizer=self.optimizer, loss_fn=loss_fn,
-                          num_epochs=cfg.num_updates_per_batch, num_minibatches=cfg.num_minibatches)
+                          num_epochs=cfg.num_updates_per_batch, num_minibatches=cfg.num_minibatches,
+                          entropy_noise=cfg.entropy_estimator == "tanh")
 
     def _maybe(self, pred, fn, player):
         out_shape = jax.eval_shape(fn, player)

@@ -64,6 +64,7 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["train", "--set", "frozen_protagonist=x"], "'frozen_protagonist' is set by `asabench attack`"),
     (["train", "--set", "clipping_epsilon=-1"], "clipping_epsilon must be in (0, 1]"),
     (["train", "--set", "matmul_precision=fast"], "not one of highest, high, default, float32"),
+    (["train", "--set", "entropy_estimator=exact"], "entropy_estimator 'exact' is not one of gaussian, tanh"),
     (["train", "--time-limit", "0"], "--time-limit must be positive"),
     (["sweep", "suites/smoke.toml", "--time-limit", "-1"], "--time-limit must be positive"),
     (["train", "--env", "CartpoleBalance", "--set", "impl=warp", "--no-progress"], "impl='warp' needs warp-lang installed and a GPU"),

@@ -23,6 +23,7 @@ from asabench.networks import (
     Protagonist,
     TwoHeadPolicy,
     gaussian_entropy,
+    tanh_gaussian_entropy,
     gaussian_log_prob,
     gaussian_mode,
     gaussian_sample,
@@ -65,6 +66,13 @@ def ref_normal_entropy(logits):
     d = sigma.shape[-1]
     # H = d/2 * log(2 pi e) + sum log sigma
     return 0.5 * d * np.log(2.0 * np.pi * np.e) + np.sum(np.log(sigma), axis=-1)
+
+
+def ref_tanh_entropy(logits, noise):
+    """H(tanh U) = H(U) + E log(1 - tanh(U)^2), the expectation at one sample u = mu + sigma * noise."""
+    mu, sigma = ref_loc_scale(logits)
+    u = mu + sigma * np_(noise).astype(np.float64)
+    return ref_normal_entropy(logits) + np.sum(np.log1p(-np.tanh(u) ** 2), axis=-1)
 
 
 def ref_dense(p, x):
@@ -286,12 +294,13 @@ def _stub_batch(n=16, seed=4):
         "log_prob": rng.normal(size=n) * 0.3,
         "advantages": rng.normal(size=n) * 2.0 + 1.0,
         "targets": rng.normal(size=n),
+        "noise": rng.normal(size=(n, 2)),
     }.items()}
 
 
-def _stub_lpe(params, obs, raw):
+def _stub_lpe(params, obs, raw, noise):
     lp = params["a"] * raw[:, 0] + 0.1 * obs[:, 1]
-    ent = params["b"] + obs[:, 0] ** 2
+    ent = params["b"] + obs[:, 0] ** 2 + noise[:, 1]
     return lp, ent
 
 
@@ -309,7 +318,7 @@ def test_ppo_loss_composition(normalize_advantage):
                             normalize_advantage=normalize_advantage)
     b = {k: np_(v) for k, v in batch.items()}
     lp = 0.4 * b["raw"][:, 0] + 0.1 * b["obs"][:, 1]
-    ent = 1.3 + b["obs"][:, 0] ** 2
+    ent = 1.3 + b["obs"][:, 0] ** 2 + b["noise"][:, 1]  # the loss hands the batch's noise on
     v = -0.7 * b["obs"][:, 2]
     adv = b["advantages"]
     if normalize_advantage:
@@ -484,6 +493,30 @@ def test_gaussian_entropy_analytic_and_monte_carlo():
     assert mc_np == pytest.approx(ref_normal_entropy(logits[2]), abs=0.02)
 
 
+def test_tanh_gaussian_entropy_is_the_entropy_of_the_squashed_action():
+    """Averaged over noise, the estimator is H(tanh U) = -E log p_Y(tanh U), here integrated
+    numerically with p_Y(tanh u) = p_U(u) cosh(u)^2 (the change of variables y = tanh u); unlike the
+    Gaussian's entropy it is bounded by that of U(-1, 1), log 2."""
+    for loc, s in ((0.3, -0.5), (0.0, 1.0), (1.5, 0.2), (0.0, 4.0)):
+        logits = jnp.asarray([[loc, s]], jnp.float32)
+        mu, sigma = (float(v[0, 0]) for v in ref_loc_scale(np.array([[loc, s]])))
+        u = np.linspace(mu - 12 * sigma, mu + 12 * sigma, 2_000_001)
+        log_p_u = -0.5 * ((u - mu) / sigma) ** 2 - np.log(sigma * np.sqrt(2 * np.pi))
+        log_cosh = np.logaddexp(u, -u) - np.log(2.0)
+        integrand = -np.exp(log_p_u) * (log_p_u + 2.0 * log_cosh)
+        exact = float(np.sum((integrand[1:] + integrand[:-1]) / 2 * np.diff(u)))
+        noise = jax.random.normal(jax.random.PRNGKey(7), (400_000, 1))
+        est = np_(tanh_gaussian_entropy(jnp.broadcast_to(logits, (400_000, 2)), noise))
+        mc = float(est.mean())
+        assert mc == pytest.approx(exact, abs=5 * est.std() / np.sqrt(est.size) + 1e-3), (loc, s)
+        assert mc <= math.log(2.0) + 0.01
+    # the Gaussian's own entropy keeps growing with the scale; the squashed one does not
+    wide = jnp.asarray([[0.0, 8.0]], jnp.float32)
+    noise = jax.random.normal(jax.random.PRNGKey(8), (100_000, 1))
+    assert float(gaussian_entropy(wide)[0]) > 3.0
+    assert float(jnp.mean(tanh_gaussian_entropy(jnp.broadcast_to(wide, (100_000, 2)), noise))) < 0.0
+
+
 def test_protagonist_vs_numpy_forward():
     prot = Protagonist(OBS, ACT, HID, HID)
     params = randomize_biases(prot.init(jax.random.PRNGKey(2)), 3)
@@ -492,9 +525,12 @@ def test_protagonist_vs_numpy_forward():
     action, raw, logp = prot.sample(params, obs, jax.random.PRNGKey(4))
     np.testing.assert_allclose(np_(action), np.tanh(np_(raw)), atol=1e-6)
     np.testing.assert_allclose(np_(logp), ref_normal_log_prob(logits, raw), rtol=1e-4, atol=1e-4)
-    lp, ent = prot.log_prob_entropy(params, obs, raw)
+    noise = jnp.asarray(np.random.default_rng(19).normal(size=(6, ACT)), jnp.float32)
+    lp, ent = prot.log_prob_entropy(params, obs, raw, noise)
     np.testing.assert_allclose(np_(lp), np_(logp), rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(np_(ent), ref_normal_entropy(logits), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np_(ent), ref_tanh_entropy(logits, noise), rtol=1e-4, atol=1e-4)
+    _, ent_gaussian = prot.log_prob_entropy(params, obs, raw)  # entropy_estimator = "gaussian"
+    np.testing.assert_allclose(np_(ent_gaussian), ref_normal_entropy(logits), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np_(prot.mode(params, obs)), np.tanh(logits[:, :ACT]), atol=1e-5)
     v = ref_mlp(params["value"]["params"], obs, len(HID) + 1)[:, 0]
     np.testing.assert_allclose(np_(prot.value(params, obs)), v, rtol=1e-5, atol=1e-5)
@@ -534,15 +570,16 @@ def test_two_head_action_head_depends_on_state_perturbation(two_head):
     lpa1, lpa2 = ref_normal_log_prob(la1, raw_a), ref_normal_log_prob(la2, raw_a)
     assert np.all(np.abs(lpa1 - lpa2) > 1e-5)
     # ... and log_prob_entropy sees it: the change in the joint log-prob is not only the state part
-    lp1, ent1 = adv.log_prob_entropy(params, obs, jnp.concatenate([raw_s1, raw_a], -1))
-    lp2, ent2 = adv.log_prob_entropy(params, obs, jnp.concatenate([raw_s2, raw_a], -1))
+    noise = jnp.asarray(rng.normal(size=(6, OBS + ACT)), jnp.float32)
+    lp1, ent1 = adv.log_prob_entropy(params, obs, jnp.concatenate([raw_s1, raw_a], -1), noise)
+    lp2, ent2 = adv.log_prob_entropy(params, obs, jnp.concatenate([raw_s2, raw_a], -1), noise)
     lps1, lps2 = ref_normal_log_prob(logits_s, raw_s1), ref_normal_log_prob(logits_s, raw_s2)
     np.testing.assert_allclose(np_(lp2) - np_(lp1), 0.5 * ((lps2 - lps1) + (lpa2 - lpa1)),
                                rtol=1e-4, atol=1e-4)
     assert np.all(np.abs(np_(ent2) - np_(ent1)) > 1e-6)  # the action head's scale moved
     # changing raw_a alone leaves the state head untouched: difference = half the action part
     raw_a2 = raw_a + 0.5
-    lp3, ent3 = adv.log_prob_entropy(params, obs, jnp.concatenate([raw_s1, raw_a2], -1))
+    lp3, ent3 = adv.log_prob_entropy(params, obs, jnp.concatenate([raw_s1, raw_a2], -1), noise)
     np.testing.assert_allclose(np_(lp3) - np_(lp1), 0.5 * (ref_normal_log_prob(la1, raw_a2) - lpa1),
                                rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(np_(ent3), np_(ent1), rtol=1e-6)
@@ -556,10 +593,14 @@ def test_two_head_log_prob_entropy_is_mean_of_heads(two_head):
     # independent numpy forward, the action head conditioned on tanh(raw_s)
     _, ls, la = ref_two_head(params, np_(obs), np.tanh(raw_s))
     lp_s, lp_a = ref_normal_log_prob(ls, raw_s), ref_normal_log_prob(la, raw_a)
-    h_s, h_a = ref_normal_entropy(ls), ref_normal_entropy(la)
-    lp, ent = adv.log_prob_entropy(params, obs, jnp.asarray(raw, jnp.float32))
+    noise = rng.normal(size=(6, OBS + ACT))
+    h_s, h_a = ref_tanh_entropy(ls, noise[:, :OBS]), ref_tanh_entropy(la, noise[:, OBS:])
+    lp, ent = adv.log_prob_entropy(params, obs, jnp.asarray(raw, jnp.float32), jnp.asarray(noise, jnp.float32))
     np.testing.assert_allclose(np_(lp), 0.5 * (lp_s + lp_a), rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(np_(ent), 0.5 * (h_s + h_a), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np_(ent), 0.5 * (h_s + h_a), rtol=1e-4, atol=1e-4)
+    _, ent_gaussian = adv.log_prob_entropy(params, obs, jnp.asarray(raw, jnp.float32))
+    np.testing.assert_allclose(np_(ent_gaussian), 0.5 * (ref_normal_entropy(ls) + ref_normal_entropy(la)),
+                               rtol=1e-5, atol=1e-5)
     # not the sum
     assert np.all(np.abs(np_(lp) - (lp_s + lp_a)) > 1e-3)
     assert np.all(np.abs(np_(ent) - (h_s + h_a)) > 1e-3)
@@ -572,7 +613,7 @@ def test_two_head_sample_consistent_and_bounded(two_head):
         a_s, a_a, raw, logp = adv.sample(params, o, jax.random.PRNGKey(5))
         assert a_s.shape == o.shape[:-1] + (OBS,) and a_a.shape == o.shape[:-1] + (ACT,)
         assert raw.shape == o.shape[:-1] + (OBS + ACT,) and logp.shape == o.shape[:-1]
-        lp, _ = adv.log_prob_entropy(params, o, raw)
+        lp, _ = adv.log_prob_entropy(params, o, raw, jnp.zeros_like(raw))
         np.testing.assert_allclose(np_(logp), np_(lp), rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(np_(a_s), np.tanh(np_(raw[:, :OBS])), atol=1e-6)
         np.testing.assert_allclose(np_(a_a), np.tanh(np_(raw[:, OBS:])), atol=1e-6)  # so within [-1, 1]
@@ -607,9 +648,12 @@ def test_single_head_kinds_split(kind):
         np.testing.assert_allclose(np_(a_a), sq[:, OBS:], atol=1e-6)
     logits = ref_mlp(params["policy"]["params"], obs, len(HID) + 1)
     np.testing.assert_allclose(np_(logp), ref_normal_log_prob(logits, raw), rtol=1e-4, atol=1e-4)
-    lp, ent = adv.log_prob_entropy(params, obs, raw)
+    noise = jnp.asarray(np.random.default_rng(32).normal(size=(6, size)), jnp.float32)
+    lp, ent = adv.log_prob_entropy(params, obs, raw, noise)
     np.testing.assert_allclose(np_(lp), np_(logp), rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(np_(ent), ref_normal_entropy(logits), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np_(ent), ref_tanh_entropy(logits, noise), rtol=1e-4, atol=1e-4)
+    _, ent_gaussian = adv.log_prob_entropy(params, obs, raw)
+    np.testing.assert_allclose(np_(ent_gaussian), ref_normal_entropy(logits), rtol=1e-5, atol=1e-5)
     # split of a known vector
     vec = jnp.arange(1, size + 1, dtype=jnp.float32)[None] / 10.0
     s_part, a_part = adv.split(vec)
@@ -776,3 +820,20 @@ def test_select_per_environment_mixed_ranks():
     # all done / none done
     np.testing.assert_array_equal(np.asarray(select(jnp.ones(E), ja, jb)["z"]), np.asarray(ja["z"]))
     np.testing.assert_array_equal(np.asarray(select(jnp.zeros(E), ja, jb)["z"]), np.asarray(jb["z"]))
+
+
+def test_update_draws_entropy_noise_only_when_asked():
+    seen = []
+
+    def loss_fn(params, flat):
+        seen.append(sorted(flat))
+        return jnp.sum(params["w"]) * 0.0 + jnp.mean(flat.get("noise", jnp.zeros(1)) ** 2), {}
+
+    data = {"raw": jnp.zeros((4, 2, 3)), "obs": jnp.zeros((4, 2, 1))}
+    w = {"w": jnp.zeros(2)}
+    player = PlayerState(params=w, opt_state=optax.sgd(0.1).init(w), stats=init_stats(1))
+    for noise in (False, True):
+        seen.clear()
+        ppo.update(player, data, jax.random.PRNGKey(0), optimizer=optax.sgd(0.1), loss_fn=loss_fn, num_epochs=2,
+                   num_minibatches=2, entropy_noise=noise)
+        assert seen and all(("noise" in keys) == noise for keys in seen)

@@ -239,6 +239,24 @@ def test_divergence_stops_with_iteration_named(tmp_path, monkeypatch):
     assert run["status"] == "failed"
 
 
+def test_the_tanh_entropy_estimator_trains_both_players():
+    """entropy_estimator='tanh' (brax's squashed-policy entropy) runs the same program shape with a
+    sampled entropy: finite, and below the Gaussian's, which it corrects by log(1 - tanh^2) <= 0."""
+    def entropies(estimator):
+        tr = trainer.make_train(tiny_config(method="asa", eta=0.1, kappa=0.1, entropy_estimator=estimator))
+        state = tr.init_seeds(trainer.seed_keys([0]))
+        out = {}
+        for i, player in enumerate(("protagonist", "adversary")):  # the alternating schedule's first two
+            state, m = tr.iterate(state, tr.phase(i))
+            out[f"{player}/entropy"] = float(np.asarray(m[f"{player}/entropy"]).ravel()[0])
+        return out
+
+    gauss, tanh = entropies("gaussian"), entropies("tanh")
+    assert set(gauss) == set(tanh) == {"protagonist/entropy", "adversary/entropy"}
+    for k in gauss:
+        assert np.isfinite(tanh[k]) and tanh[k] < gauss[k], (k, gauss, tanh)
+
+
 def test_a_run_touches_its_heartbeat_between_checkpoints(tmp_path, monkeypatch):
     from asabench.registry import Registry
 
