@@ -68,6 +68,7 @@ DB_NAME = "registry.sqlite"
 RUNS_DIR = "runs"
 BUSY_TIMEOUT_S = 30.0
 DEFAULT_STALE_AFTER_S = 600.0
+REUSED_PID_AFTER = 6  # stale_afters of silence after which a live same-host pid is not the run's
 FLOAT_TOL = 1e-9
 
 RUN_KINDS = ("train", "attack")
@@ -540,8 +541,9 @@ class Registry:
         unless ``force``.
 
         A 'running' row is stale when it was claimed on this host by a pid that no
-        longer exists, or on another host and its heartbeat is older than
-        ``self.stale_after`` seconds (a pid of another host cannot be asked).
+        longer exists (or whose heartbeat is older than ``REUSED_PID_AFTER`` times
+        ``self.stale_after``: the pid was reused), or on another host and its heartbeat
+        is older than ``self.stale_after`` seconds (a pid of another host cannot be asked).
         The whole check-and-set is one IMMEDIATE transaction, so of two processes
         claiming at once exactly one wins.
         """
@@ -659,10 +661,13 @@ class Registry:
         return "paused" if is_paused(run["status"], run.get("message")) else run["status"]
 
     def _is_stale(self, row: sqlite3.Row | dict, now: float, host: str) -> bool:
-        if row["host"] == host:  # the pid answers for itself: a first compile can outlast stale_after
-            return not _pid_alive(row["pid"])
         heartbeat = row["heartbeat"]
-        return heartbeat is None or now - float(heartbeat) > self.stale_after
+        age = float("inf") if heartbeat is None else now - float(heartbeat)
+        if row["host"] == host:
+            # The pid answers for itself, since a first compile can outlast stale_after; but after
+            # REUSED_PID_AFTER stale_afters of silence a live pid is taken for a reused one.
+            return not _pid_alive(row["pid"]) or age > REUSED_PID_AFTER * self.stale_after
+        return age > self.stale_after
 
     def _update_run(self, run_id: str, sets: dict) -> None:
         with self._write() as conn:

@@ -242,12 +242,15 @@ def test_stale_dead_pid_and_old_heartbeat(tmp_path):
 
     # this host, live pid, heartbeat long past stale_after (a first compile can take that long):
     # the process answers for itself, so the run is busy, not stale
-    _set_row(tmp_path, "run-old", heartbeat=time.time() - 6000)
+    _set_row(tmp_path, "run-old", heartbeat=time.time() - 3000)
     with pytest.raises(RunBusyError):
         _claim(r, "run-old")
     assert r.shown_status(r.get_run("run-old")) == "running"
     r.touch("run-old")
     assert time.time() - r.get_run("run-old")["heartbeat"] < 60 and r.get_run("run-old")["steps_done"] == 0
+    # ... but an hour and more of silence under a live pid: the pid was reused by another process
+    _set_row(tmp_path, "run-old", heartbeat=time.time() - 3700)
+    assert r.shown_status(r.get_run("run-old")) == "stale" and _claim(r, "run-old") == "resume"
 
 
 def test_find_runs_and_prefix_lookup(tmp_path):
