@@ -81,12 +81,18 @@ def setup_jax():
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def _registry_root(results: Optional[Path]) -> Path:
+    from asabench.registry import default_root
+
+    return Path(results or default_root())
+
+
 def registry_for(results: Optional[Path], must_exist: bool = False):
     """The registry at --results. Commands that only read it (or need runs already in it) pass
     must_exist, so that a mistyped path is an error rather than a new, empty registry."""
-    from asabench.registry import Registry, RegistryError, default_root
+    from asabench.registry import Registry, RegistryError
 
-    root = Path(results or default_root())
+    root = _registry_root(results)
     if must_exist and not (root / "registry.sqlite").is_file():
         raise RegistryError(f"no registry at {root} (expected {root / 'registry.sqlite'}); pass --results DIR")
     return Registry(root)
@@ -441,6 +447,8 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
     """Show one run: its config, status, provenance, curves and evaluations (or a seed group's summary)."""
     import json
 
+    from asabench.registry import SHOWN_STATUSES
+
     reg = registry_for(results, must_exist=True)
     ids = reg.resolve_group(run_id)
     if len(ids) > 1:
@@ -452,7 +460,7 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
         if run.get(key) is not None:
             run[key] = _utc(run[key])
     console.print_json(json.dumps(run, default=str))
-    if shown in ("stale", "paused"):  # what to do next; a failed run's message already says why
+    if shown in SHOWN_STATUSES:  # what to do next; a failed run's message already says why
         why = "its process is gone" if shown == "stale" else "it was stopped"
         how = ("rerun its `asabench train` command with --resume" if run["kind"] == "train"
                else "rerun its `asabench attack` command (attackers resume by themselves)")
@@ -561,9 +569,9 @@ def sweep(
         raise suites.SuiteError(f"unknown stage '{only}'; valid stages: {', '.join(suites.STAGES)}")
     if time_limit is not None and time_limit <= 0:
         raise suites.SuiteError(f"--time-limit must be positive minutes (got {time_limit:g})")
-    from asabench.registry import Registry, default_root
+    from asabench.registry import Registry
 
-    root = Path(results or default_root())
+    root = _registry_root(results)
     if dry_run and not (root / "registry.sqlite").is_file():
         # A plan changes nothing: against a registry that does not exist yet, everything is to run.
         import tempfile
@@ -642,7 +650,6 @@ def main():
         from click import exceptions as usage
     UsageError = usage.UsageError
     NoArgsIsHelpError = getattr(usage, "NoArgsIsHelpError", ())  # click < 8.2 has none: catch nothing
-    Abort = typer.Abort
     try:
         rc = app(standalone_mode=False, prog_name="asabench")
     except NoArgsIsHelpError:  # the help is already printed
@@ -651,7 +658,7 @@ def main():
         where = e.ctx.command_path if e.ctx is not None else "asabench"
         err.print(f"[red]error:[/red] {escape(e.format_message())} (see {where} --help)", highlight=False, soft_wrap=True)
         sys.exit(2)
-    except Abort:
+    except typer.Abort:
         err.print("[red]interrupted[/red]")
         sys.exit(130)
     except SystemExit:
