@@ -93,9 +93,8 @@ def update(player: PlayerState, data: dict, key, *, optimizer, loss_fn: Callable
 
     def epoch(carry, k):
         perm = jax.random.permutation(k, n)  # as before entropy_noise existed: the default is unchanged
-        k_noise = jax.random.fold_in(k, 1)
         noisy = data if not entropy_noise else {
-            **data, "noise": jax.random.normal(k_noise, data["raw"].shape, data["raw"].dtype)}
+            **data, "noise": jax.random.normal(jax.random.fold_in(k, 1), data["raw"].shape, data["raw"].dtype)}
         shuffled = jax.tree_util.tree_map(
             lambda x: x[perm].reshape((num_minibatches, n // num_minibatches) + x.shape[1:]), noisy)
         # Keep minibatches split across devices (a no-op on one), so gradients are all-reduced.

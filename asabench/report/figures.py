@@ -149,6 +149,11 @@ def fig7_hybrid_curves(curves, out_dir, tasks=None, runs=None, stamp="") -> list
 
 # -- Figures 4 and 5: train budget x eval budget heatmaps --------------------------------------
 
+def _grid_height(grids) -> float:
+    """Figure height for heatmaps of (source, rows, cols, values): one training budget is a strip."""
+    return min(3.0, 1.8 + 0.4 * max(len(g[1]) for g in grids.values()))
+
+
 def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list[FigureFile]:
     """Figure 4: NR-PPO and ATLA-PPO against same-type attacks, training × evaluation budget."""
     cells = as_cells(evaluations, runs)
@@ -157,8 +162,7 @@ def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
         grids = {m: same_type_grid(cells, task, m) for m in SAME_TYPE}
         if not any(np.isfinite(g[3]).any() for g in grids.values()):
             return None
-        n_rows = max(len(g[1]) for g in grids.values())  # one training budget: a strip, not a tall square
-        fig, axes = new_figure(2, width=3.4, height=min(3.0, 1.8 + 0.4 * n_rows))
+        fig, axes = new_figure(2, width=3.4, height=_grid_height(grids))
         norm = mcolors.Normalize(0, max_return(runs, task))  # CartpoleBalance's 200, not 1000
         im = None
         for ax, (method, (src, rows, cols, vals)) in zip(axes, grids.items()):
@@ -190,8 +194,7 @@ def fig5_transfer(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
             return None
         lim = max(10.0, float(np.ceil(np.abs(finite).max() / 10.0) * 10.0))
         norm = mcolors.TwoSlopeNorm(vcenter=0.0, vmin=-lim, vmax=lim)
-        n_rows = max(len(g[1]) for g in grids.values())
-        fig, axes = new_figure(2, width=3.4, height=min(3.0, 1.8 + 0.4 * n_rows))
+        fig, axes = new_figure(2, width=3.4, height=_grid_height(grids))
         im = None
         for ax, (method, (src, rows, cols, vals)) in zip(axes, grids.items()):
             tsym, esym = SAME_TYPE[method][1], CROSS_TYPE[method][1]
