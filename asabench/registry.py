@@ -458,11 +458,7 @@ class Registry:
 
     def _init_db(self) -> None:
         with self._connect() as conn:
-            # Setting WAL needs an exclusive lock; skip it when already set so that
-            # opening a busy registry does not queue behind writers.
-            mode = conn.execute("PRAGMA journal_mode").fetchone()[0]
-            if str(mode).lower() != "wal":
-                conn.execute("PRAGMA journal_mode = WAL")
+            self._ensure_wal(conn)
             version = conn.execute("PRAGMA user_version").fetchone()[0]
             if version == SCHEMA_VERSION:
                 return
@@ -491,6 +487,26 @@ class Registry:
                 conn.execute("ROLLBACK")
                 raise
             conn.execute("COMMIT")
+
+    @staticmethod
+    def _ensure_wal(conn: sqlite3.Connection) -> None:
+        # Setting WAL needs an exclusive lock; skip it when already set so that opening a busy
+        # registry does not queue behind writers. SQLite answers a journal-mode change that
+        # meets another opener's lock with "database is locked" at once, without its busy
+        # handler, so several processes opening one fresh registry retry here themselves.
+        deadline = time.monotonic() + BUSY_TIMEOUT_S
+        delay = 0.002
+        while True:
+            try:
+                mode = conn.execute("PRAGMA journal_mode").fetchone()[0]
+                if str(mode).lower() != "wal":
+                    conn.execute("PRAGMA journal_mode = WAL")
+                return
+            except sqlite3.OperationalError as exc:
+                if "locked" not in str(exc) or time.monotonic() > deadline:
+                    raise
+            time.sleep(delay)
+            delay = min(2 * delay, 0.1)
 
     def integrity_check(self) -> str:
         """SQLite's ``PRAGMA integrity_check``: 'ok' for a healthy file, else the problems found."""

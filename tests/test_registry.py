@@ -343,11 +343,26 @@ def test_frames(tmp_path):
 
 _WRITER = textwrap.dedent(
     """
-    import sys, time
+    import pathlib, sys, time
     from asabench.registry import Registry
-    root, tag, n, start = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
-    while time.time() < start:
-        time.sleep(0.005)
+    root, tag, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    other = "b" if tag == "a" else "a"
+    flags = pathlib.Path(root).parent
+
+    def signal(name):
+        (flags / f"{name}-{tag}").touch()
+
+    def wait_for(name):
+        deadline = time.time() + 30
+        while not (flags / f"{name}-{other}").exists():
+            if time.time() > deadline:
+                sys.exit(f"writer {tag}: writer {other} never reached {name!r}")
+            time.sleep(0.002)
+
+    # A wall-clock start time is not enough: on a loaded 2-core machine one writer's imports
+    # can outlast the other's whole run. File flags make the overlap certain.
+    signal("ready")
+    wait_for("ready")
     r = Registry(root)  # concurrent first open: schema creation races too
     for i in range(n):
         r.put_evaluation(dict(run_id="run-" + tag, attack="action", eta=i * 1e-3, kappa=0.5,
@@ -355,19 +370,22 @@ _WRITER = textwrap.dedent(
                               method="m", train_eta=0.0, train_kappa=0.0, seed=0,
                               returns=[i, i + 1.0, i + 2.0]))
         r.add_curve("run-" + tag, "train", [(i, float(i)), (i + n, -float(i))])
+        if i == 0:
+            # each writer's later rows come after the other's first row, so the spans interleave
+            signal("first-row")
+            wait_for("first-row")
     """
 )
 
 
 def test_two_concurrent_writers(tmp_path):
     root = tmp_path / "shared"
-    start = time.time() + 1.0
-    procs = [subprocess.Popen([sys.executable, "-c", _WRITER, str(root), tag, "200", str(start)],
+    procs = [subprocess.Popen([sys.executable, "-c", _WRITER, str(root), tag, "200"],
                               env=_child_env(), stderr=subprocess.PIPE, text=True)
              for tag in ("a", "b")]
-    for p in procs:
-        _, err = p.communicate(timeout=60)
-        assert p.returncode == 0, err
+    errs = [p.communicate(timeout=90)[1] for p in procs]
+    # both writers' stderr: the one that fails first is often only waiting on the other
+    assert [p.returncode for p in procs] == [0, 0], "\n".join(errs)
     r = Registry(root)
     assert r.integrity_check() == "ok"
     rows = r.find_evaluations()
@@ -379,6 +397,39 @@ def test_two_concurrent_writers(tmp_path):
     # the two writers really overlapped in time (otherwise this tests nothing)
     span = {t: [x["created"] for x in rows if x["run_id"] == "run-" + t] for t in "ab"}
     assert min(span["a"]) < max(span["b"]) and min(span["b"]) < max(span["a"])
+
+
+_OPENER = textwrap.dedent(
+    """
+    import pathlib, sys, time
+    from asabench.registry import Registry
+    go = pathlib.Path(sys.argv[2])
+    pathlib.Path(sys.argv[3]).touch()
+    while not go.exists():
+        pass  # spin, not sleep: the openers must hit the fresh file within microseconds
+    Registry(sys.argv[1])
+    """
+)
+
+
+def test_concurrent_first_opens_of_a_fresh_registry(tmp_path):
+    # SQLite refuses a journal-mode change that meets another opener's lock at once (no busy
+    # handler); before the registry retried it, most runs of this test failed.
+    for trial in range(8):
+        root, go = tmp_path / f"r{trial}", tmp_path / f"go{trial}"
+        ready = [tmp_path / f"ready{trial}-{k}" for k in range(4)]
+        procs = [subprocess.Popen([sys.executable, "-c", _OPENER, str(root), str(go), str(flag)],
+                                  env=_child_env(), stderr=subprocess.PIPE, text=True)
+                 for flag in ready]
+        deadline = time.time() + 60
+        while not all(f.exists() for f in ready) and time.time() < deadline:
+            time.sleep(0.005)
+        go.touch()
+        errs = [p.communicate(timeout=60)[1] for p in procs]
+        assert [p.returncode for p in procs] == [0] * 4, "\n".join(errs)
+        with sqlite3.connect(root / reg.DB_NAME) as conn:
+            assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+            assert conn.execute("PRAGMA user_version").fetchone()[0] == reg.SCHEMA_VERSION
 
 
 _LOOPER = textwrap.dedent(
