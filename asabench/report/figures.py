@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Mapping
 
 import matplotlib.colors as mcolors
+from matplotlib.transforms import offset_copy
 import numpy as np
 import pandas as pd
 
@@ -26,6 +27,9 @@ from asabench.report.style import (ATTACK_STYLE, FigureFile, empty_panel, fig_na
 PROTOCOL = "median-performing seed, mean ± std over its evaluation episodes"
 # Methods whose adversary learns in its own phases: their curves' steps count both players'.
 LEARNED_ADVERSARY = frozenset(m.name for m in METHODS.values() if m.learned)
+# How far under a curve panel's bottom edge its legend starts: below the tick labels, the axis
+# label and the "1e8" offset text.
+LEGEND_DROP_PT = 30
 
 
 def _tasks(frame: pd.DataFrame, tasks) -> list[str]:
@@ -96,7 +100,9 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title, stamp="") -> l
             ax.set_ylabel("episode return" + (" (clean eval)" if kind == "eval" else " (training, attacked)"))
             ax.yaxis.set_tick_params(labelleft=True)
             ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
-            ax.legend(loc="best", frameon=False)  # budgets differ in where their bands lie
+            # Under the panel: seed lines fill every corner of it, so no spot inside stays clear.
+            ax.legend(loc="upper center", bbox_to_anchor=(0.5, 0.0), frameon=False, ncols=2,
+                      bbox_transform=offset_copy(ax.transAxes, fig=fig, y=-LEGEND_DROP_PT, units="points"))
         fig.suptitle(f"{title} — {task}")
         train_only = [label(m) for m, k in kinds.items() if k == "train"]
         caption = (f"{title}, {task}: one panel per method, one colour per training budget; the thick line is the "
