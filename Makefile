@@ -27,11 +27,16 @@ install: $(BIN)/python
 	$(BIN)/pip install -q -e '.[dev,ray]'
 	$(BIN)/asabench --help > /dev/null && echo "installed: $(BIN)/asabench"
 
+# Test processes (pytest-xdist). Whole files go to one process, so a module's trained fixture is
+# built once; 2 made the suite 1.5x faster on the 2-core CI machine (compiling is single-threaded).
+TEST_WORKERS ?= 2
+PYTEST = $(BIN)/python -m pytest -q -ra -n $(TEST_WORKERS) --dist loadfile
+
 test:
-	$(BIN)/python -m pytest -q -ra
+	$(PYTEST)
 
 test-fast:
-	$(BIN)/python -m pytest -q -ra -m "not slow"
+	$(PYTEST) -m "not slow"
 
 smoke:
 	$(BIN)/asabench sweep suites/smoke.toml --results $(RESULTS)/smoke
