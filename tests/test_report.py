@@ -10,6 +10,7 @@ import json
 import re
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -518,3 +519,44 @@ def test_training_stability_counts_each_seed_from_its_clean_eval_curve(tmp_path)
     assert len(rows) == 2
     assert ("s0: 820 (820); s1: 200 (200); s2: 300 (850); s3: 1900 (1900, paused at 1e+03 steps); "
             "s4: 600 (600, failed at 1e+03 steps)") in rows[0] and rows[0].endswith("| 1 | 1 | 1 | 1 |")
+
+
+def test_evaluations_made_before_a_run_trained_further_are_left_out(tmp_path):
+    # Versions before 933a724 (session 10) could evaluate a paused run and kept that row when it resumed (today a
+    # resume drops the run's evaluations). The row scored earlier weights and must not stand in the
+    # cell beside the final weights' row; the registry's segments say when the last stretch began.
+    import sqlite3
+
+    from asabench.report.common import CellIndex
+
+    reg = Registry(tmp_path)
+    cfg = {"env": PEND, "method": "ppo", "eta": 0.0, "kappa": 0.0, "seed": 0, "num_timesteps": 4000}
+    rid = make_run_id("train", cfg, 0)
+    claim = dict(kind="train", task=PEND, method="ppo", eta=0.0, kappa=0.0, seed=0, config=cfg,
+                 code_version="old", packages={}, device="cpu:test", num_timesteps=4000)
+    reg.claim_run(rid, **claim)
+    reg.heartbeat(rid, 2000)  # a checkpoint at half way
+    reg.fail_run(rid, "paused at a checkpoint; rerun to carry on")
+    _eval(reg, rid, PEND, "ppo", 0, "none", value=(100.0, 5.0))  # the paused policy's score
+    with sqlite3.connect(tmp_path / "registry.sqlite") as db:  # what an old resume left behind
+        legacy = db.execute("SELECT * FROM evaluations").fetchall()
+    time.sleep(0.05)
+    reg.claim_run(rid, **claim)  # resumed: a new stretch of training starts after that row
+    reg.complete_run(rid, 4000)
+    _eval(reg, rid, PEND, "ppo", 0, "none", value=(800.0, 5.0))
+    with sqlite3.connect(tmp_path / "registry.sqlite") as db:
+        n = len(legacy[0])
+        db.execute(f"INSERT INTO evaluations VALUES ({', '.join('?' * n)})", ("legacy-row",) + tuple(legacy[0][1:]))
+    runs, evals, segments = reg.runs_frame(), reg.evaluations_frame(), reg.segments_frame()
+    assert len(evals) == 2 and list(segments["from_step"]) == [0, 2000]
+
+    cells = CellIndex.from_frames(evals, runs, segments)
+    assert cells.get(PEND, "ppo", (0.0, 0.0), "none", (0.0, 0.0))["mean"] == pytest.approx(800.0)
+    assert cells.notes["before_last_training"] == 1
+    # Without the segments the rule cannot apply, and the lower (stale) row wins the cell.
+    assert CellIndex.from_frames(evals, runs).get(PEND, "ppo", (0.0, 0.0), "none", (0.0, 0.0))["mean"] == \
+        pytest.approx(100.0)
+    from asabench.report import build_report
+
+    out = build_report(tmp_path, tmp_path / "report")
+    assert "1 made before their run or attacker trained further" in (tmp_path / "report" / "index.md").read_text()

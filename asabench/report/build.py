@@ -26,7 +26,8 @@ PROTOCOL_TEXT = (
     "number of seeds the lower middle one), and that seed's mean ± std over its evaluation episodes is reported "
     "(population std; the paper uses 20 episodes). If a seed has several rows for one cell, deterministic-policy "
     "rows come first, then the 'mjx' backend, then the most episodes, then the strongest attacker (lowest mean). "
-    "Rows of runs or attacker runs that are not 'completed' are left out. '—' marks a cell without results; "
+    "Rows of runs or attacker runs that are not 'completed' are left out, and so are rows made before their "
+    "run or attacker last resumed training (they scored earlier weights). '—' marks a cell without results; "
     "missing values are never shown as 0.")
 FIG_TITLES = {
     "fig3": "Figure 3 — learning curves: PPO, NR-PPO, ATLA-PPO",
@@ -121,7 +122,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     tbud = resolve_table_budget(table_budget)
     tasks = _tasks(runs, curves, evals)
     table_tasks = tasks or list(PAPER_TASKS)
-    cells = CellIndex.from_frames(evals, runs)
+    cells = CellIndex.from_frames(evals, runs, segments)
 
     # tables
     longs = {n: tab.table_long(cells, n, table_tasks, tbud) for n in tab.TABLES}

@@ -10,6 +10,10 @@ Rows that enter a cell (see :func:`prepare_evaluations`):
 
 * evaluations of runs (or attacker runs) the registry knows but that are not 'completed' are
   left out (a run reset with ``force`` may still carry evaluations of its previous weights);
+* so are evaluations made before their run's (or attacker's) last stretch of training began:
+  they scored weights that were trained further afterwards. Today only completed runs are
+  evaluated and a resume drops the run's evaluations, but a registry in which a version before
+  933a724 resumed an evaluated run still holds such rows;
 * a seed with several rows for one cell keeps one: deterministic-policy rows before stochastic
   ones, the 'mjx' backend before others, the most episodes, then the *strongest* attacker (the
   lowest mean return; a victim is as robust as the best attacker found against it).
@@ -133,10 +137,19 @@ def unfinished_runs(runs: pd.DataFrame | None) -> set[str]:
     return set(runs.loc[runs["status"] != "completed", "run_id"].astype(str))
 
 
-def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = None) -> tuple[pd.DataFrame, dict]:
+def last_training_start(segments: pd.DataFrame | None) -> dict[str, float]:
+    """{run_id: when its latest stretch of training (claim) began}, from the registry's segments."""
+    if segments is None or segments.empty:
+        return {}
+    return {str(k): float(v) for k, v in segments.groupby("run_id")["started"].max().items()}
+
+
+def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = None,
+                        segments: pd.DataFrame | None = None) -> tuple[pd.DataFrame, dict]:
     """One row per cell and seed (see the module docstring); returns (rows, counts of what was left out)."""
     df = evaluations.copy()
-    notes = {"evaluations": int(len(df)), "incomplete_run": 0, "no_returns": 0, "duplicates": 0}
+    notes = {"evaluations": int(len(df)), "incomplete_run": 0, "before_last_training": 0, "no_returns": 0,
+             "duplicates": 0}
     if df.empty:
         return df, notes
     for col in _BUDGETS:
@@ -147,6 +160,14 @@ def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = N
     drop = df["run_id"].astype(str).isin(bad) | df["attacker"].astype(str).isin(bad)
     notes["incomplete_run"] = int(drop.sum())
     df = df[~drop]
+    started = last_training_start(segments)
+    if started:
+        created = df["created"].astype(float)
+        stale = pd.Series(False, index=df.index)
+        for col in ("run_id", "attacker"):
+            stale |= created < df[col].astype(str).map(started).astype(float).fillna(-np.inf)
+        notes["before_last_training"] = int(stale.sum())
+        df = df[~stale]
     ok = df["mean"].notna() & np.isfinite(df["mean"].astype(float))
     notes["no_returns"] = int((~ok).sum())
     df = df[ok].copy()
@@ -187,8 +208,9 @@ class CellIndex:
                 self._groups[tuple(key)] = sub
 
     @classmethod
-    def from_frames(cls, evaluations: pd.DataFrame, runs: pd.DataFrame | None = None) -> "CellIndex":
-        return cls(*prepare_evaluations(evaluations, runs))
+    def from_frames(cls, evaluations: pd.DataFrame, runs: pd.DataFrame | None = None,
+                    segments: pd.DataFrame | None = None) -> "CellIndex":
+        return cls(*prepare_evaluations(evaluations, runs, segments))
 
     @staticmethod
     def key(task, method, train, attack, ev, mass=1.0, damping=1.0) -> tuple:
