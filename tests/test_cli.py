@@ -282,6 +282,7 @@ def test_killed_training_and_evaluation_leave_a_consistent_resumable_registry(tm
           "0.5,2", "--episodes", "3"]
     proc = subprocess.Popen([sys.executable, "-m", "asabench.cli", *ev, "--results", str(results)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 300  # its own: the resumed training above may have used up the first
     while time.time() < deadline and not reg.find_evaluations():
         time.sleep(0.2)
     os.kill(proc.pid, signal.SIGKILL)

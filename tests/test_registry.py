@@ -454,7 +454,7 @@ def test_sigkill_mid_write(tmp_path):
     proc = subprocess.Popen([sys.executable, "-c", _LOOPER, str(tmp_path)], env=_child_env(),
                             stderr=subprocess.PIPE)
     try:
-        deadline = time.time() + 20
+        deadline = time.time() + 60  # the child's imports alone can take seconds on a loaded machine
         while len(r.find_evaluations()) < 30:
             assert proc.poll() is None, proc.stderr.read().decode()
             assert time.time() < deadline, "writer made no progress"
