@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 RESULTS ?= results
 SUITE ?= suites/smoke.toml
 
-.PHONY: help install test test-fast smoke quick paper stability report wheelhouse bench-cpu clean
+.PHONY: help install test test-fast smoke quick paper stability stability-tanh report wheelhouse bench-cpu clean
 
 help:
 	@echo "make install     create $(VENV) and install asabench with its pinned dependencies"
@@ -14,6 +14,7 @@ help:
 	@echo "make quick       sweep + report on suites/quick.toml (one GPU, 15-30 min)"
 	@echo "make paper       sweep + report on suites/paper.toml (the paper's full protocol)"
 	@echo "make stability   sweep + report on suites/stability.toml (10 seeds of ppo, nhybrid, asa; one GPU)"
+	@echo "make stability-tanh  the same with the squashed-policy entropy estimator (its own results folder)"
 	@echo "make report      regenerate the report from the registry in RESULTS=$(RESULTS)"
 	@echo "make wheelhouse  wheels for an offline GPU machine, into ./wheelhouse"
 	@echo "make bench-cpu   the speed harness at CPU scale"
@@ -53,6 +54,10 @@ paper:
 stability:
 	$(BIN)/asabench sweep suites/stability.toml --results $(RESULTS)/stability
 	$(BIN)/asabench report --results $(RESULTS)/stability --suite suites/stability.toml --out $(RESULTS)/stability/report
+
+stability-tanh:
+	$(BIN)/asabench sweep suites/stability-tanh.toml --results $(RESULTS)/stability-tanh
+	$(BIN)/asabench report --results $(RESULTS)/stability-tanh --suite suites/stability-tanh.toml --out $(RESULTS)/stability-tanh/report
 
 report:
 	$(BIN)/asabench report --results $(RESULTS) --out $(RESULTS)/report
