@@ -612,6 +612,8 @@ def report(
     manifest = build_report(root, out or root / "report", name, budgets, suite_description=about)
     console.print(f"report: {manifest['index']}  ({len(manifest['figures'])} figures, {len(manifest['tables'])} tables, "
                   f"{len(manifest['missing'])} with missing data)")
+    for warning in manifest.get("warnings", []):
+        console.print(f"[yellow]{escape(warning)}[/yellow]")
 
 
 @app.command(epilog="""[bold]Examples[/bold]

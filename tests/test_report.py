@@ -560,3 +560,33 @@ def test_evaluations_made_before_a_run_trained_further_are_left_out(tmp_path):
 
     out = build_report(tmp_path, tmp_path / "report")
     assert "1 made before their run or attacker trained further" in (tmp_path / "report" / "index.md").read_text()
+
+
+def test_a_cell_pooling_runs_of_two_configs_is_a_warning(tmp_path):
+    # A cell is keyed by task, method and budget: seeds trained under another config (here the
+    # entropy estimator) would be pooled as replicas without a word, so the report says so first.
+    from asabench.cli import app
+    from typer.testing import CliRunner
+
+    reg = Registry(tmp_path)
+    for seed, extra in ((0, {}), (1, {}), (2, {"entropy_estimator": "tanh"})):
+        cfg = {"env": PEND, "method": "ppo", "eta": 0.0, "kappa": 0.0, "seed": seed, **extra}
+        rid = make_run_id("train", cfg, seed)
+        reg.claim_run(rid, kind="train", task=PEND, method="ppo", eta=0.0, kappa=0.0, seed=seed, config=cfg,
+                      code_version="v", packages={}, device="cpu:test", num_timesteps=10)
+        reg.complete_run(rid, 10)
+        _eval(reg, rid, PEND, "ppo", seed, "none")
+    result = CliRunner().invoke(app, ["report", "--results", str(tmp_path), "--out", str(tmp_path / "r")],
+                                env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    assert "Warning: 1 protagonist cell(s) pool runs trained under different configurations" in text
+    assert f"{PEND} PPO at (0, 0): 2 configs" in text
+    index = (tmp_path / "r" / "index.md").read_text()
+    assert "Warning: 1 protagonist cell(s)" in index
+    assert json.loads((tmp_path / "r" / "manifest.json").read_text())["provenance"]["cells_with_mixed_configs"] == 1
+
+
+def test_the_synthetic_report_has_no_warning(built):
+    _, _, manifest = built  # every cell's seeds share one config there
+    assert manifest["warnings"] == [] and "Warning:" not in Path(manifest["index_md"]).read_text()

@@ -16,7 +16,8 @@ from asabench.report import tables as tab
 from asabench.report.common import (MISSING, PAPER_TASKS, CellIndex, budget_for, order_tasks,
                                     resolve_table_budget)
 from asabench.report.render import Doc
-from asabench.report.sources import add_provenance, config_table, figure_stamp, provenance, suite_label
+from asabench.report.sources import (add_provenance, config_table, figure_stamp, mixed_configs, mixed_configs_warning,
+                                     provenance, suite_label)
 from asabench.report.style import relpath
 
 PROTOCOL_TEXT = (
@@ -108,7 +109,8 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     somewhere the registry will not stay (a reference is built in a scratch folder, then moved).
 
     Returns {"figures": [...], "tables": [...], "index": path of index.html, "index_md": ...,
-    "missing": [...], "empty_figures": [...]} with absolute paths; ``out_dir/manifest.json`` holds
+    "missing": [...], "empty_figures": [...], "warnings": [...]} with absolute paths (warnings: what a
+    reader must know first, e.g. cells pooling runs of different configs); ``out_dir/manifest.json`` holds
     the same with paths relative to ``out_dir`` plus a provenance summary.
     """
     root = Path(results_root).expanduser()
@@ -174,13 +176,18 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     all_tables = table_files + stat_files + [cells_csv, config_csv]
     manifest = {"figures": [str(f.path) for f in fig_files + diag_files], "tables": [str(p) for p in all_tables],
                 "index": str(index_html), "index_md": str(index_md), "missing": missing,
-                "empty_figures": [str(f.path) for f in empty]}
+                "empty_figures": [str(f.path) for f in empty], "warnings": _warnings(runs)}
     rel = {k: ([relpath(p, out) for p in v] if k in ("figures", "tables", "empty_figures")
                else relpath(v, out) if k in ("index", "index_md") else v) for k, v in manifest.items()}
     rel["provenance"] = prov
     rel["table_budget"] = {t: budget_for(t, tbud) for t in table_tasks}
     (out / "manifest.json").write_text(json.dumps(rel, indent=2, ensure_ascii=False), encoding="utf-8")
     return manifest
+
+
+def _warnings(runs) -> list[str]:
+    """What a reader must know before trusting any number of the report (also printed by the CLI)."""
+    return [w for w in (mixed_configs_warning(mixed_configs(runs)),) if w]
 
 
 def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, stability_table, missing,
@@ -193,6 +200,8 @@ def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, po
         doc.p(f"Suite: {suite_description}.", "note")
     if stamp:
         doc.p(f"Where the numbers come from (the line under every figure): {stamp}.", "note")
+    for warning in _warnings(runs):
+        doc.p(warning, "note")
     doc.items(["[How the numbers are computed](#protocol)", "[Headline](#headline)", "[Tables 2–5](#tables)",
                "[Figures 3–8](#figures)", "[Statistics](#statistics)", "[Missing results](#missing)",
                "[Provenance](#provenance)"])

@@ -94,6 +94,37 @@ def config_table(runs: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=cols)
 
 
+def mixed_configs(runs: pd.DataFrame) -> pd.DataFrame:
+    """Protagonist cells (task, method, budget) whose completed runs were trained under more than
+    one config: the report's cells pool them, since a cell is keyed by task, method and budget."""
+    cols = ["task", "method", "eta", "kappa", "configs", "config_hashes", "runs"]
+    need = {"kind", "status", "config_hash", "task", "method", "eta", "kappa"}
+    if runs.empty or not need <= set(runs.columns):
+        return pd.DataFrame(columns=cols)
+    df = runs[(runs["kind"] == "train") & (runs["status"] == "completed")].copy()
+    df[["eta", "kappa"]] = df[["eta", "kappa"]].fillna(0.0).astype(float).round(6)
+    rows = []
+    for (task, method, eta, kappa), g in df.groupby(["task", "method", "eta", "kappa"], sort=True):
+        hashes = sorted(g["config_hash"].fillna("(none)").astype(str).unique())
+        if len(hashes) > 1:
+            rows.append({"task": task, "method": method, "eta": eta, "kappa": kappa, "configs": len(hashes),
+                         "config_hashes": ", ".join(hashes), "runs": len(g)})
+    return pd.DataFrame(rows, columns=cols)
+
+
+def mixed_configs_warning(mixed: pd.DataFrame) -> str | None:
+    """One paragraph for the top of the index, or None when every cell has one config."""
+    if mixed.empty:
+        return None
+    named = "; ".join(f"{r.task} {label(r.method)} at ({r.eta:g}, {r.kappa:g}): {r.configs} configs"
+                      for r in mixed.head(4).itertuples())
+    more = f"; and {len(mixed) - 4} more" if len(mixed) > 4 else ""
+    return (f"Warning: {len(mixed)} protagonist cell(s) pool runs trained under different configurations "
+            f"({named}{more}). A cell is keyed by task, method and budget, so their seeds are pooled as if "
+            "they were replicas. Keep runs of different configs in separate results folders; configs.csv "
+            "lists every config hash.")
+
+
 def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, notes: dict,
                registry_path: Path | str, segments: pd.DataFrame | None = None) -> dict:
     """Plain facts for manifest.json."""
@@ -115,6 +146,7 @@ def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, no
                            for v in df["device"].dropna() if v != "(none)"}),
         "runs_with_mixed_provenance": int(mixed_runs(runs, segments)["run_id"].nunique()),
         "config_hashes": int(runs["config_hash"].nunique()) if not runs.empty else 0,
+        "cells_with_mixed_configs": int(len(mixed_configs(runs))),
     }
 
 
