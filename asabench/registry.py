@@ -488,20 +488,23 @@ class Registry:
                 raise
             conn.execute("COMMIT")
 
-    @staticmethod
-    def _ensure_wal(conn: sqlite3.Connection) -> None:
+    def _ensure_wal(self, conn: sqlite3.Connection) -> None:
         # Setting WAL needs an exclusive lock; skip it when already set so that opening a busy
-        # registry does not queue behind writers. SQLite answers a journal-mode change that
-        # meets another opener's lock with "database is locked" at once, without its busy
-        # handler, so several processes opening one fresh registry retry here themselves.
+        # registry does not queue behind writers. SQLite often answers a journal-mode change that
+        # meets another opener's lock at once, without its busy handler ("database is locked"),
+        # or returns the old mode unchanged; processes opening one fresh registry retry here.
         deadline = time.monotonic() + BUSY_TIMEOUT_S
         delay = 0.002
         while True:
             try:
-                mode = conn.execute("PRAGMA journal_mode").fetchone()[0]
-                if str(mode).lower() != "wal":
-                    conn.execute("PRAGMA journal_mode = WAL")
-                return
+                if str(conn.execute("PRAGMA journal_mode").fetchone()[0]).lower() == "wal":
+                    return
+                mode = str(conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]).lower()
+                if mode == "wal":
+                    return
+                if time.monotonic() > deadline:
+                    raise RegistryError(f"registry {self.db_path}: could not switch it to WAL journal mode "
+                                        f"in {BUSY_TIMEOUT_S:.0f} s (it stays '{mode}')")
             except sqlite3.OperationalError as exc:
                 if "locked" not in str(exc) or time.monotonic() > deadline:
                     raise

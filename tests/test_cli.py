@@ -74,7 +74,7 @@ def test_top_level_help_has_examples_and_names_every_command():
      "learned attack 'hybrid' needs a positive kappa"),
     (["eval", "--run", "x", "--attack", "hybrid"], "learned attack 'hybrid' needs a positive eta (got 0)"),
     (["ls", "--method", "asappo"], "unknown method 'asappo' (did you mean asa?)"),
-    (["sweep", "suites/smok.toml"], "suites live in suites/ (paper, quick, smoke, stability)"),
+    (["sweep", "suites/smok.toml"], "suites live in suites/ (paper, quick, smoke, stability, stability-tanh)"),
     (["bench", "--tasks", "Nope", "--parts", "floor"], "unknown task 'Nope'"),
     (["bench", "--methods", "bogus", "--parts", "ours"], "unknown method 'bogus'"),
     (["bench", "--scale", "huge"], "unknown scale 'huge'; valid: paper, cpu"),
@@ -277,15 +277,19 @@ def test_killed_training_and_evaluation_leave_a_consistent_resumable_registry(tm
     assert done.returncode == 0, done.stdout + done.stderr
     assert "resuming" in done.stdout and reg.get_run(run["run_id"])["status"] == "completed"
 
-    # Kill a cross-evaluation mid-way: whatever was written is whole, and a rerun fills the rest.
+    # Kill a cross-evaluation once it has begun writing. Its 7 cells run as one batch and each row
+    # is its own transaction, so the kill lands before, between or after the row writes: in every
+    # case what was written is whole, and a rerun fills the rest.
     ev = ["cross-evaluate", "--attack", "none", "--mass-scales", "0.25,0.5,1.5,2", "--damping-scales",
           "0.5,2", "--episodes", "3"]
     proc = subprocess.Popen([sys.executable, "-m", "asabench.cli", *ev, "--results", str(results)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.time() + 300  # its own: the resumed training above may have used up the first
-    while time.time() < deadline and not reg.find_evaluations():
-        time.sleep(0.2)
-    os.kill(proc.pid, signal.SIGKILL)
+    while time.time() < deadline and proc.poll() is None and not reg.find_evaluations():
+        time.sleep(0.05)
+    assert proc.poll() in (None, 0), proc.stdout.read()  # still running, or done: not crashed
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert reg.integrity_check() == "ok"
     partial = reg.find_evaluations()

@@ -406,7 +406,7 @@ _OPENER = textwrap.dedent(
     go = pathlib.Path(sys.argv[2])
     pathlib.Path(sys.argv[3]).touch()
     while not go.exists():
-        pass  # spin, not sleep: the openers must hit the fresh file within microseconds
+        time.sleep(0)  # a yield, not a nap: the openers must hit the fresh file within microseconds
     Registry(sys.argv[1])
     """
 )

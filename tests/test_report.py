@@ -522,44 +522,53 @@ def test_training_stability_counts_each_seed_from_its_clean_eval_curve(tmp_path)
 
 
 def test_evaluations_made_before_a_run_trained_further_are_left_out(tmp_path):
-    # Versions before 933a724 (session 10) could evaluate a paused run and kept that row when it resumed (today a
-    # resume drops the run's evaluations). The row scored earlier weights and must not stand in the
-    # cell beside the final weights' row; the registry's segments say when the last stretch began.
+    # Versions before 933a724 (session 10) could evaluate a paused run and kept that row when it
+    # resumed (today a resume drops the run's evaluations). The row scored earlier weights and must
+    # not stand in the cell beside the final weights' row; the segments say when the last stretch began.
     import sqlite3
 
-    from asabench.report.common import CellIndex
+    from asabench.report.common import CLOCK_SLACK_S, CellIndex
 
     reg = Registry(tmp_path)
-    cfg = {"env": PEND, "method": "ppo", "eta": 0.0, "kappa": 0.0, "seed": 0, "num_timesteps": 4000}
-    rid = make_run_id("train", cfg, 0)
-    claim = dict(kind="train", task=PEND, method="ppo", eta=0.0, kappa=0.0, seed=0, config=cfg,
-                 code_version="old", packages={}, device="cpu:test", num_timesteps=4000)
-    reg.claim_run(rid, **claim)
-    reg.heartbeat(rid, 2000)  # a checkpoint at half way
-    reg.fail_run(rid, "paused at a checkpoint; rerun to carry on")
-    _eval(reg, rid, PEND, "ppo", 0, "none", value=(100.0, 5.0))  # the paused policy's score
-    with sqlite3.connect(tmp_path / "registry.sqlite") as db:  # what an old resume left behind
-        legacy = db.execute("SELECT * FROM evaluations").fetchall()
-    time.sleep(0.05)
-    reg.claim_run(rid, **claim)  # resumed: a new stretch of training starts after that row
-    reg.complete_run(rid, 4000)
-    _eval(reg, rid, PEND, "ppo", 0, "none", value=(800.0, 5.0))
-    with sqlite3.connect(tmp_path / "registry.sqlite") as db:
-        n = len(legacy[0])
-        db.execute(f"INSERT INTO evaluations VALUES ({', '.join('?' * n)})", ("legacy-row",) + tuple(legacy[0][1:]))
+    victim = _train(reg, PEND, "ppo", 0.0, 0.0, 0)
+    attacker = _attacker(reg, victim, "hybrid", 0.05, 0.05, 0, "t")
+    _eval(reg, victim, PEND, "ppo", 0, "none", value=(800.0, 5.0))
+    _eval(reg, victim, PEND, "ppo", 0, "hybrid", 0.05, 0.05, attacker=attacker, value=(300.0, 5.0))
+    db = sqlite3.connect(tmp_path / "registry.sqlite")
+    rows = db.execute("SELECT * FROM evaluations ORDER BY mean DESC").fetchall()
+    cols = [d[0] for d in db.execute("SELECT * FROM evaluations").description]
+    made = time.time() - 10 * CLOCK_SLACK_S  # what an old registry held: rows from before a resume
+    for row, mean in zip(rows, (100.0, 50.0)):
+        legacy = dict(zip(cols, row), eval_id="legacy-" + row[0], mean=mean, created=made)
+        db.execute(f"INSERT INTO evaluations VALUES ({', '.join('?' * len(cols))})", [legacy[c] for c in cols])
+    # Both runs' last stretch began after those rows; a row within the clock slack would be kept.
+    db.execute("UPDATE run_segments SET started = ?", (made + 2 * CLOCK_SLACK_S,))
+    db.commit()
+    db.close()
     runs, evals, segments = reg.runs_frame(), reg.evaluations_frame(), reg.segments_frame()
-    assert len(evals) == 2 and list(segments["from_step"]) == [0, 2000]
+    assert len(evals) == 4
 
     cells = CellIndex.from_frames(evals, runs, segments)
     assert cells.get(PEND, "ppo", (0.0, 0.0), "none", (0.0, 0.0))["mean"] == pytest.approx(800.0)
-    assert cells.notes["before_last_training"] == 1
-    # Without the segments the rule cannot apply, and the lower (stale) row wins the cell.
-    assert CellIndex.from_frames(evals, runs).get(PEND, "ppo", (0.0, 0.0), "none", (0.0, 0.0))["mean"] == \
-        pytest.approx(100.0)
+    assert cells.get(PEND, "ppo", (0.0, 0.0), "hybrid", (0.05, 0.05))["mean"] == pytest.approx(300.0)
+    assert cells.notes["before_last_training"] == 2
+    # Without the segments the rule cannot apply, and the lower (stale) rows win their cells.
+    old = CellIndex.from_frames(evals, runs)
+    assert old.get(PEND, "ppo", (0.0, 0.0), "none", (0.0, 0.0))["mean"] == pytest.approx(100.0)
+    assert old.get(PEND, "ppo", (0.0, 0.0), "hybrid", (0.05, 0.05))["mean"] == pytest.approx(50.0)
+    # The attacker alone trained further: only the row it attacked in is stale.
+    segments["started"] = np.where(segments["run_id"] == attacker, made + 2 * CLOCK_SLACK_S, made - CLOCK_SLACK_S)
+    by_attacker = CellIndex.from_frames(evals, runs, segments)
+    assert by_attacker.notes["before_last_training"] == 1
+    assert by_attacker.get(PEND, "ppo", (0.0, 0.0), "none", (0.0, 0.0))["mean"] == pytest.approx(100.0)
+    assert by_attacker.get(PEND, "ppo", (0.0, 0.0), "hybrid", (0.05, 0.05))["mean"] == pytest.approx(300.0)
+    # A row made just before the last start (a skewed clock, not a resume) is kept.
+    segments["started"] = made + 0.5 * CLOCK_SLACK_S
+    assert CellIndex.from_frames(evals, runs, segments).notes["before_last_training"] == 0
     from asabench.report import build_report
 
-    out = build_report(tmp_path, tmp_path / "report")
-    assert "1 made before their run or attacker trained further" in (tmp_path / "report" / "index.md").read_text()
+    build_report(tmp_path, tmp_path / "report")
+    assert "2 made before their run or attacker trained further" in (tmp_path / "report" / "index.md").read_text()
 
 
 def test_a_cell_pooling_runs_of_two_configs_is_a_warning(tmp_path):

@@ -28,8 +28,11 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    for warning in manifest["warnings"]:
+        print(warning, file=sys.stderr)
     print(json.dumps({"index": manifest["index"], "figures": len(manifest["figures"]),
-                      "tables": len(manifest["tables"]), "missing": len(manifest["missing"])}))
+                      "tables": len(manifest["tables"]), "missing": len(manifest["missing"]),
+                      "warnings": len(manifest["warnings"])}))
     return 0
 
 

@@ -28,7 +28,7 @@ PROTOCOL_TEXT = (
     "(population std; the paper uses 20 episodes). If a seed has several rows for one cell, deterministic-policy "
     "rows come first, then the 'mjx' backend, then the most episodes, then the strongest attacker (lowest mean). "
     "Rows of runs or attacker runs that are not 'completed' are left out, and so are rows made before their "
-    "run or attacker last resumed training (they scored earlier weights). '—' marks a cell without results; "
+    "run or attacker last (re)started training (they scored earlier weights). '—' marks a cell without results; "
     "missing values are never shown as 0.")
 FIG_TITLES = {
     "fig3": "Figure 3 — learning curves: PPO, NR-PPO, ATLA-PPO",
@@ -201,7 +201,7 @@ def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, po
     if stamp:
         doc.p(f"Where the numbers come from (the line under every figure): {stamp}.", "note")
     for warning in _warnings(runs):
-        doc.p(warning, "note")
+        doc.p(warning, "warning")
     doc.items(["[How the numbers are computed](#protocol)", "[Headline](#headline)", "[Tables 2–5](#tables)",
                "[Figures 3–8](#figures)", "[Statistics](#statistics)", "[Missing results](#missing)",
                "[Provenance](#provenance)"])

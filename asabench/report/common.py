@@ -10,10 +10,11 @@ Rows that enter a cell (see :func:`prepare_evaluations`):
 
 * evaluations of runs (or attacker runs) the registry knows but that are not 'completed' are
   left out (a run reset with ``force`` may still carry evaluations of its previous weights);
-* so are evaluations made before their run's (or attacker's) last stretch of training began:
-  they scored weights that were trained further afterwards. Today only completed runs are
-  evaluated and a resume drops the run's evaluations, but a registry in which a version before
-  933a724 resumed an evaluated run still holds such rows;
+* so are evaluations made more than ``CLOCK_SLACK_S`` before their run's (or attacker's) last
+  stretch of training began: they scored weights that were trained further, or retrained,
+  afterwards. Today only completed runs are evaluated and a (re)start drops the run's
+  evaluations, so this catches rows that versions before 933a724 left in registries with
+  segments (schema 2): an older registry's one backfilled segment cannot show a resume;
 * a seed with several rows for one cell keeps one: deterministic-policy rows before stochastic
   ones, the 'mjx' backend before others, the most episodes, then the *strongest* attacker (the
   lowest mean return; a victim is as robust as the best attacker found against it).
@@ -137,6 +138,11 @@ def unfinished_runs(runs: pd.DataFrame | None) -> set[str]:
     return set(runs.loc[runs["status"] != "completed", "run_id"].astype(str))
 
 
+# Segment starts come from the training host's clock, evaluation times from the evaluating host's:
+# a row is taken for stale only when it predates the last start by more than clocks disagree by.
+CLOCK_SLACK_S = 120.0
+
+
 def last_training_start(segments: pd.DataFrame | None) -> dict[str, float]:
     """{run_id: when its latest stretch of training (claim) began}, from the registry's segments."""
     if segments is None or segments.empty:
@@ -165,7 +171,7 @@ def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = N
         created = df["created"].astype(float)
         stale = pd.Series(False, index=df.index)
         for col in ("run_id", "attacker"):
-            stale |= created < df[col].astype(str).map(started).astype(float).fillna(-np.inf)
+            stale |= created < df[col].astype(str).map(started).astype(float).fillna(-np.inf) - CLOCK_SLACK_S
         notes["before_last_training"] = int(stale.sum())
         df = df[~stale]
     ok = df["mean"].notna() & np.isfinite(df["mean"].astype(float))

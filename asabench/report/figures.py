@@ -30,6 +30,7 @@ LEARNED_ADVERSARY = frozenset(m.name for m in METHODS.values() if m.learned)
 # How far under a curve panel's bottom edge its legend starts: below the tick labels, the axis
 # label and the "1e8" offset text.
 LEGEND_DROP_PT = 30
+LEGEND_TWO_COLUMNS_MAX_CHARS = 16  # "η = 0.05 (n=10)" fits two abreast in a 3.3-inch panel
 
 
 def _tasks(frame: pd.DataFrame, tasks) -> list[str]:
@@ -77,7 +78,10 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title, stamp="") -> l
         sub_t = df[df["task"] == task] if not df.empty else df
         if sub_t.empty or not sub_t["method"].isin(methods).any():
             return None
-        fig, axes = new_figure(len(methods), width=3.3, height=2.8, sharey=True)
+        # Each budget adds a legend row under its panel; grow the figure so the panels keep their height.
+        rows = max((sub_t[sub_t["method"] == m][["eta", "kappa"]].drop_duplicates().shape[0] for m in methods),
+                   default=1)
+        fig, axes = new_figure(len(methods), width=3.3, height=2.8 + 0.17 * max(0, rows - 1), sharey=True)
         kinds, dashed = {}, False
         for ax, method in zip(axes, methods):
             sub = sub_t[sub_t["method"] == method]
@@ -101,7 +105,10 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title, stamp="") -> l
             ax.yaxis.set_tick_params(labelleft=True)
             ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
             # Under the panel: seed lines fill every corner of it, so no spot inside stays clear.
-            ax.legend(loc="upper center", bbox_to_anchor=(0.5, 0.0), frameon=False, ncols=2,
+            # Two columns only for many short labels: wider than its panel, a legend runs into the next.
+            labels = ax.get_legend_handles_labels()[1]
+            ncols = 2 if len(labels) > 2 and max(map(len, labels)) <= LEGEND_TWO_COLUMNS_MAX_CHARS else 1
+            ax.legend(loc="upper center", bbox_to_anchor=(0.5, 0.0), frameon=False, ncols=ncols,
                       bbox_transform=offset_copy(ax.transAxes, fig=fig, y=-LEGEND_DROP_PT, units="points"))
         fig.suptitle(f"{title} — {task}")
         train_only = [label(m) for m, k in kinds.items() if k == "train"]

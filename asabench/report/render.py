@@ -23,6 +23,7 @@ tr:nth-child(even) td{background:#fafafa}
 figure{margin:1em 0 2em}figure img{max-width:100%;border:1px solid #ddd}figure.empty img{max-width:420px}
 figcaption{font-size:.9em;color:#444;margin-top:.3em}
 .caption{font-size:.9em;color:#444}.note{font-size:.85em;color:#666}
+.warning{background:#fff4e5;border-left:4px solid #e08a00;padding:.4em .7em}
 code{background:#f4f4f4;padding:0 .2em}
 .table-wrap{overflow-x:auto}
 """

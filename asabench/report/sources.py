@@ -95,13 +95,14 @@ def config_table(runs: pd.DataFrame) -> pd.DataFrame:
 
 
 def mixed_configs(runs: pd.DataFrame) -> pd.DataFrame:
-    """Protagonist cells (task, method, budget) whose completed runs were trained under more than
-    one config: the report's cells pool them, since a cell is keyed by task, method and budget."""
+    """Protagonist cells (task, method, budget) whose runs were trained under more than one config:
+    the report pools them, since a cell, a curve panel and a stability row are keyed by task,
+    method and budget. Runs of every status count: Figures 3 and 7 draw paused runs too."""
     cols = ["task", "method", "eta", "kappa", "configs", "config_hashes", "runs"]
-    need = {"kind", "status", "config_hash", "task", "method", "eta", "kappa"}
+    need = {"kind", "config_hash", "task", "method", "eta", "kappa"}
     if runs.empty or not need <= set(runs.columns):
         return pd.DataFrame(columns=cols)
-    df = runs[(runs["kind"] == "train") & (runs["status"] == "completed")].copy()
+    df = runs[runs["kind"] == "train"].copy()
     df[["eta", "kappa"]] = df[["eta", "kappa"]].fillna(0.0).astype(float).round(6)
     rows = []
     for (task, method, eta, kappa), g in df.groupby(["task", "method", "eta", "kappa"], sort=True):
