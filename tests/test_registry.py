@@ -413,7 +413,7 @@ _OPENER = textwrap.dedent(
 
 
 def test_concurrent_first_opens_of_a_fresh_registry(tmp_path):
-    # SQLite refuses a journal-mode change that meets another opener's lock at once (no busy
+    # SQLite often refuses a journal-mode change that meets another opener's lock at once (no busy
     # handler); before the registry retried it, most runs of this test failed.
     for trial in range(8):
         root, go = tmp_path / f"r{trial}", tmp_path / f"go{trial}"

@@ -167,8 +167,9 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     missing += [f"figure {f.figure}{f' ({f.task})' if f.task else ''}: no data in registry" for f in empty]
     diag_files = figs.diagnostics_figures(curves, out, ftasks, runs, stamp)  # beyond the paper: never "missing"
 
+    warnings = _warnings(runs)
     doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois,
-                 stability_table, missing, runs, evals, segments, suite_description, stamp)
+                 stability_table, missing, runs, evals, segments, suite_description, stamp, warnings)
     index_md, index_html = out / "index.md", out / "index.html"
     index_md.write_text(doc.to_markdown(), encoding="utf-8")
     index_html.write_text(doc.to_html(), encoding="utf-8")
@@ -176,7 +177,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     all_tables = table_files + stat_files + [cells_csv, config_csv]
     manifest = {"figures": [str(f.path) for f in fig_files + diag_files], "tables": [str(p) for p in all_tables],
                 "index": str(index_html), "index_md": str(index_md), "missing": missing,
-                "empty_figures": [str(f.path) for f in empty], "warnings": _warnings(runs)}
+                "empty_figures": [str(f.path) for f in empty], "warnings": warnings}
     rel = {k: ([relpath(p, out) for p in v] if k in ("figures", "tables", "empty_figures")
                else relpath(v, out) if k in ("index", "index_md") else v) for k, v in manifest.items()}
     rel["provenance"] = prov
@@ -191,7 +192,7 @@ def _warnings(runs) -> list[str]:
 
 
 def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, stability_table, missing,
-           runs, evals, segments=None, suite_description=None, stamp="") -> Doc:
+           runs, evals, segments=None, suite_description=None, stamp="", warnings=()) -> Doc:
     doc = Doc(_title(suite_name))
     doc.p(f"Reproduction of Erdem & Üre (2025), \"Learning to Balance Mixed Adversarial Attacks for Robust RL\" "
           f"(ASA-PPO). Generated {prov['generated']} from {prov['runs']} runs and {prov['evaluations']} "
@@ -200,7 +201,7 @@ def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, po
         doc.p(f"Suite: {suite_description}.", "note")
     if stamp:
         doc.p(f"Where the numbers come from (the line under every figure): {stamp}.", "note")
-    for warning in _warnings(runs):
+    for warning in warnings:
         doc.p(warning, "warning")
     doc.items(["[How the numbers are computed](#protocol)", "[Headline](#headline)", "[Tables 2–5](#tables)",
                "[Figures 3–8](#figures)", "[Statistics](#statistics)", "[Missing results](#missing)",
