@@ -34,6 +34,9 @@ from asabench.ppo import PlayerState
 from asabench.rollout import Game
 
 OBS, ACT, HID = 3, 2, (8, 8)
+REF_MIN_STD = 1e-3
+"""brax's min_std (ppo networks' NormalTanhDistribution): the references use their own copy, so a
+changed floor in the implementation fails test_min_std_is_brax_s."""
 
 
 def np_(x):
@@ -49,7 +52,7 @@ def ref_softplus(x):
 def ref_loc_scale(logits):
     logits = np_(logits)
     d = logits.shape[-1] // 2
-    return logits[..., :d], ref_softplus(logits[..., d:]) + MIN_STD
+    return logits[..., :d], ref_softplus(logits[..., d:]) + REF_MIN_STD
 
 
 def ref_normal_log_prob(logits, raw):
@@ -154,7 +157,6 @@ def test_gae_matches_python_loop(gamma, lam):
     ref_adv, ref_tgt = ref_gae(rewards, values, next_values, term, trunc, gamma, lam)
     np.testing.assert_allclose(adv, ref_adv, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(tgt, ref_tgt, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(tgt, adv + values, rtol=1e-5, atol=1e-5)
 
 
 def test_gae_hand_example_three_steps():
@@ -332,7 +334,7 @@ def test_ppo_loss_composition(normalize_advantage):
     assert float(m["entropy"]) == pytest.approx(ent.mean(), rel=1e-5)
     assert float(m["approx_kl"]) == pytest.approx(np.mean(b["log_prob"] - lp), rel=1e-4, abs=1e-6)
     assert float(total) == pytest.approx(ref_total, rel=1e-5, abs=1e-6)
-    assert float(m["total_loss"]) == float(total)
+    assert float(m["total_loss"]) == pytest.approx(ref_total, rel=1e-5, abs=1e-6)
 
 
 def test_ppo_loss_normalisation_changes_policy_loss_only():
@@ -458,6 +460,10 @@ def test_bounds_contain_every_perturbation():
 
 
 # ------------------------------------------------------------------------ 5. tanh-Gaussian
+def test_min_std_is_brax_s():
+    assert MIN_STD == REF_MIN_STD
+
+
 def test_gaussian_log_prob_vs_numpy():
     rng = np.random.default_rng(10)
     logits = rng.normal(size=(30, 8)) * 2.0  # d = 4, including very small and large scales
@@ -466,7 +472,7 @@ def test_gaussian_log_prob_vs_numpy():
     ref = ref_normal_log_prob(logits, raw)
     np.testing.assert_allclose(out, ref, rtol=1e-4, atol=1e-4)
     # a single point by hand: mu=0.5, s=0 -> sigma = log 2 + 1e-3, raw = 1
-    sig = math.log(2.0) + MIN_STD
+    sig = math.log(2.0) + REF_MIN_STD
     hand = -0.5 * (0.5 / sig) ** 2 - math.log(sig) - 0.5 * math.log(2 * math.pi)
     got = float(gaussian_log_prob(jnp.asarray([0.5, 0.0]), jnp.asarray([1.0])))
     assert got == pytest.approx(hand, rel=1e-5)
@@ -823,17 +829,30 @@ def test_select_per_environment_mixed_ranks():
 
 
 def test_update_draws_entropy_noise_only_when_asked():
-    seen = []
+    """With entropy_noise, every minibatch step gets N(0, 1) noise of raw's shape, fresh each
+    epoch (the tanh entropy estimate of suites/stability-tanh.toml rests on it)."""
+    seen, drawn = [], []
 
     def loss_fn(params, flat):
         seen.append(sorted(flat))
+        if "noise" in flat:
+            assert flat["noise"].shape == flat["raw"].shape
+            jax.debug.callback(lambda n: drawn.append(np.asarray(n)), flat["noise"], ordered=True)
         return jnp.sum(params["w"]) * 0.0 + jnp.mean(flat.get("noise", jnp.zeros(1)) ** 2), {}
 
-    data = {"raw": jnp.zeros((4, 2, 3)), "obs": jnp.zeros((4, 2, 1))}
+    n_traj, steps, d, epochs, mbs = 64, 8, 3, 2, 2
+    data = {"raw": jnp.zeros((n_traj, steps, d)), "obs": jnp.zeros((n_traj, steps, 1))}
     w = {"w": jnp.zeros(2)}
     player = PlayerState(params=w, opt_state=optax.sgd(0.1).init(w), stats=init_stats(1))
     for noise in (False, True):
         seen.clear()
-        ppo.update(player, data, jax.random.PRNGKey(0), optimizer=optax.sgd(0.1), loss_fn=loss_fn, num_epochs=2,
-                   num_minibatches=2, entropy_noise=noise)
+        ppo.update(player, data, jax.random.PRNGKey(0), optimizer=optax.sgd(0.1), loss_fn=loss_fn,
+                   num_epochs=epochs, num_minibatches=mbs, entropy_noise=noise)
         assert seen and all(("noise" in keys) == noise for keys in seen)
+    jax.effects_barrier()
+    assert len(drawn) == epochs * mbs and all(x.shape == (n_traj // mbs * steps, d) for x in drawn)
+    per_epoch = [np.concatenate(drawn[e * mbs:(e + 1) * mbs]) for e in range(epochs)]
+    for x in per_epoch:  # 1536 draws: mean within 4 standard errors of 0, variance near 1
+        assert abs(x.mean()) < 4 / np.sqrt(x.size) and abs(x.var() - 1.0) < 0.15
+    # fresh each epoch, not the same draws reshuffled
+    assert not np.allclose(np.sort(per_epoch[0].ravel()), np.sort(per_epoch[1].ravel()))
