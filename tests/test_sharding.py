@@ -72,6 +72,11 @@ toy_diff = float(np.max(np.abs(np.asarray(f(xs, perm)) - np.asarray(jax.vmap(los
 keys = jnp.stack([jax.random.PRNGKey(7), jax.random.PRNGKey(8)])
 eval_one = np.asarray(tr.evaluate(one, keys))
 eval_four = np.asarray(tr.evaluate(four, keys))
+# The tiny policies' evaluation returns are all zero after two iterations, so the policies
+# themselves are compared: their actions on the same observations.
+probe = jnp.asarray(np.random.default_rng(0).normal(size=(5, tr.env.obs_size)), jnp.float32)
+act = lambda s: np.asarray(jax.vmap(tr.protagonist.mode, in_axes=(0, None))(jax.device_get(s.protagonist.params), probe))
+act_one, act_four = act(one), act(four)
 print(json.dumps({
     "env_device_counts": sorted({len(x.sharding.device_set) for x in env_leaves}),
     "env_fully_replicated": sum(bool(x.sharding.is_fully_replicated) for x in env_leaves),
@@ -80,6 +85,8 @@ print(json.dumps({
     "extra_programs": tr.compiled_programs() - compiled_one,
     "max_abs_diff": max(diffs), "max_rel_diff": max(rels),
     "eval_max_abs_diff": float(np.max(np.abs(eval_one - eval_four))),
+    "action_max_abs_diff": float(np.max(np.abs(act_one - act_four))),
+    "action_spread": float(np.std(act_one)),
     "describe": sharding.describe(four),
     "mesh_3_of_4_for_8_envs": len(sharding.mesh_for(8, jax.devices()[:3]).devices),
     "mesh_for_6_envs": len(sharding.mesh_for(6).devices),
@@ -104,11 +111,12 @@ def test_four_devices_match_one_device():
     assert out["param_device_counts"] == [4]
     assert out["extra_programs"] == 1, "the sharded iteration should compile once (stable output shardings)"
     assert out["max_abs_diff"] < 1e-5 and out["max_rel_diff"] < 1e-4
-    assert out["eval_max_abs_diff"] < 1e-3
+    assert out["eval_max_abs_diff"] < 1e-3  # the sharded evaluation runs (its returns are 0 this early)
+    assert out["action_spread"] > 1e-2 and out["action_max_abs_diff"] < 1e-4  # actions that vary, and agree
     assert out["describe"].startswith("4 devices (cpu): env_state+reset_pool sharded")
-    # With the hook in ppo.update the minibatches stay split and gradients are all-reduced; without
-    # it XLA replicates the update (still correct, as checked above).
-    assert (out["iteration_all_reduces"] > 0) == out["ppo_hooked"]
+    # The hook in ppo.update keeps the minibatches split, so gradients are all-reduced (without it
+    # XLA would replicate the whole update on every device: still correct, but no faster).
+    assert out["ppo_hooked"] and out["iteration_all_reduces"] > 0
     assert out["toy_all_reduces"] > 0 and out["toy_diff"] < 1e-4
     assert out["mesh_3_of_4_for_8_envs"] == 2 and out["mesh_for_6_envs"] == 3 and out["mesh_for_7_envs"]
 
