@@ -158,3 +158,69 @@ def test_an_adversary_is_used_only_where_it_can_attack():
     assert adversary(evaluation.EvalCell("nr-run", "hybrid", 0.1, 0.1, "asa-run")).kind == "two_head"
     with pytest.raises(AttackError, match="trained on PendulumSwingup, but run nr-run is CartpoleBalance"):
         adversary(evaluation.EvalCell("nr-run", "hybrid", 0.1, 0.1, "pend-atk"))
+
+
+# ------------------------------------------------------------------ white-box objectives (math)
+def _ref_kl(logits_p, logits_q, min_std=1e-3):
+    """KL(p || q) of diagonal Gaussians, each logit vector (loc, pre-softplus scale), in numpy."""
+    lp, lq = np.asarray(logits_p, np.float64), np.asarray(logits_q, np.float64)
+    d = lp.shape[-1] // 2
+    mp, mq = lp[..., :d], lq[..., :d]
+    sp, sq = np.log1p(np.exp(lp[..., d:])) + min_std, np.log1p(np.exp(lq[..., d:])) + min_std
+    return np.sum(np.log(sq / sp) + (sp**2 + (mp - mq) ** 2) / (2 * sq**2) - 0.5, axis=-1)
+
+
+def test_gaussian_kl_closed_form_monte_carlo_and_zero_at_equality():
+    from asabench.attacks.whitebox import gaussian_kl
+
+    rng = np.random.default_rng(11)
+    lp, lq = rng.normal(size=(6, 4)), rng.normal(size=(6, 4))
+    got = np.asarray(gaussian_kl(jnp.asarray(lp, jnp.float32), jnp.asarray(lq, jnp.float32)))
+    np.testing.assert_allclose(got, _ref_kl(lp, lq), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(gaussian_kl(jnp.asarray(lp), jnp.asarray(lp))), 0.0, atol=1e-6)
+    assert np.all(got > 0)
+    # E_p[log p(x) - log q(x)] by sampling, for one pair
+    d = 2
+    mp, sp = lp[0, :d], np.log1p(np.exp(lp[0, d:])) + 1e-3
+    mq, sq = lq[0, :d], np.log1p(np.exp(lq[0, d:])) + 1e-3
+    x = mp + sp * rng.normal(size=(400_000, d))
+    logn = lambda x, m, s: -0.5 * ((x - m) / s) ** 2 - np.log(s) - 0.5 * np.log(2 * np.pi)  # noqa: E731
+    mc = np.mean(np.sum(logn(x, mp, sp) - logn(x, mq, sq), axis=-1))
+    assert mc == pytest.approx(got[0], rel=0.02, abs=2e-3)
+
+
+@pytest.mark.parametrize("objective", ["mad", "critic"])
+def test_white_box_search_improves_its_objective(objective):
+    """From its random start, the projected sign-gradient search must move the objective the
+    attacker's way (KL up for MAD, the victim's value down for the critic attack), further than
+    random points of the same box."""
+    from asabench.attacks.whitebox import gaussian_kl
+    from asabench.normalizer import normalize
+    from asabench.perturbation import perturb_observation
+
+    prot_net, _, prot, _ = _players("random")
+    leaves, tree = jax.tree_util.tree_flatten(prot.params)  # non-zero biases: a policy with some shape
+    rng = np.random.default_rng(12)
+    prot = prot.replace(params=jax.tree_util.tree_unflatten(
+        tree, [jnp.asarray(np.asarray(x) + 0.3 * rng.normal(size=x.shape), x.dtype) for x in leaves]))
+    adv_net = WhiteBoxAdversary(objective, prot_net, D_S, D_A, steps=10)
+    victim = {"params": prot.params, "stats": prot.stats}
+    obs = jnp.asarray(rng.normal(size=(32, D_S)) * 2.0 + 0.5, jnp.float32)
+    kappa, key = 0.2, jax.random.PRNGKey(5)
+
+    def score(delta):  # per state: what the attacker maximises, computed here from the networks
+        x0 = normalize(prot.stats, obs)
+        x = normalize(prot.stats, perturb_observation(obs, delta, kappa))
+        if objective == "mad":
+            policy = lambda z: prot_net._policy.apply(prot.params["policy"], z)  # noqa: E731
+            return np.asarray(gaussian_kl(policy(x0), policy(x)))
+        return -np.asarray(prot_net.value(prot.params, x))
+
+    start = jax.random.uniform(key, obs.shape, obs.dtype, -0.5, 0.5)  # the search's own start
+    found = adv_net.attack(victim, obs, key, kappa)
+    assert float(jnp.max(jnp.abs(found))) <= 1.0
+    random_points = [score(jax.random.uniform(jax.random.PRNGKey(100 + i), obs.shape, obs.dtype, -1.0, 1.0))
+                     for i in range(8)]
+    assert score(found).mean() > score(start).mean()
+    assert score(found).mean() > max(r.mean() for r in random_points)
+    assert np.mean(score(found) >= score(start) - 1e-6) > 0.9  # state by state, nearly everywhere
