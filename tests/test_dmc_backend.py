@@ -146,22 +146,36 @@ def tiny_run(tmp_path_factory):
 
 def test_evaluate_dmc_on_a_tiny_trained_policy(tiny_run):
     registry, run_id, cfg = tiny_run
-    cell = EvalCell(run_id, episodes=5, backend="dm_control")
+    # 16 episodes: some start near upright, where Pendulum pays, so returns are not all zero and
+    # the comparisons below can fail.
+    n = 16
+    cell = EvalCell(run_id, episodes=n, backend="dm_control")
     returns = D.evaluate_dmc(registry, cell, log=lambda *_: None)
-    assert len(returns) == 5
+    assert len(returns) == n
     assert all(np.isfinite(r) and 0.0 <= r <= cfg.episode_length for r in returns)
+    assert max(returns) > 1.0
     [row] = registry.find_evaluations(run_id=run_id, backend="dm_control")
     assert row["returns"] == pytest.approx(returns) and row["device"] == "cpu:dm_control"
-    # Zero-budget random attacks give exactly the clean returns (same initial states, same policy).
-    zero = [EvalCell(run_id, attack=a, episodes=5, backend="dm_control") for a in ("random-hybrid", "random-obs")]
+    # Zero-budget random attacks give exactly the clean returns (same initial states, same policy);
+    # a large budget changes them.
+    zero = [EvalCell(run_id, attack=a, episodes=n, backend="dm_control") for a in ("random-hybrid", "random-obs")]
+    big = EvalCell(run_id, attack="random-hybrid", eta=0.5, kappa=0.5, episodes=n, backend="dm_control")
     logs = []
-    D.evaluate_dmc_cells(registry, [cell] + zero, log=logs.append)
-    assert len(logs) == 2  # the clean cell was already stored
+    D.evaluate_dmc_cells(registry, [cell] + zero + [big], log=logs.append)
+    assert len(logs) == 3  # the clean cell was already stored
     for z in zero:
-        [row] = registry.find_evaluations(run_id=run_id, backend="dm_control", attack=z.attack)
+        [row] = registry.find_evaluations(run_id=run_id, backend="dm_control", attack=z.attack, eta=0.0)
         assert row["returns"] == returns
+    [row] = registry.find_evaluations(run_id=run_id, backend="dm_control", attack="random-hybrid", eta=0.5)
+    assert row["returns"] != returns
     # Playground's model: the same MDP as training.
     pg = D.evaluate_dmc(registry, replace(cell, backend="dm_control+pgmodel"), log=lambda *_: None)
-    assert len(pg) == 5 and all(0.0 <= r <= cfg.episode_length for r in pg)
+    assert len(pg) == n and all(0.0 <= r <= cfg.episode_length for r in pg)
+    # ... so it reproduces MJX's evaluation episode by episode (same keys, same initial states).
+    from asabench.evaluation import evaluate_cells
+
+    evaluate_cells(registry, [EvalCell(run_id, episodes=n)], log=lambda *_: None)
+    [mjx] = registry.find_evaluations(run_id=run_id, backend="mjx", attack="none")
+    np.testing.assert_allclose(pg, mjx["returns"], atol=1e-3 * cfg.episode_length)
     with pytest.raises(D.DMCError):
         D.evaluate_dmc(registry, replace(cell, backend="dm_control+warp"), log=lambda *_: None)
