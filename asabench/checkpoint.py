@@ -4,15 +4,20 @@ Layout of a run folder (see registry.py for the rest):
 
     runs/<run_id>/checkpoints/<iteration:08d>/state/        every leaf of the TrainState (resume)
     runs/<run_id>/checkpoints/<iteration:08d>/policy/       both players' parameters and normalisers
+    runs/<run_id>/checkpoints/<iteration:08d>/checksums.json     sha256 of every file of both trees
     runs/<run_id>/checkpoints/<iteration:08d>/description.json
 
 `description.json` is written last (atomically), so a checkpoint folder without it is an
-incomplete write and is ignored. Leaves are stored by their tree path; zero-size arrays (MJX has
+incomplete write and is ignored. Restores check the files against `checksums.json` first: orbax
+reads a flipped byte or a cut file without complaint, and would hand back a wrong policy whose
+evaluation is then stored as a result. (Checkpoints written before checksums existed have none
+and are restored unchecked.) Leaves are stored by their tree path; zero-size arrays (MJX has
 some) are skipped, since orbax refuses them, and rebuilt from the template on restore.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -25,6 +30,8 @@ import jax
 import numpy as np
 
 DESCRIPTION = "description.json"
+CHECKSUMS = "checksums.json"
+TREES = ("state", "policy")
 
 
 class CheckpointError(RuntimeError):
@@ -102,8 +109,45 @@ def _quiet_stray_reads() -> None:
     sys.unraisablehook = hook
 
 
+def _sha256(f: Path) -> str:
+    h = hashlib.sha256()
+    with open(f, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _checksums(path: Path) -> dict[str, str]:
+    """{path relative to the checkpoint folder: sha256} for every file of its trees."""
+    return {f.relative_to(path).as_posix(): _sha256(f)
+            for tree in TREES for f in sorted((path / tree).rglob("*")) if f.is_file()}
+
+
+def _verify(tree_path: Path) -> None:
+    """Raise CheckpointError when a file of this tree is missing or differs from its checksum."""
+    root = tree_path.parent
+    listing = root / CHECKSUMS
+    if not listing.is_file():
+        return  # written before checksums existed
+    try:
+        want = json.loads(listing.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise CheckpointError(f"checkpoint {root} is corrupt ({CHECKSUMS} is not JSON); remove {root} to fall "
+                              "back to the run's previous checkpoint (if it has one), or retrain the run") from None
+    prefix = tree_path.name + "/"
+    for rel, digest in sorted(want.items()):
+        if not rel.startswith(prefix):
+            continue
+        f = root / rel
+        problem = "is missing" if not f.is_file() else None if _sha256(f) == digest else "does not match its checksum"
+        if problem:
+            raise CheckpointError(f"checkpoint {tree_path} is corrupt ({rel} {problem}); remove {root} to fall back "
+                                  "to the run's previous checkpoint (if it has one), or retrain the run")
+
+
 def _restore_tree(path: Path, template):
     """Restore into the structure of `template` (arrays or ShapeDtypeStructs)."""
+    _verify(Path(path))
     flat, treedef = jax.tree_util.tree_flatten(template)
     names = list(_named_leaves(jax.tree_util.tree_map(lambda x: np.zeros((0,)), template)).keys())
     wanted = {n: jax.ShapeDtypeStruct(np.shape(x), x.dtype) for n, x in zip(names, flat) if np.prod(np.shape(x)) > 0}
@@ -148,6 +192,7 @@ def save(run_dir: Path, iteration: int, state, description: dict, keep: int = 2)
     state = jax.device_get(state)
     _save_tree(path / "state", state)
     _save_tree(path / "policy", policy_of(state, policy_players(description)))
+    (path / CHECKSUMS).write_text(json.dumps(_checksums(path), indent=1, sort_keys=True))
     tmp = path / (DESCRIPTION + ".tmp")
     tmp.write_text(json.dumps(description, indent=2, sort_keys=True))
     os.replace(tmp, path / DESCRIPTION)

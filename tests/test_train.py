@@ -1,5 +1,6 @@
 """Engine tests on a tiny Pendulum configuration: determinism, vmapped seeds, resume, checkpoints."""
 
+import json
 import os
 
 import jax
@@ -171,6 +172,41 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(checkpoint.CheckpointError) as e:
         runner.load_policy(reg, run_id)
     assert run_id in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_flipped_byte_in_a_checkpoint_is_caught_by_its_checksum(tmp_path):
+    """orbax restores a same-size garbled file without complaint (a wrong policy, then a wrong
+    stored evaluation); the checksums written with the checkpoint catch it."""
+    from asabench.registry import Registry
+
+    cfg = tiny_config(method="ppo")
+    reg = Registry(tmp_path)
+    (run_id,) = runner.train(cfg, [1], reg, progress=False, log=lambda *_: None)
+    path = checkpoint.latest(reg.run_dir(run_id))
+    listed = json.loads((path / checkpoint.CHECKSUMS).read_text())
+    assert any(k.startswith("state/") for k in listed) and any(k.startswith("policy/") for k in listed)
+    _, clean, _ = runner.load_policy(reg, run_id)
+    data = max((f for f in (path / "policy").rglob("*") if f.is_file()), key=lambda f: f.stat().st_size)
+    original = data.read_bytes()
+    flipped = bytearray(original)
+    for i in range(len(flipped) // 2, len(flipped) // 2 + 64):
+        flipped[i] ^= 0xFF
+    data.write_bytes(bytes(flipped))
+    with pytest.raises(checkpoint.CheckpointError, match="does not match its checksum") as e:
+        runner.load_policy(reg, run_id)
+    assert "\n" not in str(e.value) and data.relative_to(path).as_posix() in str(e.value)
+    # A checkpoint from before checksums existed is restored unchecked (here: the intact one).
+    data.write_bytes(original)
+    (path / checkpoint.CHECKSUMS).unlink()
+    _, again, _ = runner.load_policy(reg, run_id)
+    for x, y in zip(jax.tree_util.tree_leaves(clean), jax.tree_util.tree_leaves(again)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # A listed file that is gone is an error too.
+    (path / checkpoint.CHECKSUMS).write_text(json.dumps(listed))
+    next(f for f in (path / "state").rglob("*") if f.is_file() and f.name != "_CHECKPOINT_METADATA").unlink()
+    tmpl = jax.eval_shape(trainer.make_train(cfg).init, jax.random.PRNGKey(0))
+    with pytest.raises(checkpoint.CheckpointError, match="is missing"):
+        checkpoint.restore_state(path, tmpl)
 
 
 def test_stray_reads_of_a_failed_restore_are_not_reported_but_others_are(tmp_path, monkeypatch):
