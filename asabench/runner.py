@@ -227,6 +227,13 @@ def _initial_state(trainer: Trainer, todo: list[SeedRun], registry: Registry, vi
         states = [checkpoint.restore_state(registry.run_dir(r.run_id) / "checkpoints" / f"{common:08d}", template)
                   for r in todo]
         return _stack(states), common
+    if any(latest.values()):
+        # Starting the group afresh would overwrite the progress that some seeds have stored.
+        where = ", ".join(f"seed {r.seed}: " + (",".join(str(int(p.name)) for p in latest[r.run_id]) or "none")
+                          for r in todo)
+        raise RunStoppedError(f"seeds {','.join(str(r.seed) for r in todo)} share no checkpoint to resume from "
+                              f"together (iterations {where}); train them in separate commands (--seeds), or pass "
+                              "--force to restart them all")
     state = trainer.init_seeds(jnp.stack([jax.random.PRNGKey(r.seed) for r in todo]))
     if victim_policy is not None:
         victims = _stack([victim_policy(r.seed)["protagonist"] for r in todo])

@@ -174,6 +174,26 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     assert run_id in str(e.value) and "\n" not in str(e.value)
 
 
+def test_resume_refuses_a_group_whose_seeds_share_no_checkpoint(tmp_path):
+    """Seed 0 paused at a checkpoint, seed 1 never trained: one program for both would start both
+    at iteration 0 and overwrite seed 0's progress, so --resume refuses and keeps it."""
+    from asabench.registry import Registry
+
+    cfg = tiny_config(method="ppo")
+    reg = Registry(tmp_path)
+    (rid0,) = runner.train(cfg, [0], reg, progress=False, max_iterations=2, log=lambda *_: None)
+    kept = [p.name for p in checkpoint.complete_checkpoints(reg.run_dir(rid0))]
+    steps = reg.get_run(rid0)["steps_done"]
+    assert kept and steps > 0
+    with pytest.raises(runner.RunStoppedError, match="share no checkpoint") as e:
+        runner.train(cfg, [0, 1], reg, progress=False, resume=True, log=lambda *_: None)
+    assert "seed 1: none" in str(e.value) and "\n" not in str(e.value)
+    assert [p.name for p in checkpoint.complete_checkpoints(reg.run_dir(rid0))] == kept
+    assert reg.get_run(rid0)["steps_done"] == steps
+    runner.train(cfg, [0], reg, progress=False, resume=True, log=lambda *_: None)  # alone it resumes
+    assert reg.get_run(rid0)["status"] == "completed"
+
+
 def test_a_flipped_byte_in_a_checkpoint_is_caught_by_its_checksum(tmp_path):
     """orbax restores a same-size garbled file without complaint (a wrong policy, then a wrong
     stored evaluation); the checksums written with the checkpoint catch it."""
