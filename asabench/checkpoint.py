@@ -132,8 +132,8 @@ def _verify(tree_path: Path) -> None:
     try:
         want = json.loads(listing.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError):
-        raise CheckpointError(f"checkpoint {root} is corrupt ({CHECKSUMS} is not JSON); remove {root} to fall "
-                              "back to the run's previous checkpoint (if it has one), or retrain the run") from None
+        raise CheckpointError(f"checkpoint {root} is corrupt ({CHECKSUMS} is not JSON); remove {root} to train "
+                              "on from the run's previous checkpoint (if it has one), or retrain the run") from None
     prefix = tree_path.name + "/"
     for rel, digest in sorted(want.items()):
         if not rel.startswith(prefix):
@@ -141,8 +141,8 @@ def _verify(tree_path: Path) -> None:
         f = root / rel
         problem = "is missing" if not f.is_file() else None if _sha256(f) == digest else "does not match its checksum"
         if problem:
-            raise CheckpointError(f"checkpoint {tree_path} is corrupt ({rel} {problem}); remove {root} to fall back "
-                                  "to the run's previous checkpoint (if it has one), or retrain the run")
+            raise CheckpointError(f"checkpoint {tree_path} is corrupt ({rel} {problem}); remove {root} to train on "
+                                  "from the run's previous checkpoint (if it has one), or retrain the run")
 
 
 def _restore_tree(path: Path, template):
@@ -160,7 +160,7 @@ def _restore_tree(path: Path, template):
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         reason = reason if len(reason) <= 160 else reason[:160] + "..."
         raise CheckpointError(f"checkpoint {path} is unreadable or does not match this config ({reason}); "
-                              f"remove {path.parent} to fall back to the run's previous checkpoint (if it has one), "
+                              f"remove {path.parent} to train on from the run's previous checkpoint (if it has one), "
                               "or retrain the run") from None
     leaves = [np.asarray(got[n]) if n in got else np.zeros(np.shape(x), x.dtype) for n, x in zip(names, flat)]
     for leaf, x in zip(leaves, flat):

@@ -372,6 +372,14 @@ def load_policy(registry: Registry, run_id: str):
         raise checkpoint.CheckpointError(f"run {run['run_id']} has no complete checkpoint in {registry.run_dir(run['run_id'])}")
     desc = checkpoint.read_description(path)
     cfg = config_mod.from_dict(desc["config"])
+    at = desc.get("iteration")
+    if run["status"] == "completed" and at is not None and int(at) < cfg.num_iterations:
+        # The final checkpoint was removed (by hand, or on the advice for a corrupt one): an older
+        # policy would be evaluated or attacked under the completed run's name.
+        raise checkpoint.CheckpointError(
+            f"run {run['run_id']} completed at iteration {cfg.num_iterations}, but its latest checkpoint is "
+            f"iteration {int(at)}: its final policy is gone, and an earlier one would stand in for it; retrain the "
+            "run (train --force)")
     d_s, d_a = desc["obs_size"], desc["action_size"]
     prot = Protagonist(d_s, d_a, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
     adv = Adversary(get_method(cfg.method).adversary, d_s, d_a, cfg.adversary_hidden_layer_sizes,

@@ -194,6 +194,24 @@ def test_resume_refuses_a_group_whose_seeds_share_no_checkpoint(tmp_path):
     assert reg.get_run(rid0)["status"] == "completed"
 
 
+def test_a_completed_run_whose_final_checkpoint_is_gone_is_not_loaded(tmp_path):
+    """With the final checkpoint removed, the latest left is an earlier policy: evaluating or
+    attacking it under the completed run's name would store another policy's numbers."""
+    import shutil
+
+    from asabench.registry import Registry
+
+    cfg = tiny_config(method="ppo")
+    reg = Registry(tmp_path)
+    (run_id,) = runner.train(cfg, [2], reg, progress=False, log=lambda *_: None)
+    found = checkpoint.complete_checkpoints(reg.run_dir(run_id))
+    assert len(found) == 2 and int(found[-1].name) == cfg.num_iterations
+    runner.load_policy(reg, run_id)
+    shutil.rmtree(found[-1])
+    with pytest.raises(checkpoint.CheckpointError, match=f"latest checkpoint is iteration {int(found[0].name)}"):
+        runner.load_policy(reg, run_id)
+
+
 def test_a_flipped_byte_in_a_checkpoint_is_caught_by_its_checksum(tmp_path):
     """orbax restores a same-size garbled file without complaint (a wrong policy, then a wrong
     stored evaluation); the checksums written with the checkpoint catch it."""
