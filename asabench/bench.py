@@ -288,6 +288,11 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
         raise ConfigError(f"unknown scale '{scale}'; valid: {', '.join(SCALES)}")
     if order not in ("priority", "task"):
         raise ConfigError(f"unknown order '{order}'; valid: priority, task")
+    for name, value in (("grid-size", grid_size), ("grid-episodes", grid_episodes), ("grid-seeds", grid_seeds)):
+        if int(value) != value or value <= 0:
+            raise ConfigError(f"--{name} must be a positive integer (got {value})")
+    if deadline_s is not None and not (math.isfinite(deadline_s) and deadline_s > 0):
+        raise ConfigError(f"the time budget must be a positive number of seconds (got {deadline_s})")
     eff = dict(EFFORT[scale], **(effort or {}))
     methods = list(methods)
     with compilation_cache(cache_dir) as cache_path:
@@ -560,12 +565,15 @@ def bench_command(tasks: str | Sequence[str] = ",".join(PAPER_TASKS),
     budget after which remaining rows are recorded as skipped.  command_line: for the header.
     order: 'priority' or 'task' (see `run_bench`).  log: where progress lines go.
     """
-    from asabench.config import parse_overrides
+    from asabench.config import ConfigError, parse_overrides
 
     if cache_dir is not None and str(cache_dir).strip().lower() in ("", "none", "off"):
         cache_dir = None
-    df = run_bench(_split(tasks), _split(methods), scale, Path(out_dir),
-              seeds_list=[int(s) for s in _split(seeds if isinstance(seeds, str) else [str(s) for s in seeds])],
+    try:
+        seeds_list = [int(s) for s in _split(seeds if isinstance(seeds, str) else [str(s) for s in seeds])]
+    except ValueError:
+        raise ConfigError(f"--seeds takes comma-separated seed counts, e.g. 1,2,5 (got '{seeds}')") from None
+    df = run_bench(_split(tasks), _split(methods), scale, Path(out_dir), seeds_list=seeds_list,
               log=log, parts=_split(parts), seeds_methods=_split(seeds_methods), cache_dir=cache_dir,
               grid_size=grid_size, grid_episodes=grid_episodes, grid_seeds=grid_seeds,
               overrides=parse_overrides(list(overrides or [])), tag=tag, deadline_s=deadline_s,

@@ -583,8 +583,15 @@ def sweep(
         return
     reg = registry_for(results)
     setup_jax()
-    suites.sweep(spec, reg, dry_run=dry_run, only=only, progress=progress, launcher=launcher,
-                 time_limit_s=None if time_limit is None else 60 * time_limit, log=console.print)
+    summary = suites.sweep(spec, reg, dry_run=dry_run, only=only, progress=progress, launcher=launcher,
+                           time_limit_s=None if time_limit is None else 60 * time_limit, log=console.print)
+    # The local launcher stops at the first failure with its error; ray's workers carry on past
+    # theirs and count them, so a failed task must still fail the command.
+    failed = sum(int(st.get("failed") or 0) for st in (summary or {}).values() if isinstance(st, dict))
+    if failed:
+        err.print(f"[red]error:[/red] {failed} sweep task(s) failed (listed above); rerun the same command to "
+                  "retry them", highlight=False, soft_wrap=True)
+        raise typer.Exit(1)
 
 
 @app.command(epilog="""[bold]Examples[/bold]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -278,6 +279,10 @@ def validate(cfg: TrainConfig) -> None:
 
     tasks.check_task(cfg.env)
     method = methods.get_method(cfg.method)
+    for f in fields(cfg):  # a NaN passes every range check below (each comparison is False)
+        v = getattr(cfg, f.name)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(f"config key '{f.name}' must be a finite number (got {v})")
     for name in ("eta", "kappa"):
         v = getattr(cfg, name)
         if not (0.0 <= v <= 1.0):

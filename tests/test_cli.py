@@ -78,6 +78,11 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["bench", "--tasks", "Nope", "--parts", "floor"], "unknown task 'Nope'"),
     (["bench", "--methods", "bogus", "--parts", "ours"], "unknown method 'bogus'"),
     (["bench", "--scale", "huge"], "unknown scale 'huge'; valid: paper, cpu"),
+    (["train", "--set", "learning_rate=nan"], "config key 'learning_rate' must be a finite number (got nan)"),
+    (["bench", "--grid-size", "-1", "--parts", "eval"], "--grid-size must be a positive integer (got -1)"),
+    (["bench", "--grid-episodes", "0"], "--grid-episodes must be a positive integer (got 0)"),
+    (["bench", "--seeds", "abc"], "--seeds takes comma-separated seed counts, e.g. 1,2,5 (got 'abc')"),
+    (["bench", "--budget-s", "-1"], "the time budget must be a positive number of seconds (got -1.0)"),
 ])
 def test_bad_input_is_one_clear_line(args, expect, tmp_path):
     from asabench.registry import Registry
@@ -327,3 +332,24 @@ def test_runs_stored_before_the_budget_check_still_load():
     assert old.method == "nr" and old.eta == 0.0
     with pytest.raises(config.ConfigError, match="positive budget eta"):
         config.resolve({"method": "nr"})  # a new run of it is refused
+
+
+def test_a_sweep_whose_tasks_failed_exits_non_zero(tmp_path, monkeypatch):
+    # Ray's workers carry on past a failed task and count it in the summary; the command must
+    # still fail, or a script chaining `sweep && report` reports a half-done grid as done.
+    from asabench import suites
+
+    calls = []
+
+    def fake_sweep(spec, registry, **kw):
+        calls.append(kw["launcher"])
+        return {"train": {"tasks": 2, "done": 2, "failed": 0}, "eval": {"tasks": 3, "done": 2, "failed": 1}}
+
+    monkeypatch.setattr(suites, "sweep", fake_sweep)
+    result = runner.invoke(app, ["sweep", "suites/smoke.toml", "--results", str(tmp_path), "--launcher", "ray"],
+                           env={"COLUMNS": "300"})
+    assert calls == ["ray"]
+    assert result.exit_code == 1, result.output
+    assert "1 sweep task(s) failed" in " ".join(result.output.split())
+    monkeypatch.setattr(suites, "sweep", lambda spec, registry, **kw: {"train": {"cells": 1, "todo": 0}})
+    assert runner.invoke(app, ["sweep", "suites/smoke.toml", "--results", str(tmp_path)]).exit_code == 0
