@@ -131,7 +131,9 @@ def _verify(tree_path: Path) -> None:
         return  # written before checksums existed
     try:
         want = json.loads(listing.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
+        if not isinstance(want, dict):
+            raise ValueError
+    except (ValueError, UnicodeDecodeError):  # JSONDecodeError is a ValueError
         raise CheckpointError(f"checkpoint {root} is corrupt ({CHECKSUMS} is not JSON); remove {root} to train "
                               "on from the run's previous checkpoint (if it has one), or retrain the run") from None
     prefix = tree_path.name + "/"
@@ -139,10 +141,14 @@ def _verify(tree_path: Path) -> None:
         if not rel.startswith(prefix):
             continue
         f = root / rel
-        problem = "is missing" if not f.is_file() else None if _sha256(f) == digest else "does not match its checksum"
-        if problem:
-            raise CheckpointError(f"checkpoint {tree_path} is corrupt ({rel} {problem}); remove {root} to train on "
-                                  "from the run's previous checkpoint (if it has one), or retrain the run")
+        if not f.is_file():
+            problem = "is missing"
+        elif _sha256(f) != digest:
+            problem = "does not match its checksum"
+        else:
+            continue
+        raise CheckpointError(f"checkpoint {tree_path} is corrupt ({rel} {problem}); remove {root} to train on "
+                              "from the run's previous checkpoint (if it has one), or retrain the run")
 
 
 def _restore_tree(path: Path, template):
