@@ -134,7 +134,7 @@ def _verify(tree_path: Path) -> None:
         if not isinstance(want, dict):
             raise ValueError
     except (ValueError, UnicodeDecodeError):  # JSONDecodeError is a ValueError
-        raise CheckpointError(f"checkpoint {root} is corrupt ({CHECKSUMS} is not JSON); remove {root} to train "
+        raise CheckpointError(f"checkpoint {root} is corrupt ({CHECKSUMS} is not a JSON object); remove {root} to train "
                               "on from the run's previous checkpoint (if it has one), or retrain the run") from None
     prefix = tree_path.name + "/"
     for rel, digest in sorted(want.items()):
