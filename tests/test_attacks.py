@@ -198,11 +198,11 @@ def test_white_box_search_improves_its_objective(objective):
     from asabench.normalizer import normalize
     from asabench.perturbation import perturb_observation
 
+    from test_math import randomize_biases
+
     prot_net, _, prot, _ = _players("random")
-    leaves, tree = jax.tree_util.tree_flatten(prot.params)  # non-zero biases: a policy with some shape
+    prot = prot.replace(params=randomize_biases(prot.params, 12))  # non-zero biases: a policy with some shape
     rng = np.random.default_rng(12)
-    prot = prot.replace(params=jax.tree_util.tree_unflatten(
-        tree, [jnp.asarray(np.asarray(x) + 0.3 * rng.normal(size=x.shape), x.dtype) for x in leaves]))
     adv_net = WhiteBoxAdversary(objective, prot_net, D_S, D_A, steps=10)
     victim = {"params": prot.params, "stats": prot.stats}
     obs = jnp.asarray(rng.normal(size=(32, D_S)) * 2.0 + 0.5, jnp.float32)
