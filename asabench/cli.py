@@ -87,6 +87,16 @@ def _registry_root(results: Optional[Path]) -> Path:
     return Path(results or default_root())
 
 
+def check_positive(flag: str, value: Optional[float], what: str = "a positive number") -> None:
+    """A numeric option that must be positive and finite: NaN passes `<= 0` and inf never ends."""
+    import math
+
+    from asabench.config import ConfigError
+
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{flag} must be {what} (got {value:g})")
+
+
 def registry_for(results: Optional[Path], must_exist: bool = False):
     """The registry at --results. Commands that only read it (or need runs already in it) pass
     must_exist, so that a mistyped path is an error rather than a new, empty registry."""
@@ -129,10 +139,8 @@ def train(
     from asabench import config as config_mod
     from asabench import runner
 
-    if time_limit is not None and time_limit <= 0:
-        raise config_mod.ConfigError(f"--time-limit must be positive minutes (got {time_limit:g})")
-    if steps is not None and steps <= 0:
-        raise config_mod.ConfigError(f"--steps must be positive (got {steps:g})")
+    check_positive("--time-limit", time_limit, "a positive number of minutes")
+    check_positive("--steps", steps)
     overrides = config_mod.with_options(config_mod.parse_overrides(set_), env=env, method=method, eta=eta,
                                         kappa=kappa, num_timesteps=steps)
     cfg = config_mod.resolve(overrides, file=config)
@@ -173,6 +181,7 @@ def attack(
     from asabench.attacks.learned import train_attackers
 
     check_budgets(get_attack(attack), eta, kappa)  # bad input first, before the registry is read
+    check_positive("--steps", steps)
     overrides = config_mod.parse_overrides(set_)
     reg = registry_for(results, must_exist=True)
     setup_jax()
@@ -196,7 +205,7 @@ def attack(
 def eval_cmd(
     run: List[str] = typer.Option(..., help="Protagonist run id(s), unique prefixes or a seed group's prefix; repeatable."),
     attack: str = typer.Option("none", "--attack", help="none, random, action, obs, naive-hybrid, hybrid, co-trained, mad, critic, mad-hybrid, critic-hybrid."),
-    target: Optional[str] = typer.Option(None, help="For --attack random: obs, action or hybrid."),
+    target: Optional[str] = typer.Option(None, help="For --attack random: obs, action or hybrid \\[default: hybrid]."),
     eta: float = typer.Option(0.0, help="Action budget."),
     kappa: float = typer.Option(0.0, help="Observation budget."),
     attacker: Optional[str] = typer.Option(None, help="Attacker run for a learned attack (default: the newest matching one)."),
@@ -278,9 +287,10 @@ def cross_evaluate(
     from asabench import config as config_mod
     from asabench import grids
     from asabench.attacks.learned import train_attackers as train_attacker_runs
-    from asabench.evaluation import evaluate_cells
+    from asabench.evaluation import check_cell, evaluate_cells
     from asabench.methods import get_method
 
+    check_positive("--attack-steps", attack_steps)
     attacks = grids.check_attacks([a.strip() for a in attack.split(",") if a.strip()])
     levels = grids.parse_floats(budgets, "budgets")
     masses, dampings = grids.parse_floats(mass_scales, "mass-scales"), grids.parse_floats(damping_scales, "damping-scales")
@@ -302,6 +312,11 @@ def cross_evaluate(
     if not runs:
         raise config_mod.ConfigError("no completed protagonist runs match the filter; see asabench ls")
     planned = grids.plan(reg, runs, attacks, levels, episodes=episodes, mass_scales=masses, damping_scales=dampings)
+    for p in planned:  # a dry run must not list a cell that the real run would refuse
+        check_cell(p.cell)
+    if not planned:
+        raise config_mod.ConfigError(f"no cells to evaluate for the {len(runs)} matching run(s): --attack {attack} "
+                                     f"with --budgets '{budgets}' (co-trained attacks skip ppo and na runs)")
     if train_attackers and not dry_run:
         setup_jax()
         for p in planned:
@@ -567,8 +582,7 @@ def sweep(
     spec = suites.load_suite(suite)
     if only is not None and only not in suites.STAGES:
         raise suites.SuiteError(f"unknown stage '{only}'; valid stages: {', '.join(suites.STAGES)}")
-    if time_limit is not None and time_limit <= 0:
-        raise suites.SuiteError(f"--time-limit must be positive minutes (got {time_limit:g})")
+    check_positive("--time-limit", time_limit, "a positive number of minutes")
     from asabench.registry import Registry
 
     root = _registry_root(results)
@@ -609,6 +623,10 @@ def report(
     """Regenerate Figures 3-8, Tables 2-5, the statistics and the training-stability table from the registry alone."""
     from asabench.report.build import build_report
 
+    from asabench.registry import RegistryError
+
+    if out is not None and out.exists() and not out.is_dir():
+        raise RegistryError(f"--out {out} is a file; the report needs a directory (a new or existing one)")
     root = registry_for(results, must_exist=True).root
     name, budgets, about = None, None, None
     if suite is not None:

@@ -156,7 +156,7 @@ def _coerce(name: str, value: Any) -> Any:
                 value = [v for v in value.replace("(", "").replace(")", "").replace("[", "").replace("]", "").split(",") if v.strip()]
             return tuple(int(v) for v in value)
         return str(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: int(float('inf'))
         raise ConfigError(f"config key '{name}' expects {kind.__name__}, got {value!r}") from None
 
 
@@ -206,7 +206,9 @@ def read_toml(path: str | Path, what: str = "config file", hint: str = "", error
     if not p.is_file():
         raise error(f"{what} '{p}' does not exist{hint}")
     try:
-        return tomllib.loads(p.read_text())
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise error(f"{what} '{p}' is not UTF-8 text (byte {e.start}); TOML files must be UTF-8") from None
     except tomllib.TOMLDecodeError as e:
         raise error(f"{what} '{p}' is not valid TOML: {e}") from None
 
@@ -270,6 +272,7 @@ def from_dict(d: Mapping[str, Any]) -> TrainConfig:
     return cfg
 
 
+MAX_INT = 10**15
 MATMUL_PRECISIONS = ("highest", "high", "default", "float32", "tensorfloat32", "bfloat16")
 ENTROPY_ESTIMATORS = ("gaussian", "tanh")
 
@@ -283,6 +286,9 @@ def validate(cfg: TrainConfig) -> None:
         v = getattr(cfg, f.name)
         if isinstance(v, float) and not math.isfinite(v):
             raise ConfigError(f"config key '{f.name}' must be a finite number (got {v})")
+        # the registry stores ints as SQLite's 64-bit INTEGER; far below that, a run would never end
+        if isinstance(v, int) and not isinstance(v, bool) and v > MAX_INT:
+            raise ConfigError(f"config key '{f.name}' is too large (got {v:.3g}; at most {MAX_INT:.0e})")
     for name in ("eta", "kappa"):
         v = getattr(cfg, name)
         if not (0.0 <= v <= 1.0):

@@ -213,6 +213,16 @@ def _stack(trees):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
 
 
+def check_cell(cell: EvalCell) -> None:
+    """Reject a cell no evaluation can run, before anything is planned, trained or stored."""
+    check_budgets(get_attack(cell.attack), cell.eta, cell.kappa)
+    if not (MASS_RANGE[0] - 1e-9 <= cell.mass_scale <= 4.0 and 0.0 < cell.damping_scale <= 4.0):
+        raise AttackError(f"--mass-scale must lie in [{MASS_RANGE[0]:g}, 4] and --damping-scale in (0, 4] "
+                          f"(got {cell.mass_scale:g}, {cell.damping_scale:g}); the paper's range is 0.25-2.0")
+    if cell.episodes <= 0:
+        raise AttackError(f"--episodes must be positive (got {cell.episodes})")
+
+
 def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chunk: int = 64,
                    log=print) -> list[str]:
     """Fill the cells missing from the registry, batching cells that share a program."""
@@ -224,11 +234,7 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
         cell = resolve_cell(registry, cell)
         if cell.backend != "mjx":
             raise AttackError(f"backend '{cell.backend}' is served by evaluate_dmc, not the MJX grid")
-        if not (MASS_RANGE[0] - 1e-9 <= cell.mass_scale <= 4.0 and 0.0 < cell.damping_scale <= 4.0):
-            raise AttackError(f"--mass-scale must lie in [{MASS_RANGE[0]:g}, 4] and --damping-scale in (0, 4] "
-                              f"(got {cell.mass_scale:g}, {cell.damping_scale:g}); the paper's range is 0.25-2.0")
-        if cell.episodes <= 0:
-            raise AttackError(f"--episodes must be positive (got {cell.episodes})")
+        check_cell(cell)
         ids.append(make_eval_id(cell.spec()))
         if force or not registry.has_evaluation(cell.spec()):
             todo.append(cell)

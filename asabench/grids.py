@@ -7,6 +7,7 @@ is used at the budgets of its own method's kind.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from asabench.attacks import AttackError, get_attack
@@ -84,8 +85,8 @@ def parse_floats(text: str | None, what: str) -> list[float]:
         values = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
         raise AttackError(f"--{what} expects comma-separated numbers (got '{text}')") from None
-    if any(v < 0 for v in values):
-        raise AttackError(f"--{what} must be non-negative (got '{text}')")
+    if not all(math.isfinite(v) and v >= 0 for v in values):
+        raise AttackError(f"--{what} must be non-negative finite numbers (got '{text}')")
     return values
 
 

@@ -47,11 +47,19 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["train", "--method", "rarl"], "unknown method 'rarl'"),
     (["train", "--method", "asa", "--eta", "-0.1"], "budgets must lie in [0, 1]"),
     (["train", "--set", "num_env=3"], "unknown config key 'num_env'"),
-    (["train", "--steps", "-5"], "--steps must be positive"),
+    (["train", "--steps", "-5"], "--steps must be a positive number (got -5)"),
+    (["train", "--steps", "inf"], "--steps must be a positive number (got inf)"),
+    (["train", "--steps", "1e30"], "config key 'num_timesteps' is too large (got 1e+30; at most 1e+15)"),
+    (["train", "--set", "num_envs=inf"], "config key 'num_envs' expects int, got 'inf'"),
+    (["train", "--time-limit", "nan"], "--time-limit must be a positive number of minutes (got nan)"),
+    (["attack", "--victim", "x", "--attack", "action", "--eta", "0.1", "--steps", "nan"],
+     "--steps must be a positive number (got nan)"),
     (["train", "--seeds", "4-1"], "--seeds expects"),
     (["show", "no-such-run"], "no run 'no-such-run'"),
     (["eval", "--run", "no-such-run"], "no run 'no-such-run'"),
     (["eval", "--run", "x", "--attack", "fgsm"], "unknown attack 'fgsm'"),
+    (["eval", "--run", "x", "--attack", "mad", "--target", "obs"],
+     "--target only goes with --attack random (got --attack mad --target obs)"),
     (["sweep", "suites/none.toml"], "suite file 'suites/none.toml' does not exist"),
     (["report"], "no registry at"),
     (["ls", "--status", "done"], "unknown --status 'done'; valid: running, completed, failed, stale, paused"),
@@ -65,8 +73,8 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["train", "--set", "clipping_epsilon=-1"], "clipping_epsilon must be in (0, 1]"),
     (["train", "--set", "matmul_precision=fast"], "not one of highest, high, default, float32"),
     (["train", "--set", "entropy_estimator=exact"], "entropy_estimator 'exact' is not one of gaussian, tanh"),
-    (["train", "--time-limit", "0"], "--time-limit must be positive"),
-    (["sweep", "suites/smoke.toml", "--time-limit", "-1"], "--time-limit must be positive"),
+    (["train", "--time-limit", "0"], "--time-limit must be a positive number of minutes (got 0)"),
+    (["sweep", "suites/smoke.toml", "--time-limit", "-1"], "--time-limit must be a positive number of minutes (got -1)"),
     (["train", "--env", "CartpoleBalance", "--set", "impl=warp", "--no-progress"], "impl='warp' needs warp-lang installed and a GPU"),
     (["train", "--method", "nr", "--steps", "1e6", "--set", "num_timesteps=2e6", "--eta", "0.1"],
      "--steps 1e+06 and --set num_timesteps=2e6 disagree"),
@@ -241,6 +249,51 @@ def test_only_completed_runs_are_evaluated(tmp_path):
     result = runner.invoke(app, ["eval", "--run", "t-ppo-aaaa-s0", "--results", str(tmp_path)], env={"COLUMNS": "300"})
     text = " ".join(result.output.split())
     assert result.exit_code == 2 and "run t-ppo-aaaa-s0 is failed, not completed" in text, text
+    assert reg.find_evaluations() == []
+
+
+def test_a_config_file_that_is_not_utf8_is_one_clear_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b"\xff\xfe[train]\n")
+    result = runner.invoke(app, ["train", "--config", str(bad), "--results", str(tmp_path / "r")], env={"COLUMNS": "300"})
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2 and "is not UTF-8 text (byte 0)" in text and "Traceback" not in text, text
+
+
+def test_report_refuses_a_file_as_its_output_directory(tmp_path):
+    from asabench.registry import Registry
+
+    Registry(tmp_path / "reg")
+    taken = tmp_path / "notes.txt"
+    taken.write_text("keep me")
+    result = runner.invoke(app, ["report", "--results", str(tmp_path / "reg"), "--out", str(taken)],
+                           env={"COLUMNS": "300"})
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2 and "is a file; the report needs a directory" in text, text
+    assert taken.read_text() == "keep me"
+
+
+@pytest.mark.parametrize("args,expect", [
+    (["--attack", "random-action", "--budgets", "1.5"], "budget eta=1.5 is out of range"),
+    (["--attack", "random-action", "--budgets", "nan"], "--budgets must be non-negative finite numbers"),
+    (["--attack", "action", "--budgets", "0"], "learned attack 'action' needs a positive eta (got 0)"),
+    (["--attack", "random-obs", "--episodes", "0"], "--episodes must be positive (got 0)"),
+    (["--attack", "none", "--mass-scales", "9"], "--mass-scale must lie in"),
+    (["--attack", "random-hybrid", "--budgets", ""], "no cells to evaluate for the 1 matching run(s)"),
+    (["--attack", "action", "--train-attackers", "--attack-steps", "-5"],
+     "--attack-steps must be a positive number (got -5)"),
+])
+def test_cross_evaluate_refuses_bad_cells_even_in_a_dry_run(args, expect, tmp_path):
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path)
+    reg.claim_run("t-ppo-aaaa-s0", kind="train", task="PendulumSwingup", method="ppo", eta=0.0, kappa=0.0, seed=0,
+                  config={}, code_version=None, packages=None, device=None, num_timesteps=100)
+    reg.complete_run("t-ppo-aaaa-s0", 100)
+    result = runner.invoke(app, ["cross-evaluate", "--dry-run", *args, "--results", str(tmp_path)],
+                           env={"COLUMNS": "300"})
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2 and expect in text and "Traceback" not in text, text
     assert reg.find_evaluations() == []
 
 

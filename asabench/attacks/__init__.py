@@ -54,6 +54,8 @@ LEARNED = tuple(a for a, k in ATTACKS.items() if k.family == "learned")
 
 def get_attack(name: str, target: str | None = None) -> AttackKind:
     """Look up an attack; `random` with a target (obs|action|hybrid) names random-<target>."""
+    if target is not None and name != "random":
+        raise AttackError(f"--target only goes with --attack random (got --attack {name} --target {target})")
     if name == "random":
         target = target or "hybrid"
         if target not in ("obs", "action", "hybrid"):
