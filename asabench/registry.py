@@ -65,6 +65,7 @@ __all__ = [
 # 2: run_segments (which code version and device trained which part of a resumed run).
 SCHEMA_VERSION = 2
 DB_NAME = "registry.sqlite"
+REGISTRY_TABLES = ("runs", "curves", "evaluations", "run_segments")
 RUNS_DIR = "runs"
 BUSY_TIMEOUT_S = 30.0
 DEFAULT_STALE_AFTER_S = 600.0
@@ -398,10 +399,13 @@ class Registry:
         self.stale_after = float(stale_after)
         try:
             self.root.mkdir(parents=True, exist_ok=True)
-            self.runs_root.mkdir(exist_ok=True)
         except OSError as exc:
             raise RegistryError(f"cannot create results directory {self.root}: {_one_line(exc)}") from None
-        self._init_db()
+        self._init_db()  # first, so that a folder holding some other database gains nothing
+        try:
+            self.runs_root.mkdir(exist_ok=True)
+        except OSError as exc:
+            raise RegistryError(f"cannot create results directory {self.runs_root}: {_one_line(exc)}") from None
 
     def __repr__(self) -> str:
         return f"Registry({str(self.root)!r})"
@@ -458,6 +462,7 @@ class Registry:
 
     def _init_db(self) -> None:
         with self._connect() as conn:
+            self._refuse_foreign(conn)  # before WAL: switching the journal mode writes to the file
             self._ensure_wal(conn)
             version = conn.execute("PRAGMA user_version").fetchone()[0]
             if version == SCHEMA_VERSION:
@@ -487,6 +492,15 @@ class Registry:
                 conn.execute("ROLLBACK")
                 raise
             conn.execute("COMMIT")
+
+    def _refuse_foreign(self, conn: sqlite3.Connection) -> None:
+        if conn.execute("PRAGMA user_version").fetchone()[0] != 0:
+            return
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        foreign = sorted(t for t in tables - set(REGISTRY_TABLES) if not t.startswith("sqlite_"))
+        if foreign:
+            raise RegistryError(f"{self.db_path} is an SQLite database but not an asabench registry (it holds "
+                                f"table(s) {', '.join(foreign)}); pass --results DIR of a registry, or a new folder")
 
     def _ensure_wal(self, conn: sqlite3.Connection) -> None:
         # Setting WAL needs an exclusive lock; skip it when already set so that opening a busy
