@@ -132,6 +132,19 @@ def test_layout_and_schema(tmp_path):
     assert {"runs", "curves", "evaluations"} <= tables
     conn.close()
     Registry(tmp_path / "res")  # reopening is harmless
+    assert tables == set(reg.REGISTRY_TABLES)  # the foreign-database check knows every table we make
+
+
+def test_some_other_sqlite_database_is_refused_untouched(tmp_path):
+    db = tmp_path / "registry.sqlite"
+    conn = sqlite3.connect(str(db))
+    conn.execute("CREATE TABLE notes (x)")
+    conn.commit()
+    conn.close()
+    before = db.read_bytes()
+    with pytest.raises(RegistryError, match="not an asabench registry .* table.s. notes"):
+        Registry(tmp_path)
+    assert db.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["registry.sqlite"]
 
 
 def test_claim_lifecycle(tmp_path):
