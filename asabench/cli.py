@@ -512,10 +512,14 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
   asabench config                         (every key, its default and meaning)
 
   asabench config --env FingerSpin --set num_envs=512     (the resolved config)
+
+  asabench config --method asa --eta 0.05 --kappa 0.05   (what train would run with these options)
 """)
 @command
 def config_cmd(env: Optional[str] = typer.Option(None, "--env", "--task", help="Task whose defaults to apply \\[default: the --config file's, else PendulumSwingup]."),
                method: Optional[str] = typer.Option(None, help="Method \\[default: the --config file's, else ppo]."),
+               eta: Optional[float] = typer.Option(None, help="Action budget, as train's --eta \\[default: the --config file's, else 0]."),
+               kappa: Optional[float] = typer.Option(None, help="Observation budget, as train's --kappa \\[default: the --config file's, else 0]."),
                set_: Optional[List[str]] = typer.Option(None, "--set", help="key=value overrides."),
                file: Optional[Path] = typer.Option(None, "--config", help="TOML file.")):
     """Print the resolved training config, with each key's documentation."""
@@ -523,7 +527,7 @@ def config_cmd(env: Optional[str] = typer.Option(None, "--env", "--task", help="
 
     from asabench import config as config_mod
 
-    overrides = config_mod.with_options(config_mod.parse_overrides(set_), env=env, method=method)
+    overrides = config_mod.with_options(config_mod.parse_overrides(set_), env=env, method=method, eta=eta, kappa=kappa)
     cfg = config_mod.resolve(overrides, file=file)
     docs = config_mod.field_docs()
     table = Table(title=f"config for {cfg.env} / {cfg.method}")

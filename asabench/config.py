@@ -215,8 +215,14 @@ def read_toml(path: str | Path, what: str = "config file", hint: str = "", error
 
 def load_toml(path: str | Path) -> dict[str, Any]:
     data = read_toml(path)
-    # Allow either a flat table or a [train] section.
-    data = data.get("train", data)
+    # Allow either a flat table or a [train] section; beside [train], anything else is a typo
+    # (a misspelt key or a [trian] section) that would otherwise be ignored without a word.
+    if isinstance(data.get("train"), dict):
+        others = [k for k in data if k != "train"]
+        if others:
+            raise ConfigError(f"config file '{path}' has {', '.join(repr(k) for k in others)} outside its [train] "
+                              "section; put every key under [train] (or drop the section header)")
+        data = data["train"]
     for key in data:
         if key not in _FIELDS:
             raise unknown_key_error(key)

@@ -252,6 +252,26 @@ def test_only_completed_runs_are_evaluated(tmp_path):
     assert reg.find_evaluations() == []
 
 
+@pytest.mark.parametrize("body,expect", [
+    ("[train]\nnum_envs = 4\n[trian]\nnum_envs = 8\n", "has 'trian' outside its [train] section"),
+    ("num_envz = 3\n[train]\nnum_envs = 4\n", "has 'num_envz' outside its [train] section"),
+])
+def test_keys_beside_the_train_section_are_refused_not_ignored(body, expect, tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text(body)
+    result = runner.invoke(app, ["config", "--config", str(f)], env={"COLUMNS": "300"})
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2 and expect in text, text
+
+
+def test_config_takes_the_budgets_its_own_error_asks_for():
+    refused = runner.invoke(app, ["config", "--method", "nr"], env={"COLUMNS": "300"})
+    assert refused.exit_code == 2 and "(e.g. --eta 0.05)" in refused.output
+    shown = runner.invoke(app, ["config", "--method", "nr", "--eta", "0.05"], env={"COLUMNS": "300"})
+    assert shown.exit_code == 0, shown.output
+    assert re.search(r"│ eta\s+│ 0\.05\s+│", shown.output), shown.output
+
+
 def test_a_config_file_that_is_not_utf8_is_one_clear_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_bytes(b"\xff\xfe[train]\n")
