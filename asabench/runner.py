@@ -147,8 +147,32 @@ def _reset_attackers_of(registry: Registry, victim: str) -> None:
             shutil.rmtree(registry.run_dir(attacker["run_id"]) / "checkpoints", ignore_errors=True)
 
 
+def _stopped_at_a_checkpoint(registry: Registry, run_id: str) -> str | None:
+    """The shown status of a stored run that stopped part-way and can resume, else None."""
+    from asabench.registry import RunNotFoundError
+
+    try:
+        row = registry.get_run(run_id)
+    except RunNotFoundError:
+        return None
+    if row["run_id"] != run_id:  # a prefix match ("...-s1" of "...-s10") is another run
+        return None
+    status = registry.shown_status(row)
+    if status in ("stale", "failed", "paused") and checkpoint.latest(registry.run_dir(run_id)) is not None:
+        return status
+    return None
+
+
 def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, force: bool,
                 victims: dict[int, str] | None = None) -> list[SeedRun]:
+    if not (resume or force):
+        # Refuse before claiming: a claim records who ran it and overwrites the row's status, and
+        # a refused command should leave a stale or paused run reading as it did.
+        for run_id in run_ids(cfg, seeds):
+            status = _stopped_at_a_checkpoint(registry, run_id)
+            if status is not None:
+                raise RunStoppedError(f"run {run_id} was stopped part-way ({status}); pass --resume to continue it "
+                                      "or --force to restart it")
     runs: list[SeedRun] = []
     for seed, run_id in zip(seeds, run_ids(cfg, seeds)):
         try:

@@ -89,8 +89,11 @@ def test_resume_equals_unbroken_run(tmp_path):
     split = Registry(tmp_path / "b")
     runner.train(cfg, [0], split, progress=False, max_iterations=2, log=lambda *_: None)
     assert split.get_run(ids[0])["status"] == "failed"  # paused, resumable
-    with pytest.raises(runner.RunStoppedError):
+    paused = split.get_run(ids[0])
+    with pytest.raises(runner.RunStoppedError, match="stopped part-way .paused.; pass --resume"):
         runner.train(cfg, [0], split, progress=False, log=lambda *_: None)
+    # the refusal leaves the row and who-trained-what as they were
+    assert split.get_run(ids[0]) == paused and len(split.segments(ids[0])) == 1
     runner.train(cfg, [0], split, progress=False, resume=True, log=lambda *_: None)
     assert split.get_run(ids[0])["status"] == "completed"
     tmpl = jax.eval_shape(trainer.make_train(cfg).init, jax.random.PRNGKey(0))
