@@ -111,7 +111,11 @@ def _parse_suite(p: Path, raw: dict) -> Suite:
     budgets = tuple(float(b) for b in s.get("budgets", grids.PAPER_BUDGETS))
     if any(not (0 < b <= 1) for b in budgets):
         raise SuiteError(f"[suite] budgets must lie in (0, 1]: {budgets}")
-    return Suite(
+    for where, table, keys in (("attack", a, ("fig5",)), ("eval", e, ("cotrained", "dm_control"))):
+        for k in keys:  # bool("no") is True
+            if k in table and not isinstance(table[k], bool):
+                raise SuiteError(f"[{where}] {k} must be true or false (got {table[k]!r})")
+    suite = Suite(
         name=s.get("name", p.stem), description=s.get("description", ""), tasks=names,
         seeds=tuple(config_mod.parse_seeds(str(s.get("seeds", "0-4")))), budgets=budgets,
         table_budget=table_budget, methods=methods, train=train, train_by_task=by_task,
@@ -121,6 +125,33 @@ def _parse_suite(p: Path, raw: dict) -> Suite:
         table_attacks=tuple(a.get("kinds", ())), fig6_attacks=tuple(a.get("fig6", ())), fig5=bool(a.get("fig5", False)),
         cotrained=bool(e.get("cotrained", True)), whitebox=tuple(e.get("whitebox", ())),
         dm_control=bool(e.get("dm_control", False)))
+    _check_stages(suite)
+    return suite
+
+
+def _check_stages(suite: Suite) -> None:
+    """Resolve every stage's settings now, so that a dry run (or the first stage of a long sweep)
+    rejects a value that only the attack or eval stage would otherwise read, hours later."""
+    from asabench.attacks.learned import attacker_config
+    from asabench.evaluation import check_cell
+
+    if suite.attack_steps is not None and suite.attack_steps <= 0:
+        raise SuiteError(f"[attack] steps must be positive (got {suite.attack_steps})")
+    for t in suite.tasks:
+        victim = None
+        for m in suite.methods:
+            for eta, kappa in method_budgets(suite, t, m):
+                victim = train_config(suite, t, m, eta, kappa)
+        b = suite.table_budget[t]
+        attacker_config(victim, "hybrid", b, b, suite.attack_steps, suite.attack_train)
+    if suite.episodes <= 0:
+        raise SuiteError(f"[eval] episodes must be positive (got {suite.episodes})")
+    for m in suite.mass_scales or (1.0,):
+        for d in suite.damping_scales or (1.0,):
+            try:
+                check_cell(EvalCell("-", "none", mass_scale=float(m), damping_scale=float(d), episodes=suite.episodes))
+            except AttackError as e:
+                raise SuiteError(f"[eval] mass_scales / damping_scales: {e}") from None
 
 
 # -- the plan ------------------------------------------------------------------------------------

@@ -128,6 +128,28 @@ def test_a_malformed_suite_is_one_clear_error(text, expect, tmp_path):
         suites.sweep(suite, Registry(tmp_path / "reg"), dry_run=True, progress=False, log=lambda *_: None)
 
 
+_OK = '[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n[methods]\nppo = "clean"\n'
+
+
+@pytest.mark.parametrize("extra,expect", [
+    ('[attack]\nsteps = -5\n', "[attack] steps must be positive (got -5)"),
+    ('[attack]\ntrain = { num_envz = 3 }\n', "unknown config key 'num_envz'"),
+    ('[attack]\ntrain = { num_envs = -3 }\n', "config key 'num_envs' must be positive (got -3)"),
+    ('[attack]\nfig5 = "no"\n', "[attack] fig5 must be true or false (got 'no')"),
+    ('[eval]\nepisodes = 0\n', "[eval] episodes must be positive (got 0)"),
+    ('[eval]\nmass_scales = [0.5, 9.0]\n', "[eval] mass_scales / damping_scales: --mass-scale must lie in"),
+    ('[eval]\ndm_control = 1\n', "[eval] dm_control must be true or false (got 1)"),
+])
+def test_values_of_later_stages_are_checked_when_the_suite_loads(extra, expect, tmp_path):
+    # not only when the attack or eval stage reaches them, after hours of training
+    path = tmp_path / "bad.toml"
+    path.write_text(_OK + extra)
+    with pytest.raises(ValueError, match=re.escape(expect)):
+        suites.load_suite(path)
+    path.write_text(_OK)
+    suites.load_suite(path)  # the same suite without the bad value loads
+
+
 def test_a_dry_run_leaves_no_registry_behind(tmp_path):
     from typer.testing import CliRunner
 
