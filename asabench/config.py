@@ -213,12 +213,17 @@ def read_toml(path: str | Path, what: str = "config file", hint: str = "", error
         raise error(f"{what} '{p}' is not valid TOML: {e}") from None
 
 
+SUITE_SECTIONS = ("suite", "methods", "attack", "eval")
+"""The sections a suite file holds beside [train]; `train --config SUITE` reads its [train]."""
+
+
 def load_toml(path: str | Path) -> dict[str, Any]:
     data = read_toml(path)
-    # Allow either a flat table or a [train] section; beside [train], anything else is a typo
-    # (a misspelt key or a [trian] section) that would otherwise be ignored without a word.
+    # Allow either a flat table or a [train] section (a suite file's, whose other sections are the
+    # suite's business); beside [train], anything else is a typo (a misspelt key or a [trian]
+    # section) that would otherwise be ignored without a word.
     if isinstance(data.get("train"), dict):
-        others = [k for k in data if k != "train"]
+        others = [k for k in data if k not in ("train",) + SUITE_SECTIONS]
         if others:
             raise ConfigError(f"config file '{path}' has {', '.join(repr(k) for k in others)} outside its [train] "
                               "section; put every key under [train] (or drop the section header)")

@@ -53,7 +53,7 @@ class Suite:
     dm_control: bool = False
 
 
-_TOP = {"suite", "train", "methods", "attack", "eval"}
+_TOP = {"train", *config_mod.SUITE_SECTIONS}
 
 
 def _check_keys(table: dict, allowed: set, where: str):

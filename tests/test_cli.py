@@ -264,6 +264,13 @@ def test_keys_beside_the_train_section_are_refused_not_ignored(body, expect, tmp
     assert result.exit_code == 2 and expect in text, text
 
 
+def test_a_suite_file_is_a_config_file_for_its_train_table():
+    result = runner.invoke(app, ["config", "--config", "suites/smoke.toml", "--env", "CartpoleBalance"],
+                           env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    assert re.search(r"│ num_envs\s+│ 32\s+│", result.output), result.output
+
+
 def test_config_takes_the_budgets_its_own_error_asks_for():
     refused = runner.invoke(app, ["config", "--method", "nr"], env={"COLUMNS": "300"})
     assert refused.exit_code == 2 and "(e.g. --eta 0.05)" in refused.output
