@@ -390,7 +390,7 @@ def measure_brax(task: str, cfg, effort: dict[str, Any]) -> dict[str, Any]:
     (t_first, s_first, _), (t_last, s_last, _) = calls[0], calls[-1]
     stamp_sps = (s_last - s_first) / (t_last - t_first)
     return {"env_steps_per_s": steps_per_epoch * len(steady) / sum(steady),
-            "compile_s": epoch_s[0] - float(np.median(steady)), "first_call_s": calls[0][0] - t0,
+            "compile_s": _one_time_cost(epoch_s[0], float(np.median(steady))), "first_call_s": calls[0][0] - t0,
             "measured_s": sum(steady), "iterations": len(steady) * per_epoch,
             "env_steps": steps_per_epoch * len(steady), "peak_mem_mib": _peak_mib(),
             "program_mem_mib": float("nan"), "cache": mon.cache,
@@ -414,6 +414,14 @@ class _Programs:
         if key not in self.trainers:
             self.trainers[key] = make_train(cfg)
         return self.trainers[key]
+
+
+def _one_time_cost(first_call_s: float, steady_call_s: float) -> float:
+    """What the first call costs beyond a steady one. Floored at 0: with the program loaded from
+    the persistent cache the difference is timing noise and can come out a fraction of a
+    millisecond negative, which a table would print as a negative compile time; first_call_s is
+    stored beside it unchanged."""
+    return max(0.0, first_call_s - steady_call_s)
 
 
 def measure_ours(programs: _Programs, cfg, seeds: int, effort: dict[str, Any]) -> dict[str, Any]:
@@ -440,7 +448,7 @@ def measure_ours(programs: _Programs, cfg, seeds: int, effort: dict[str, Any]) -
     steps = cfg.env_steps_per_iteration * seeds * len(times)
     del state
     per_iter = float(np.median(times))
-    return {"env_steps_per_s": steps / sum(times), "compile_s": first - per_iter,
+    return {"env_steps_per_s": steps / sum(times), "compile_s": _one_time_cost(first, per_iter),
             "first_call_s": first, "measured_s": sum(times), "iterations": len(times), "env_steps": steps,
             "peak_mem_mib": _peak_mib(), "program_mem_mib": float("nan"), "cache": mon.cache,
             "notes": (f"eta={cfg.eta} kappa={cfg.kappa}; {cfg.env_steps_per_iteration:,} env steps/iteration/seed; "
@@ -505,7 +513,7 @@ def probe_compile(task: str, method: str, scale: str, seeds: int, cache_dir: str
         t1 = time.perf_counter()
     state, _ = _block(trainer.iterate(state, trainer.phase(1)))
     t2 = time.perf_counter()
-    return {"compile_s": (t1 - t0) - (t2 - t1), "first_call_s": t1 - t0, "xla_compile_s": mon.backend_s,
+    return {"compile_s": _one_time_cost(t1 - t0, t2 - t1), "first_call_s": t1 - t0, "xla_compile_s": mon.backend_s,
             "setup_s": t_ready - t_start, "cache": mon.cache, "describe": mon.describe()}
 
 

@@ -40,7 +40,10 @@ def test_bench_cpu_rows_ratios_and_files(tmp_path):
     measured = df[df["part"] != "cache"]
     for _, r in measured.iterrows():
         assert math.isfinite(r["env_steps_per_s"]) and r["env_steps_per_s"] > 0, r["row"]
-        assert math.isfinite(r["compile_s"]) and r["compile_s"] >= 0, r["row"]
+        if r["part"] in ("ours", "seeds"):  # the first call less a steady one, floored at 0 when cached
+            assert 0 <= r["compile_s"] <= r["first_call_s"], r["row"]
+        else:  # timed apart from any execution
+            assert math.isfinite(r["compile_s"]) and r["compile_s"] > 0, r["row"]
     by_row = df.set_index("row")
     for row, col in (("ours asa", "vs_ppo"), ("asa x2 seeds", "vs_1seed"), ("ours ppo", "vs_floor")):
         v = by_row.loc[row, col]
