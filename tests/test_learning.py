@@ -9,10 +9,12 @@ from asabench import config, trainer
 
 @pytest.mark.slow
 def test_ppo_learns_cartpole_balance():
-    # Three seeds in one vmapped program, judged by their median: one seed's evaluation swings by
-    # 100+ between neighbouring iterations mid-training, and which float path XLA takes on a given
-    # CPU (AVX-512 or not) decides where in those swings a single seed ends (149 on one machine,
-    # 248 on another, at 8e5 steps). By 1.2e6 steps every seed has settled near the maximum.
+    # Three seeds in one vmapped program, judged by their median: a seed's evaluation swings by
+    # 100+ between neighbouring iterations mid-training, and the float path XLA takes (the CPU, the
+    # batch shape) decides where in those swings a single seed ends. Seed 0 alone at 8e5 steps
+    # ended above 190 on earlier CI machines and at 149 on an AMD EPYC one; vmapped beside seeds
+    # 1 and 2 on that same EPYC it ended at 248. By 1.2e6 steps every seed there had settled near
+    # the maximum (247-249).
     cfg = config.resolve({
         "env": "CartpoleBalance", "method": "ppo", "num_envs": 64, "batch_size": 64, "num_minibatches": 4,
         "unroll_length": 16, "num_updates_per_batch": 4, "action_repeat": 2, "episode_length": 250,
