@@ -625,9 +625,8 @@ def report(
     out: Optional[Path] = typer.Option(None, help="Report directory (default: RESULTS/report)."),
 ):
     """Regenerate Figures 3-8, Tables 2-5, the statistics and the training-stability table from the registry alone."""
-    from asabench.report.build import build_report
-
     from asabench.registry import RegistryError
+    from asabench.report.build import build_report
 
     if out is not None and out.exists() and not out.is_dir():
         raise RegistryError(f"--out {out} is a file; the report needs a directory (a new or existing one)")

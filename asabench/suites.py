@@ -142,7 +142,7 @@ def _check_stages(suite: Suite) -> None:
         for m in suite.methods:
             for eta, kappa in method_budgets(suite, t, m):
                 victim = train_config(suite, t, m, eta, kappa)
-        b = suite.table_budget[t]
+        b = suite.table_budget[t] if suite.table_budget[t] > 0 else max(suite.budgets)
         attacker_config(victim, "hybrid", b, b, suite.attack_steps, suite.attack_train)
     if suite.episodes <= 0:
         raise SuiteError(f"[eval] episodes must be positive (got {suite.episodes})")
