@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asabench.evaluation import (MASS_RANGE, EvalCell, PolicyCache, _adversary_for, _identity_stats, _key_for,
+from asabench.evaluation import (EvalCell, PolicyCache, _adversary_for, _identity_stats, _key_for, check_cell,
                                  resolve_cell)
 from asabench.networks import Protagonist
 from asabench.perturbation import perturb_action, perturb_observation
@@ -504,10 +504,7 @@ def dmc_episode_returns(task: str, protagonist: Protagonist, adversary, prot: Pl
 
 def _check_cell(cell: EvalCell):
     parse_backend(cell.backend)
-    if not (MASS_RANGE[0] - 1e-9 <= cell.mass_scale <= 4.0 and 0.0 < cell.damping_scale <= 4.0):
-        raise DMCError("mass and damping scales must be positive (the paper's range is 0.25-2.0)")
-    if cell.episodes <= 0:
-        raise DMCError(f"--episodes must be positive (got {cell.episodes})")
+    check_cell(cell)  # the MJX grid's checks: budgets, mass and damping scales, episodes
 
 
 def _prepare(registry, cell: EvalCell, policies: PolicyCache):
