@@ -28,7 +28,7 @@ budgets = [0.1]
 table_budget = { CartpoleBalance = 0.1 }
 
 [train]
-num_timesteps = 61_440
+num_timesteps = 2_560
 num_envs = 8
 batch_size = 8
 num_minibatches = 2
