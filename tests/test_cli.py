@@ -342,9 +342,9 @@ def test_killed_training_and_evaluation_leave_a_consistent_resumable_registry(tm
     from asabench.registry import Registry
 
     results = tmp_path / "results"
-    # 100 iterations, each checkpointed: enough left after the first checkpoint to be killed
-    # (about a minute), few enough that the resumed run's checkpoints take CI a minute, not six.
-    args = ["train", "--env", "CartpoleBalance", "--method", "nr", "--eta", "0.1", "--steps", "8000",
+    # 40 iterations, each checkpointed: enough left after the first checkpoint to be killed (about
+    # 30 s of checkpoints against a 0.5 s poll), few enough that the resumed run costs CI seconds.
+    args = ["train", "--env", "CartpoleBalance", "--method", "nr", "--eta", "0.1", "--steps", "3200",
             "--set", "checkpoint_every=1", "--no-progress", *TINY]
     proc = subprocess.Popen([sys.executable, "-m", "asabench.cli", *args, "--results", str(results)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
