@@ -26,6 +26,8 @@ app = typer.Typer(
 """,
     no_args_is_help=True, pretty_exceptions_enable=False, rich_markup_mode="rich", add_completion=False)
 console = Console()
+if not console.is_terminal:  # a log file or a pipe: whole lines, not cut and wrapped at 80 columns
+    console = Console(soft_wrap=True)
 err = Console(stderr=True)
 
 RESULTS_HELP = "Results registry directory (default: $ASABENCH_RESULTS or ./results)."
@@ -149,6 +151,11 @@ def train(
     setup_jax()
     console.print(f"training {cfg.env} / {cfg.method} for {cfg.num_iterations} iterations "
                   f"({cfg.num_iterations * cfg.env_steps_per_iteration:,} env steps), seeds {seed_list}, registry {reg.root}")
+    if resume:  # a changed --set or --steps names another config: say so rather than start over silently
+        stored = {r["run_id"] for r in reg.find_runs(kind="train", task=cfg.env, method=cfg.method)}
+        fresh = [r for r in runner.run_ids(cfg, seed_list) if r not in stored]
+        if fresh:
+            console.print(f"--resume: nothing stored for {', '.join(fresh)} (this exact config), so it starts from step 0")
     ids = runner.train(cfg, seed_list, reg, resume=resume, force=force, progress=progress, log=console.print,
                        time_limit_s=None if time_limit is None else 60 * time_limit)
     for run_id in ids:
@@ -637,9 +644,15 @@ def report(
 
         spec = suites.load_suite(suite)
         name, budgets, about = spec.name, spec.table_budget, spec.description
-    manifest = build_report(root, out or root / "report", name, budgets, suite_description=about)
+    target = out or root / "report"
+    try:  # before the registry is read: an unwritable --out is the user's to fix
+        target.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RegistryError(f"cannot create the report directory {target}: {e.strerror or e}; pass --out "
+                            "a directory you can write") from None
+    manifest = build_report(root, target, name, budgets, suite_description=about)
     console.print(f"report: {manifest['index']}  ({len(manifest['figures'])} figures, {len(manifest['tables'])} tables, "
-                  f"{len(manifest['missing'])} with missing data)")
+                  f"{len(manifest['missing'])} table cells or figures without results: its 'Missing results' section)")
     for warning in manifest.get("warnings", []):
         console.print(f"[yellow]{escape(warning)}[/yellow]")
 

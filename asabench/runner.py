@@ -90,13 +90,17 @@ class Progress:
         self._last: tuple[float, int] | None = None
         if not enabled:
             return
+        from rich.console import Console
         from rich.progress import BarColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
 
+        console = Console()
+        if not console.is_terminal:  # a log keeps the final line whole: steps/s and the return last
+            console = Console(width=200)
         self.bar = RichProgress(
             TextColumn("[bold]{task.description}"), BarColumn(),
             TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
             TextColumn("{task.fields[rate]}"), TextColumn("return {task.fields[ret]}"),
-            TimeElapsedColumn(), transient=False)
+            TimeElapsedColumn(), transient=False, console=console)
         self.bar.start()
         self.task = self.bar.add_task(label, total=total_steps, completed=start_steps, rate="compiling", ret="-")
 
@@ -316,16 +320,16 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
                 for kind, budget in (("attack/obs_budget_used", cfg.kappa), ("attack/action_budget_used", cfg.eta)):
                     if budget > 0:  # with no budget of that kind, the adversary's output does nothing
                         pending[r.run_id].setdefault(kind, []).append((steps, float(m[kind][i])))
+            done = it + 1 == cfg.num_iterations
+            if done and cfg.num_iterations in evals:  # before the bar's last update, which shows it
+                last_eval = _evaluate(trainer, state, todo, registry, seeds, it + 1, per_iter)
             bar.update(steps, float(np.nanmean(m["train_return"])) if np.any(np.isfinite(m["train_return"])) else float("nan"),
                        last_eval)
-            done = it + 1 == cfg.num_iterations
             if time.time() - beat > HEARTBEAT_EVERY_S:  # another host's claim reads a silent run as dead
                 for r in todo:
                     registry.touch(r.run_id)
                 beat = time.time()
             if done or (it + 1) % cfg.checkpoint_every == 0:
-                if done and cfg.num_iterations in evals:
-                    last_eval = _evaluate(trainer, state, todo, registry, seeds, it + 1, per_iter)
                 _checkpoint(cfg, trainer, state, todo, registry, it + 1, pending)
                 if not progress:
                     rate = bar.rate(len(todo))

@@ -86,6 +86,8 @@ def _parse_suite(p: Path, raw: dict) -> Suite:
     for t in names:
         if t not in table_budget:
             raise SuiteError(f"task '{t}' needs a table budget: [suite] table_budget = {{ {t} = 0.05 }}")
+        if not 0 < table_budget[t] <= 1:  # every attack of Tables 3-5 is evaluated at it
+            raise SuiteError(f"[suite] table_budget of {t} must lie in (0, 1] (got {table_budget[t]:g})")
     methods = dict(raw.get("methods", {}))
     if not methods:
         raise SuiteError(f"suite file '{p}' names no methods: add a [methods] table, e.g. ppo = \"clean\", asa = \"table\"")
@@ -142,7 +144,7 @@ def _check_stages(suite: Suite) -> None:
         for m in suite.methods:
             for eta, kappa in method_budgets(suite, t, m):
                 victim = train_config(suite, t, m, eta, kappa)
-        b = suite.table_budget[t] if suite.table_budget[t] > 0 else max(suite.budgets)
+        b = suite.table_budget[t]
         attacker_config(victim, "hybrid", b, b, suite.attack_steps, suite.attack_train)
     if suite.episodes <= 0:
         raise SuiteError(f"[eval] episodes must be positive (got {suite.episodes})")

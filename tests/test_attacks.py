@@ -100,6 +100,14 @@ def test_attack_names_and_budgets_are_validated():
         check_budgets(get_attack("obs"), 0.1, 0.1)
     with pytest.raises(AttackError, match="out of range"):
         check_budgets(get_attack("hybrid"), -0.1, 0.1)
+    # A zero-budget attack would be stored as an attack and read as robustness: refused by name.
+    for name, need in (("mad", "kappa"), ("random-action", "eta"), ("random-hybrid", "eta or kappa"),
+                       ("co-trained", "eta or kappa"), ("critic-hybrid", "eta or kappa")):
+        with pytest.raises(AttackError, match=f"'{name}' at eta=0 kappa=0 perturbs nothing; give it a positive {need} "):
+            check_budgets(get_attack(name), 0.0, 0.0)
+    check_budgets(get_attack("none"), 0.0, 0.0)
+    check_budgets(get_attack("random-hybrid"), 0.1, 0.0)  # one part of a hybrid is enough
+    check_budgets(get_attack("co-trained"), 0.0, 0.1)
 
 
 def test_grid_is_idempotent_and_scales_change_dynamics(registry):

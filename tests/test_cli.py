@@ -298,6 +298,12 @@ def test_report_refuses_a_file_as_its_output_directory(tmp_path):
     text = " ".join(result.output.split())
     assert result.exit_code == 2 and "is a file; the report needs a directory" in text, text
     assert taken.read_text() == "keep me"
+    # A directory that cannot be made (under a file here; elsewhere one without write permission).
+    result = runner.invoke(app, ["report", "--results", str(tmp_path / "reg"), "--out", str(taken / "report")],
+                           env={"COLUMNS": "300"})
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2 and f"cannot create the report directory {taken / 'report'}: Not a directory" in text, text
+    assert taken.read_text() == "keep me"
 
 
 @pytest.mark.parametrize("args,expect", [
@@ -361,6 +367,7 @@ def test_killed_training_and_evaluation_leave_a_consistent_resumable_registry(tm
     done = _cli(*args, "--resume", results=results)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "resuming" in done.stdout and reg.get_run(run["run_id"])["status"] == "completed"
+    assert "nothing stored" not in done.stdout
 
     # Kill a cross-evaluation once it has begun writing. Its 7 cells run as one batch and each row
     # is its own transaction, so the kill lands before, between or after the row writes: in every
@@ -384,6 +391,19 @@ def test_killed_training_and_evaluation_leave_a_consistent_resumable_registry(tm
     full = reg.find_evaluations()
     assert len(full) == 1 + 4 + 2  # nominal, 4 mass scales, 2 damping scales
     assert len({e["eval_id"] for e in full}) == len(full)
+
+
+def test_resume_with_nothing_stored_says_it_starts_from_step_0(tmp_path, monkeypatch):
+    from asabench import runner as runner_mod
+
+    calls = []
+    monkeypatch.setattr(runner_mod, "train", lambda cfg, seeds, reg, **kw: calls.append((seeds, kw["resume"])) or [])
+    result = runner.invoke(app, ["train", "--env", "CartpoleBalance", "--seeds", "0-1", "--resume", *TINY,
+                                 "--results", str(tmp_path)], env={"COLUMNS": "300"})
+    text = " ".join(result.output.split())
+    assert result.exit_code == 0 and calls == [([0, 1], True)], text
+    assert re.search(r"--resume: nothing stored for cartpolebalance-ppo-\w+-s0, cartpolebalance-ppo-\w+-s1 "
+                     r"\(this exact config\), so it starts from step 0", text), text
 
 
 def test_show_lists_who_trained_which_steps_and_the_last_diagnostics(tmp_path):

@@ -292,6 +292,9 @@ def test_find_runs_and_prefix_lookup(tmp_path):
         r.get_run("nope-\nnothing")
     msg = str(err.value)
     assert "\n" not in msg and "nope-" in msg and "known runs:" in msg and str(tmp_path) in msg
+    for blank in ("", "  "):  # not a dangling "did you mean" after matching '' to ''
+        with pytest.raises(RunNotFoundError, match=r"^the run id is empty; known runs in registry .*: attack-x-s0"):
+            r.get_run(blank)
 
     empty = Registry(tmp_path / "empty")
     with pytest.raises(RunNotFoundError, match="known runs: none"):

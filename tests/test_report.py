@@ -599,3 +599,31 @@ def test_a_cell_pooling_runs_of_two_configs_is_a_warning(tmp_path):
 def test_the_synthetic_report_has_no_warning(built):
     _, _, manifest = built  # every cell's seeds share one config there
     assert manifest["warnings"] == [] and "Warning:" not in Path(manifest["index_md"]).read_text()
+
+
+def test_a_task_without_a_table_budget_takes_the_one_its_protagonists_were_trained_at():
+    from asabench.report.common import inferred_table_budget
+
+    runs = pd.DataFrame({"kind": ["train", "train", "train", "attack", "train", "train", "train"],
+                         "task": ["CartpoleBalance"] * 4 + ["WalkerWalk", "WalkerWalk", PEND],
+                         "method": ["ppo", "asa", "nr", "asa", "nr", "atla", "asa"],
+                         "eta": [0.0, 0.1, 0.1, 0.3, 0.1, 0.0, 0.2],
+                         "kappa": [0.0, 0.1, 0.0, 0.3, 0.0, 0.2, 0.2]})
+    tasks = ["CartpoleBalance", "WalkerWalk", PEND, "FingerSpin"]
+    # Cartpole: one training budget (the attacker's 0.3 is not a protagonist's); Walker: two, so none
+    # is read off; the paper's tasks and those the suite names keep theirs.
+    assert inferred_table_budget(runs, tasks, None) == {"CartpoleBalance": 0.1}
+    assert inferred_table_budget(runs, tasks, {"CartpoleBalance": 0.3}) == {}
+    assert inferred_table_budget(runs.iloc[:0], tasks, None) == {}
+
+
+def test_configs_csv_names_protagonists_by_method_and_attackers_by_attack():
+    from asabench.report.sources import config_table
+
+    runs = pd.DataFrame({"kind": ["train", "train", "attack", "attack"], "task": ["T"] * 4,
+                         "method": ["asa", "asa", "asa", "nr"], "eta": [0.1, 0.1, 0.1, 0.1],
+                         "kappa": [0.1, 0.1, 0.1, 0.0], "config_hash": ["a", "a", "b", "c"], "seed": [0, 1, 0, 0],
+                         "num_timesteps": [100] * 4, "status": ["completed", "paused", "completed", "completed"]})
+    table = config_table(runs)
+    assert list(table["method"]) == ["hybrid attacker", "action attacker", "ASA-PPO"]
+    assert table.iloc[-1]["seeds"] == "0,1" and table.iloc[-1]["status"] == "completed 1, paused 1"

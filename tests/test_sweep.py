@@ -114,6 +114,8 @@ def test_every_shipped_suite_loads_and_plans_work(tmp_path):
      '[train.CartpolBalance]\nnum_envs = 8\n', "[train.CartpolBalance] names no task of this suite"),
     ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = "a tenth" }\n[methods]\nppo = "clean"\n',
      "has a value of the wrong type"),
+    ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0 }\n[methods]\nppo = "clean"\n',
+     "table_budget of CartpoleBalance must lie in (0, 1] (got 0)"),
     ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n[methods]\nnr = "clean"\n',
      "needs a positive budget eta"),
     ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n[methods]\nppo = "clean"\n'

@@ -83,3 +83,9 @@ def check_budgets(attack: AttackKind, eta: float, kappa: float) -> None:
                                ("kappa", kappa, attack.target in ("obs", "hybrid"))):
             if used and v <= 0:
                 raise AttackError(f"learned attack '{attack.name}' needs a positive {label} (got {v:g})")
+    # A zero-budget attack is the clean evaluation stored under an attack's name: a forgotten
+    # --eta/--kappa would read as robustness in every table.
+    if attack.target != "none" and eta <= 0 and kappa <= 0:
+        need = {"obs": "kappa", "action": "eta"}.get(attack.target, "eta or kappa")
+        raise AttackError(f"attack '{attack.name}' at eta=0 kappa=0 perturbs nothing; give it a positive {need} "
+                          "(--attack none is the clean evaluation)")

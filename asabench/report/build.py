@@ -13,8 +13,8 @@ from asabench.report import aggregates as agg
 from asabench.report import figures as figs
 from asabench.report import stability as stab
 from asabench.report import tables as tab
-from asabench.report.common import (MISSING, PAPER_TASKS, CellIndex, budget_for, order_tasks,
-                                    resolve_table_budget)
+from asabench.report.common import (MISSING, PAPER_TASKS, CellIndex, budget_for, inferred_table_budget,
+                                    order_tasks, resolve_table_budget)
 from asabench.report.render import Doc
 from asabench.report.sources import (add_provenance, config_table, figure_stamp, mixed_configs, mixed_configs_warning,
                                      provenance, suite_label)
@@ -121,8 +121,9 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     reg = Registry(root)
     runs, curves, evals = reg.runs_frame(), reg.curves_frame(), reg.evaluations_frame()
     segments = reg.segments_frame()
-    tbud = resolve_table_budget(table_budget)
     tasks = _tasks(runs, curves, evals)
+    inferred = inferred_table_budget(runs, tasks, table_budget)  # e.g. the quickstart's, without --suite
+    tbud = {**resolve_table_budget(table_budget), **inferred}
     table_tasks = tasks or list(PAPER_TASKS)
     cells = CellIndex.from_frames(evals, runs, segments)
 
@@ -164,12 +165,13 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
                  + figs.fig7_hybrid_curves(curves, out, ftasks, runs, stamp)
                  + figs.fig8_model_change(cells, out, ftasks, table_budget=tbud, stamp=stamp))
     empty = [f for f in fig_files if f.empty]
-    missing += [f"figure {f.figure}{f' ({f.task})' if f.task else ''}: no data in registry" for f in empty]
+    missing += [f"figure {f.figure}{f' ({f.task})' if f.task else ''}: no data in registry; "
+                f"{figs.NEEDS.get(f.figure, 'see its caption')}" for f in empty]
     diag_files = figs.diagnostics_figures(curves, out, ftasks, runs, stamp)  # beyond the paper: never "missing"
 
     warnings = _warnings(runs)
     doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois,
-                 stability_table, missing, runs, evals, segments, suite_description, stamp, warnings)
+                 stability_table, missing, runs, evals, segments, suite_description, stamp, warnings, inferred)
     index_md, index_html = out / "index.md", out / "index.html"
     index_md.write_text(doc.to_markdown(), encoding="utf-8")
     index_html.write_text(doc.to_html(), encoding="utf-8")
@@ -192,7 +194,7 @@ def _warnings(runs) -> list[str]:
 
 
 def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, stability_table, missing,
-           runs, evals, segments=None, suite_description=None, stamp="", warnings=()) -> Doc:
+           runs, evals, segments=None, suite_description=None, stamp="", warnings=(), inferred=()) -> Doc:
     doc = Doc(_title(suite_name))
     doc.p(f"Reproduction of Erdem & Üre (2025), \"Learning to Balance Mixed Adversarial Attacks for Robust RL\" "
           f"(ASA-PPO). Generated {prov['generated']} from {prov['runs']} runs and {prov['evaluations']} "
@@ -210,7 +212,9 @@ def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, po
     doc.p(PROTOCOL_TEXT)
     shown = tasks or list(PAPER_TASKS)
     doc.p("Table budget tb per task (protagonists: PPO (0, 0); NA, N-HYBRID, ASA (tb, tb); NR (tb, 0); "
-          "ATLA (0, tb)): " + ", ".join(f"{t} {budget_for(t, tbud):g}" for t in shown) + ".")
+          "ATLA (0, tb)): " + ", ".join(f"{t} {budget_for(t, tbud):g}" + (" (read off its runs; --suite sets it)"
+                                                                         if t in inferred else "")
+                                        for t in shown) + ".")
 
     doc.h(2, "Headline: our results against the paper's tables", "headline")
     doc.p("Per paper table and task: how many of the paper's cells have a result here, the median difference "

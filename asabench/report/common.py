@@ -61,6 +61,25 @@ def resolve_table_budget(table_budget: Mapping[str, float] | None) -> dict[str, 
     return out
 
 
+def inferred_table_budget(runs: pd.DataFrame, tasks, given: Mapping[str, float] | None) -> dict[str, float]:
+    """Table budgets of the tasks that neither --suite nor the paper names, read off their runs:
+    the one positive budget every robust protagonist of the task was trained at. A task whose
+    protagonists were trained at several budgets (or none) keeps FALLBACK_BUDGET."""
+    known = set(DEFAULT_TABLE_BUDGET) | set(given or {})
+    if runs.empty:
+        return {}
+    train = runs[runs["kind"] == "train"]
+    out = {}
+    for task in tasks:
+        if task in known:
+            continue
+        mine = train[train["task"] == task]
+        levels = {rnd(v) for col in ("eta", "kappa") for v in mine[col] if float(v) > 0}
+        if len(levels) == 1:
+            out[task] = levels.pop()
+    return out
+
+
 def budget_for(task: str, table_budget: Mapping[str, float]) -> float:
     return rnd(table_budget.get(task, FALLBACK_BUDGET))
 

@@ -39,19 +39,36 @@ def _tasks(frame: pd.DataFrame, tasks) -> list[str]:
     return order_tasks(frame["task"].dropna().unique()) if not frame.empty else []
 
 
-def _per_task(prefix: str, out_dir: Path, tasks: list[str], draw) -> list[FigureFile]:
+# What an empty figure waits for, and a command that fills it (the placeholder and "Missing results" say it).
+NEEDS = {
+    "fig3": "needs learning curves of PPO, NR-PPO or ATLA-PPO runs (asabench train)",
+    "fig4": "needs NR-PPO or ATLA-PPO evaluated at several budgets of their own attack type "
+            "(asabench cross-evaluate --method nr,atla --attack co-trained)",
+    "fig5": "needs NR-PPO or ATLA-PPO evaluated under the other attack type "
+            "(asabench cross-evaluate --method nr --attack obs --train-attackers)",
+    "fig6": "needs PPO evaluated under attacks at several budgets "
+            "(asabench cross-evaluate --method ppo --attack random-hybrid,hybrid --train-attackers)",
+    "fig7": "needs learning curves of N-HYBRID-PPO or ASA-PPO runs (asabench train)",
+    "fig8": "needs clean evaluations at other masses or dampings "
+            "(asabench cross-evaluate --attack none --mass-scales 0.5,2 --damping-scales 0.5,2)",
+}
+
+
+def _per_task(prefix: str, out_dir: Path, tasks: list[str], draw, stamp: str = "") -> list[FigureFile]:
     """Call draw(task, path) per task (it returns a FigureFile or None for no data)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    needs = NEEDS.get(prefix, "")
     if not tasks:
         return [placeholder(out_dir / fig_name(prefix, None), prefix, None, f"Figure {prefix[3:]} — no tasks",
-                            f"Figure {prefix[3:]}: no data in registry for this figure.")]
+                            f"Figure {prefix[3:]}: no data in registry for this figure; {needs}.", needs, stamp)]
     files = []
     for task in tasks:
         path = out_dir / fig_name(prefix, task)
         got = draw(task, path)
         files.append(got or placeholder(path, prefix, task, f"Figure {prefix[3:]} — {task}",
-                                        f"Figure {prefix[3:]}, {task}: no data in registry for this figure."))
+                                        f"Figure {prefix[3:]}, {task}: no data in registry for this figure; {needs}.",
+                                        needs, stamp))
     return files
 
 
@@ -130,7 +147,7 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title, stamp="") -> l
             caption += " Dashed: runs not completed (paused or failed), whose curves stop early."
         return save(fig, path, prefix, task, caption, stamp)
 
-    return _per_task(prefix, out_dir, _tasks(df, tasks), draw)
+    return _per_task(prefix, out_dir, _tasks(df, tasks), draw, stamp)
 
 
 def _protagonist_shares(runs, task, method) -> set[float]:
@@ -194,7 +211,7 @@ def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
                    f"the run's own adversary). Cell: {PROTOCOL} (mean shown). Hatched n/a: not evaluated.")
         return save(fig, path, "fig4", task, caption, stamp)
 
-    return _per_task("fig4", out_dir, _tasks(cells.rows, tasks), draw)
+    return _per_task("fig4", out_dir, _tasks(cells.rows, tasks), draw, stamp)
 
 
 def fig5_transfer(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list[FigureFile]:
@@ -225,7 +242,7 @@ def fig5_transfer(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
                    "negative (red) = worse. Hatched n/a: either value missing.")
         return save(fig, path, "fig5", task, caption, stamp)
 
-    return _per_task("fig5", out_dir, _tasks(cells.rows, tasks), draw)
+    return _per_task("fig5", out_dir, _tasks(cells.rows, tasks), draw, stamp)
 
 
 # -- Figure 6: vulnerability of PPO ---------------------------------------------------------------
@@ -262,7 +279,7 @@ def fig6_vulnerability(evaluations, out_dir, tasks=None, runs=None, stamp="") ->
                    "readability; the dashed line and band are the clean return.")
         return save(fig, path, "fig6", task, caption, stamp)
 
-    return _per_task("fig6", out_dir, _tasks(cells.rows, tasks), draw)
+    return _per_task("fig6", out_dir, _tasks(cells.rows, tasks), draw, stamp)
 
 
 # -- Figure 8: model changes -------------------------------------------------------------------
@@ -316,7 +333,7 @@ def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
         return save(fig, path, "fig8", task, caption, stamp)
 
 
-    return _per_task("fig8", out_dir, _tasks(cells.rows, tasks), draw)
+    return _per_task("fig8", out_dir, _tasks(cells.rows, tasks), draw, stamp)
 
 
 def _unchanged(per: Mapping[str, list]) -> bool:
@@ -385,7 +402,7 @@ def diagnostics_figures(curves, out_dir, tasks=None, runs=None, stamp="") -> lis
 
             fig.legend([Line2D([], [], color="black", ls=ls) for _, ls in DIAGNOSTICS[-1][1]],
                        ["observation: mean |ā_s| (of κ)", "action: mean |ā_a| (of η)"],
-                       loc="outside lower center", ncols=2, frameon=False, title="share of budget used")
+                       loc="outside lower center", ncols=min(2, len(methods)), frameon=False)  # one column fits one panel
         fig.suptitle(f"Training diagnostics — {task}")
         caption = (f"Training diagnostics, {task} (beyond the paper): per method, each player's policy entropy and "
                    "the protagonist's approximate KL (means over an iteration's minibatch updates, at the iterations "

@@ -75,6 +75,14 @@ def mixed_runs(runs: pd.DataFrame, segments: pd.DataFrame | None) -> pd.DataFram
     return keep[cols].reset_index(drop=True)
 
 
+def _attacker_label(method: str) -> str:
+    """An attacker row by its attack's name ('hybrid attacker'), not its architecture's method ('asa')."""
+    from asabench.attacks import ATTACKS
+
+    kinds = [a.name for a in ATTACKS.values() if a.family == "learned" and a.method == method]
+    return f"{kinds[0]} attacker" if kinds else str(method)
+
+
 def config_table(runs: pd.DataFrame) -> pd.DataFrame:
     """One row per (kind, task, method, budget, config hash): seeds, timesteps, statuses."""
     cols = ["kind", "task", "method", "eta", "kappa", "config_hash", "runs", "seeds", "num_timesteps", "status"]
@@ -86,7 +94,7 @@ def config_table(runs: pd.DataFrame) -> pd.DataFrame:
     for key, g in df.groupby(["kind", "task", "method", "eta", "kappa", "config_hash"], dropna=False, sort=True):
         kind, task, method, eta, kappa, chash = key
         statuses = g["status"].value_counts()
-        rows.append({"kind": kind, "task": task, "method": label(method) if kind == "train" else method,
+        rows.append({"kind": kind, "task": task, "method": label(method) if kind == "train" else _attacker_label(method),
                      "eta": f"{eta:g}", "kappa": f"{kappa:g}", "config_hash": chash, "runs": len(g),
                      "seeds": ",".join(str(int(s)) for s in sorted(g["seed"].dropna().unique())),
                      "num_timesteps": ",".join(str(int(t)) for t in sorted(g["num_timesteps"].dropna().unique())),

@@ -4,6 +4,7 @@ heatmaps with hatched "n/a" cells, and the placeholder written when a figure has
 from __future__ import annotations
 
 import os
+import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import matplotlib.colors as mcolors  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
+from matplotlib.transforms import ScaledTranslation  # noqa: E402
 
 DPI = 150
 NO_DATA = "no data in registry for this figure"
@@ -82,7 +84,9 @@ def save(fig, path: Path, figure: str, task: str | None, caption: str, stamp: st
     with plt.rc_context(RC):
         if stamp:
             # Below the constrained layout's area; the tight bounding box takes it in.
-            fig.text(0.995, 0.0, stamp, ha="right", va="top", fontsize=6, color="#777777")
+            # 6 points lower: an "outside lower center" legend reaches the figure's bottom edge.
+            below = fig.transFigure + ScaledTranslation(0, -6 / 72, fig.dpi_scale_trans)
+            fig.text(0.995, 0.0, stamp, ha="right", va="top", fontsize=6, color="#777777", transform=below)
             fig.savefig(path, dpi=DPI, facecolor="white", bbox_inches="tight", pad_inches=0.06)
         else:
             fig.savefig(path, dpi=DPI, facecolor="white")
@@ -90,15 +94,19 @@ def save(fig, path: Path, figure: str, task: str | None, caption: str, stamp: st
     return FigureFile(path, figure, task, False, caption)
 
 
-def placeholder(path: Path, figure: str, task: str | None, title: str, caption: str = "") -> FigureFile:
-    """A readable PNG saying there is no data (so the index never shows a broken image)."""
+def placeholder(path: Path, figure: str, task: str | None, title: str, caption: str = "", needs: str = "",
+                stamp: str = "") -> FigureFile:
+    """A readable PNG saying there is no data and what would fill it (so the index never shows a
+    broken image, and a reader knows which command is missing)."""
     with plt.rc_context(RC):
-        fig = plt.figure(figsize=(6.0, 1.6))
-        fig.text(0.5, 0.62, title, ha="center", va="center", fontsize=11, weight="bold")
-        fig.text(0.5, 0.32, NO_DATA, ha="center", va="center", fontsize=10, color="#a00000")
+        fig = plt.figure(figsize=(7.0, 1.8))
+        fig.text(0.5, 0.72, title, ha="center", va="center", fontsize=11, weight="bold")
+        fig.text(0.5, 0.46, NO_DATA, ha="center", va="center", fontsize=10, color="#a00000")
+        if needs:
+            fig.text(0.5, 0.2, textwrap.fill(needs, 95), ha="center", va="center", fontsize=7.5, color="#444444")
         fig.add_artist(Rectangle((0.01, 0.03), 0.98, 0.94, transform=fig.transFigure, fill=False,
                                  edgecolor="#999999", linestyle="--"))
-    out = save(fig, path, figure, task, caption or NO_DATA)
+    out = save(fig, path, figure, task, caption or NO_DATA, stamp)
     return FigureFile(out.path, figure, task, True, caption or NO_DATA)
 
 
