@@ -156,16 +156,25 @@ def test_evaluate_dmc_on_a_tiny_trained_policy(tiny_run):
     assert max(returns) > 1.0
     [row] = registry.find_evaluations(run_id=run_id, backend="dm_control")
     assert row["returns"] == pytest.approx(returns) and row["device"] == "cpu:dm_control"
-    # Zero-budget random attacks give exactly the clean returns (same initial states, same policy);
-    # a large budget changes them.
-    zero = [EvalCell(run_id, attack=a, episodes=n, backend="dm_control") for a in ("random-hybrid", "random-obs")]
+    # The random attackers' programs at zero budgets give exactly the clean returns (same initial
+    # states, same policy); a large budget changes them. A zero-budget cell is not stored: it
+    # would read as robustness.
+    from asabench.attacks import AttackError
+    from asabench.evaluation import PolicyCache, _key_for
+
+    with pytest.raises(AttackError, match="perturbs nothing"):
+        D.evaluate_dmc_cells(registry, [EvalCell(run_id, attack="random-obs", episodes=n, backend="dm_control")],
+                             log=lambda *_: None)
+    for attack, eta in (("random-hybrid", 0.5), ("random-obs", 0.0)):
+        _, c, prot_net, adv_net, prot_state, adv_state = D._prepare(
+            registry, EvalCell(run_id, attack, eta, 0.5, episodes=n, backend="dm_control"), PolicyCache(registry))
+        zero = D.dmc_episode_returns(c.env, prot_net, adv_net, prot_state, adv_state, _key_for(run_id, n), n,
+                                     action_repeat=c.action_repeat, episode_length=c.episode_length)
+        np.testing.assert_array_equal(zero, returns)
     big = EvalCell(run_id, attack="random-hybrid", eta=0.5, kappa=0.5, episodes=n, backend="dm_control")
     logs = []
-    D.evaluate_dmc_cells(registry, [cell] + zero + [big], log=logs.append)
-    assert len(logs) == 3  # the clean cell was already stored
-    for z in zero:
-        [row] = registry.find_evaluations(run_id=run_id, backend="dm_control", attack=z.attack, eta=0.0)
-        assert row["returns"] == returns
+    D.evaluate_dmc_cells(registry, [cell, big], log=logs.append)
+    assert len(logs) == 1  # the clean cell was already stored
     [row] = registry.find_evaluations(run_id=run_id, backend="dm_control", attack="random-hybrid", eta=0.5)
     assert row["returns"] != returns
     # Playground's model: the same MDP as training.
