@@ -213,7 +213,7 @@ def eval_cmd(
     run: List[str] = typer.Option(..., help="Protagonist run id(s), unique prefixes or a seed group's prefix; repeatable."),
     attack: str = typer.Option("none", "--attack", help="none, random, action, obs, naive-hybrid, hybrid, co-trained, mad, critic, mad-hybrid, critic-hybrid."),
     target: Optional[str] = typer.Option(None, help="For --attack random: obs, action or hybrid \\[default: hybrid]."),
-    eta: float = typer.Option(0.0, help="Action budget."),
+    eta: float = typer.Option(0.0, help="Action budget (every attack but none needs eta or kappa above 0)."),
     kappa: float = typer.Option(0.0, help="Observation budget."),
     attacker: Optional[str] = typer.Option(None, help="Attacker run for a learned attack (default: the newest matching one)."),
     episodes: int = typer.Option(20, help="Episodes, all run in parallel."),
