@@ -651,8 +651,10 @@ def report(
         raise RegistryError(f"cannot create the report directory {target}: {e.strerror or e}; pass --out "
                             "a directory you can write") from None
     manifest = build_report(root, target, name, budgets, suite_description=about)
-    console.print(f"report: {manifest['index']}  ({len(manifest['figures'])} figures, {len(manifest['tables'])} tables, "
-                  f"{len(manifest['missing'])} table cells or figures without results: its 'Missing results' section)")
+    gaps = len(manifest["missing"])
+    console.print(f"report: {manifest['index']}  ({len(manifest['figures'])} figures, {len(manifest['tables'])} tables; "
+                  + (f"{gaps} table cells or figures without results, listed under 'Missing results')" if gaps
+                     else "every table cell and figure has results)"))
     for warning in manifest.get("warnings", []):
         console.print(f"[yellow]{escape(warning)}[/yellow]")
 
