@@ -775,13 +775,13 @@ class Registry:
         shown = ", ".join(known[:10]) if known else "none"
         if len(known) > 10:
             shown += f" (and {len(known) - 10} more)"
+        if not run_id.strip():  # a prefix of every id: an unset shell variable, most likely
+            return RunNotFoundError(f"the run id is empty; known runs in registry {self.root}: {shown}")
         if matches:
             more = f" (and {len(matches) - 10} more)" if len(matches) > 10 else ""
             groups = sorted({group_of(m) for m in matches})
             return RunNotFoundError(f"run id '{_one_line(run_id)}' is ambiguous in registry {self.root}: it matches "
                                     f"{len(matches)} runs of {len(groups)} configs: {', '.join(list(matches)[:10])}{more}")
-        if not run_id.strip():  # a prefix of every id: an unset shell variable, most likely
-            return RunNotFoundError(f"the run id is empty; known runs in registry {self.root}: {shown}")
         msg = f"no run '{_one_line(run_id)}' in registry {self.root}; known runs: {shown}"
         # Ids share long prefixes (task-method-), so only a near-typo is suggested: of a whole id, or
         # of a prefix as long as the one typed (the README recommends prefixes).
