@@ -644,13 +644,7 @@ def report(
 
         spec = suites.load_suite(suite)
         name, budgets, about = spec.name, spec.table_budget, spec.description
-    target = out or root / "report"
-    try:  # before the registry is read: an unwritable --out is the user's to fix
-        target.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise RegistryError(f"cannot create the report directory {target}: {e.strerror or e}; pass --out "
-                            "a directory you can write") from None
-    manifest = build_report(root, target, name, budgets, suite_description=about)
+    manifest = build_report(root, out or root / "report", name, budgets, suite_description=about)
     gaps = len(manifest["missing"])
     console.print(f"report: {manifest['index']}  ({len(manifest['figures'])} figures, {len(manifest['tables'])} tables; "
                   + (f"{gaps} table cells or figures without results, listed under 'Missing results')" if gaps

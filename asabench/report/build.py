@@ -8,7 +8,7 @@ from typing import Mapping
 
 import pandas as pd
 
-from asabench.registry import Registry
+from asabench.registry import Registry, RegistryError
 from asabench.report import aggregates as agg
 from asabench.report import figures as figs
 from asabench.report import stability as stab
@@ -117,7 +117,11 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     if not root.is_dir():
         raise FileNotFoundError(f"results directory {root} does not exist (nothing to report)")
     out = Path(out_dir).expanduser().resolve()
-    out.mkdir(parents=True, exist_ok=True)
+    try:  # before the registry is read: an unwritable out_dir is the caller's to fix
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RegistryError(f"cannot create the report directory {Path(out_dir).expanduser()}: {e.strerror or e}; "
+                            "pass --out a directory you can write") from None
     reg = Registry(root)
     runs, curves, evals = reg.runs_frame(), reg.curves_frame(), reg.evaluations_frame()
     segments = reg.segments_frame()
