@@ -204,6 +204,8 @@ def attack(
 
   asabench eval --run pendulumswingup-ppo --attack random --target obs --kappa 0.1 --episodes 20
 
+  asabench eval --run cheetahrun-nr --attack co-trained   # at the run's own training budget
+
   asabench eval --run cheetahrun-nr --attack co-trained --eta 0.2 --mass-scale 1.5
 
   asabench eval --run pendulumswingup-ppo --backend dm_control
@@ -213,8 +215,10 @@ def eval_cmd(
     run: List[str] = typer.Option(..., help="Protagonist run id(s), unique prefixes or a seed group's prefix; repeatable."),
     attack: str = typer.Option("none", "--attack", help="none, random, action, obs, naive-hybrid, hybrid, co-trained, mad, critic, mad-hybrid, critic-hybrid."),
     target: Optional[str] = typer.Option(None, help="For --attack random: obs, action or hybrid \\[default: hybrid]."),
-    eta: float = typer.Option(0.0, help="Action budget (every attack but none needs eta or kappa above 0)."),
-    kappa: float = typer.Option(0.0, help="Observation budget."),
+    eta: Optional[float] = typer.Option(None, help="Action budget (every attack but none needs eta or kappa above 0) "
+                                        "\\[default: 0; for co-trained, the run's own training eta]."),
+    kappa: Optional[float] = typer.Option(None, help="Observation budget \\[default: 0; for co-trained, the run's own "
+                                          "training kappa]."),
     attacker: Optional[str] = typer.Option(None, help="Attacker run for a learned attack (default: the newest matching one)."),
     episodes: int = typer.Option(20, help="Episodes, all run in parallel."),
     stochastic: bool = typer.Option(False, help="Sample the protagonist's actions instead of its mean."),
@@ -231,7 +235,10 @@ def eval_cmd(
     from asabench.evaluation import EvalCell, evaluate_cells
 
     kind = get_attack(attack, target)
-    check_budgets(kind, eta, kappa)  # before the registry is read: a budget typo is not a missing attacker
+    co_trained = kind.family == "co-trained"
+    # Before the registry is read: a budget typo is not a missing attacker. A co-trained budget
+    # left out is the run's own, so only the given ones can be checked yet.
+    check_budgets(kind, eta or 0.0, kappa or 0.0, partial=co_trained and (eta is None or kappa is None))
     if backend not in ("mjx", "dm_control"):
         raise AttackError(f"unknown backend '{backend}'; valid backends: mjx, dm_control")
     reg = registry_for(results, must_exist=True)
@@ -239,13 +246,17 @@ def eval_cmd(
     cells = []
     named = None if attacker is None else reg.get_run(attacker, kind="attack")["run_id"]
     for run_id in dict.fromkeys(rid for r in run for rid in reg.resolve_group(r, kind="train")):
+        e, k = eta or 0.0, kappa or 0.0
+        if co_trained:
+            e, k = _co_trained_budgets(reg.get_run(run_id, kind="train"), eta, kappa)
+            check_budgets(kind, e, k)
         who = named
         if kind.family == "learned" and who is None:
-            who = grids.find_attacker(reg, run_id, kind.name, eta, kappa)
+            who = grids.find_attacker(reg, run_id, kind.name, e, k)
             if who is None:
-                raise AttackError(f"no completed '{kind.name}' attacker at eta={eta:g} kappa={kappa:g} against {run_id}; "
+                raise AttackError(f"no completed '{kind.name}' attacker at eta={e:g} kappa={k:g} against {run_id}; "
                                   "train one with asabench attack")
-        cells.append(EvalCell(run_id, kind.name, eta, kappa, who, mass_scale, damping_scale, episodes,
+        cells.append(EvalCell(run_id, kind.name, e, k, who, mass_scale, damping_scale, episodes,
                               not stochastic, backend))
     stored = {c for c in cells if not force and reg.has_evaluation(c.spec())}
     if backend == "dm_control":
@@ -257,10 +268,24 @@ def eval_cmd(
     for cell, eval_id in zip(cells, ids):
         row = reg.get_evaluation(eval_id)
         dynamics = "" if (mass_scale, damping_scale) == (1.0, 1.0) else f" mass={mass_scale:g} damping={damping_scale:g}"
-        console.print(f"{cell.run_id}  {kind.name} eta={eta:g} kappa={kappa:g}{dynamics}: "
+        console.print(f"{cell.run_id}  {kind.name} eta={cell.eta:g} kappa={cell.kappa:g}{dynamics}: "
                       f"[bold]{row['mean']:.1f} ± {row['std']:.1f}[/bold] over {len(row['returns'])} episodes ({backend})"
                       + (f", attacker {row['attacker']}" if row.get("attacker") else "")
                       + (" [dim](stored earlier; --force recomputes)[/dim]" if cell in stored else ""))
+
+
+def _co_trained_budgets(run: dict, eta: float | None, kappa: float | None) -> tuple[float, float]:
+    """The budgets a co-trained evaluation of `run` uses: each one not given is the run's own
+    training budget, so `--attack co-trained` alone evaluates the game the run was trained in."""
+    from asabench.attacks import AttackError
+    from asabench.methods import METHODS, get_method
+
+    method = get_method(run["method"])
+    if not method.learned:
+        learned = ", ".join(m for m, spec in METHODS.items() if spec.learned)
+        raise AttackError(f"run {run['run_id']} ({run['method']}) has no learned adversary to use as an attacker; "
+                          f"--attack co-trained needs a run of {learned}")
+    return (float(run["eta"]) if eta is None else eta, float(run["kappa"]) if kappa is None else kappa)
 
 
 @app.command("cross-evaluate", epilog="""[bold]Examples[/bold]

@@ -453,3 +453,42 @@ def test_a_sweep_whose_tasks_failed_exits_non_zero(tmp_path, monkeypatch):
     assert "1 sweep task(s) failed" in " ".join(result.output.split())
     monkeypatch.setattr(suites, "sweep", lambda spec, registry, **kw: {"train": {"cells": 1, "todo": 0}})
     assert runner.invoke(app, ["sweep", "suites/smoke.toml", "--results", str(tmp_path)]).exit_code == 0
+
+
+def test_co_trained_eval_defaults_to_the_runs_own_training_budget(tmp_path, monkeypatch):
+    """`eval --attack co-trained` alone evaluates the game the run was trained in; a budget given
+    overrides only its own channel; a run with no learned adversary is refused by name."""
+    import asabench.evaluation as evaluation
+    from asabench.attacks import AttackError
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path)
+    for run_id, method, eta, kappa in (("t-asa-aaaa-s0", "asa", 0.1, 0.05), ("t-nr-bbbb-s0", "nr", 0.2, 0.0),
+                                        ("t-ppo-cccc-s0", "ppo", 0.0, 0.0)):
+        reg.claim_run(run_id, kind="train", task="PendulumSwingup", method=method, eta=eta, kappa=kappa, seed=0,
+                      config={}, code_version=None, packages=None, device=None, num_timesteps=100)
+        reg.complete_run(run_id, 100)
+    seen = []
+
+    def fake_evaluate(registry, cells, **kw):
+        seen.append([(c.run_id, c.attack, c.eta, c.kappa) for c in cells])
+        raise AttackError("stopped before evaluating")  # the cells are what is under test
+
+    monkeypatch.setattr(evaluation, "evaluate_cells", fake_evaluate)
+
+    def cells(*extra):
+        result = runner.invoke(app, ["eval", "--attack", "co-trained", "--results", str(tmp_path), *extra],
+                               env={"COLUMNS": "300"})
+        text = " ".join(result.output.split())
+        assert result.exit_code == 2 and "Traceback" not in result.output, result.output
+        return text
+
+    assert "stopped before evaluating" in cells("--run", "t-asa-aaaa-s0", "--run", "t-nr-bbbb-s0")
+    assert seen.pop() == [("t-asa-aaaa-s0", "co-trained", 0.1, 0.05), ("t-nr-bbbb-s0", "co-trained", 0.2, 0.0)]
+    cells("--run", "t-asa-aaaa-s0", "--eta", "0.25")
+    assert seen.pop() == [("t-asa-aaaa-s0", "co-trained", 0.25, 0.05)]
+    text = cells("--run", "t-nr-bbbb-s0", "--eta", "0", "--kappa", "0")
+    assert "perturbs nothing" in text and not seen, text
+    text = cells("--run", "t-ppo-cccc-s0")
+    assert "run t-ppo-cccc-s0 (ppo) has no learned adversary" in text and "nr, atla, nhybrid, asa" in text, text
+    assert not seen and reg.find_evaluations() == []

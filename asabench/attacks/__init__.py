@@ -68,7 +68,9 @@ def get_attack(name: str, target: str | None = None) -> AttackKind:
     return ATTACKS[name]
 
 
-def check_budgets(attack: AttackKind, eta: float, kappa: float) -> None:
+def check_budgets(attack: AttackKind, eta: float, kappa: float, *, partial: bool = False) -> None:
+    """Refuse budgets an attack cannot use. `partial`: a budget is still to come (a co-trained
+    evaluation takes the run's own), so zero does not yet mean that nothing is perturbed."""
     for label, v in (("eta", eta), ("kappa", kappa)):
         if not (0.0 <= v <= 1.0):
             raise AttackError(f"budget {label}={v:g} is out of range; budgets must lie in [0, 1]")
@@ -85,7 +87,7 @@ def check_budgets(attack: AttackKind, eta: float, kappa: float) -> None:
                 raise AttackError(f"learned attack '{attack.name}' needs a positive {label} (got {v:g})")
     # A zero-budget attack is the clean evaluation stored under an attack's name: a forgotten
     # --eta/--kappa would read as robustness in every table.
-    if attack.target != "none" and eta <= 0 and kappa <= 0:
+    if attack.target != "none" and eta <= 0 and kappa <= 0 and not partial:
         need = {"obs": "kappa", "action": "eta"}.get(attack.target, "eta or kappa")
         raise AttackError(f"attack '{attack.name}' at eta=0 kappa=0 perturbs nothing; give it a positive {need} "
                           "(--attack none is the clean evaluation)")
