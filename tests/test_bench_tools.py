@@ -295,3 +295,21 @@ def test_bench_merge_recomputes_ratios_and_refuses_to_mix_cards(tmp_path):
     md.unlink()  # a CSV whose device nobody recorded cannot vouch for "the same card" either
     with pytest.raises(ValueError, match="cannot tell which device"):
         merge_results([a, b], tmp_path / "mixed.md")
+
+
+@pytest.mark.parametrize("args,expect", [
+    (["--task", "NoSuchTask"], "unknown task 'NoSuchTask'"),
+    (["--methods", "ppo,asappo"], "unknown method 'asappo'"),
+    (["--trees", "/nonexistent-tree"], "/nonexistent-tree is not an asabench checkout"),
+    (["--rounds", "0"], "--rounds must be at least 1"),
+])
+def test_interleaved_bench_refuses_bad_input_before_any_worker_compiles(args, expect, capsys):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "interleaved_bench.py"
+    spec = importlib.util.spec_from_file_location("interleaved_bench", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    assert tool.main(["--trees", str(path.parents[1]), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expect in err[0], err
