@@ -43,7 +43,9 @@ for m in methods:
     state = bench._block(trainer.init_seeds(seed_keys([0])))
     state, _ = bench._block(trainer.iterate(state, trainer.phase(0)))
     live[m] = [trainer, state, 1, cfg.env_steps_per_iteration]
-print(json.dumps({"ready": methods}), flush=True)
+import jax
+d = jax.devices()[0]
+print(json.dumps({"ready": methods, "device": f"{len(jax.devices())} x {d.device_kind} ({d.platform})"}), flush=True)
 for line in sys.stdin:
     m, seconds = line.split()
     trainer, state, i, per_iter = live[m]
@@ -62,6 +64,18 @@ def _commit(tree: Path) -> str:
     dirty = subprocess.run(["git", "-C", str(tree), "status", "--porcelain", "--untracked-files=no", "--", "asabench"],
                            capture_output=True, text=True).stdout.strip()
     return (out.stdout.strip() or "unknown") + ("+wip" if dirty else "")
+
+
+def _machine(devices: set[str]) -> str:
+    """The host's CPU model and core count, and the JAX device(s) the workers timed on."""
+    import os
+
+    cpu = "unknown CPU"
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"host {cpu}, {os.cpu_count()} cores; JAX device {', '.join(sorted(devices))}"
 
 
 def _check(args, methods: list[str], trees: list[Path]) -> str | None:
@@ -91,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--task", default="PendulumSwingup")
     ap.add_argument("--methods", default="ppo,asa", help="comma-separated; the first is each tree's ratio anchor")
-    ap.add_argument("--trees", default=".", help="comma-separated checkouts to compare")
+    ap.add_argument("--trees", default=str(Path(__file__).resolve().parents[1]),
+                    help="comma-separated checkouts to compare (default: the one this tool is in)")
     ap.add_argument("--scale", default="cpu", choices=("cpu", "paper"))
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--seconds", type=float, default=3.0, help="timed seconds per program per round")
@@ -106,10 +121,12 @@ def main(argv: list[str] | None = None) -> int:
     workers = {t: subprocess.Popen([sys.executable, "-c", WORKER, str(t), args.task, args.scale, ",".join(methods)],
                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for t in trees}
     try:
+        devices = {}
         for t, w in workers.items():  # compiles run in parallel; the timing does not start until all are ready
             line = w.stdout.readline()
             if not line:
                 raise SystemExit(f"the worker for {t} exited before it was ready (see its error above)")
+            devices[str(t)] = json.loads(line)["device"]
         timings = []
         order = [(t, w, m) for t, w in workers.items() for m in methods]
         for r in range(args.rounds):
@@ -124,9 +141,14 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for w in workers.values():
             w.stdin.close()
-            w.wait(timeout=60)
+            try:
+                w.wait(timeout=60)
+            except subprocess.TimeoutExpired:  # still compiling after another worker failed
+                w.kill()
     commits = {str(t): _commit(t) for t in trees}
-    print(f"\n{args.task}, scale {args.scale}: {args.rounds} interleaved rounds of {args.seconds:g} s per program\n")
+    machine = _machine(set(devices.values()))
+    print(f"\n{args.task}, scale {args.scale}: {args.rounds} interleaved rounds of {args.seconds:g} s per program; "
+          f"{machine}\n")
     print("| tree (commit) | method | median env steps/s | min..max | vs " + methods[0] + " (median of rounds) |")
     print("|---|---|---|---|---|")
     for t in trees:
@@ -136,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {t.name} ({commits[str(t)]}) | {m} | {statistics.median(by[m]):,.0f} | "
                   f"{min(by[m]):,.0f}..{max(by[m]):,.0f} | {ratio:.2f}x |")
     if args.out:
-        args.out.write_text(json.dumps({"task": args.task, "scale": args.scale, "rounds": args.rounds,
+        args.out.write_text(json.dumps({"task": args.task, "scale": args.scale, "rounds": args.rounds, "machine": machine,
                                         "seconds": args.seconds, "commits": commits, "timings": timings,
                                         "when": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}, indent=1))
     return 0
