@@ -18,6 +18,9 @@
   wall-clock with and without compilation.
 - ``cache``: a fresh subprocess builds one ``iterate`` program again with the same persistent
   compilation cache directory: its compile time is what a second run of the same config pays.
+- ``interleaved``: every method's one-seed ``iterate`` again, timed round-robin (a few seconds
+  each per round, odd rounds reversed), so that a machine's drift over minutes hits all methods
+  alike; vs_ppo is the median of per-round ratios. On a shared CPU only these ratios hold up.
 
 Every row is measured inside its own ``try``: a failure records its error text in the row and the
 run goes on. The Markdown table and a CSV are rewritten after every row, so a run cut short still
@@ -69,6 +72,7 @@ from asabench.bench_measure import (  # noqa: F401
     measure_cache_probe,
     measure_eval_grid,
     measure_floor,
+    measure_interleaved,
     measure_ours,
     method_budgets,
     probe_compile,
@@ -76,7 +80,9 @@ from asabench.bench_measure import (  # noqa: F401
 
 COLUMNS = ["task", "row", "part", "method", "seeds", "num_envs", "env_steps_per_s", "compile_s",
            "first_call_s", "measured_s", "iterations", "env_steps", "peak_mem_mib",
-           "program_mem_mib", "cache", "vs_brax", "vs_ppo", "vs_floor", "vs_1seed", "notes", "error"]
+           "program_mem_mib", "cache", "vs_brax", "vs_ppo", "vs_floor", "vs_1seed", "round_sps", "notes", "error"]
+# Rows sort by part in this order (then method, ppo first, then seeds).
+PART_RANK = {p: i for i, p in enumerate(ALL_PARTS)}
 
 
 # -- the harness ---------------------------------------------------------------------------------
@@ -159,6 +165,7 @@ def markdown_table(df, columns: Sequence[str] = TABLE_COLUMNS) -> str:
 TARGETS = (
     ("ppo >= 1.0x brax", "vs_brax", lambda r: r["part"] == "ours" and r["method"] == "ppo" and r["seeds"] == 1, 1.0),
     ("asa >= 0.8x our ppo", "vs_ppo", lambda r: r["part"] == "ours" and r["method"] == "asa" and r["seeds"] == 1, 0.8),
+    ("asa >= 0.8x our ppo, interleaved", "vs_ppo", lambda r: r["part"] == "interleaved" and r["method"] == "asa", 0.8),
     ("training >= 0.6x floor", "vs_floor", lambda r: r["part"] == "ours" and r["seeds"] == 1, 0.6),
     ("5 seeds >= 1.5x 1 seed", "vs_1seed", lambda r: r["part"] == "seeds" and r["seeds"] == 5, 1.5),
 )
@@ -182,8 +189,15 @@ def _targets_md(df) -> str:
     return "\n".join(out) if out else "- (nothing measured yet)"
 
 
+def _rounds(v) -> list[float]:
+    return [float(x) for x in str(v).split(";")] if isinstance(v, str) and v else []
+
+
 def _add_ratios(df) -> None:
-    """Fill vs_brax, vs_ppo, vs_floor and vs_1seed from the rows of the same task."""
+    """Fill vs_brax, vs_ppo, vs_floor and vs_1seed from the rows of the same task.
+
+    An `interleaved` row's vs_ppo is the median over rounds of its rate over the interleaved ppo
+    row's rate in the same round (both timed seconds apart), not a ratio of the two medians."""
     for col in ("vs_brax", "vs_ppo", "vs_floor", "vs_1seed"):
         df[col] = np.nan
     sps = df["env_steps_per_s"].astype(float)
@@ -198,14 +212,20 @@ def _add_ratios(df) -> None:
         brax = one(df["part"] == "brax")
         ours1 = (df["part"].isin(["ours", "seeds"])) & (df["seeds"] == 1)
         ppo = one(ours1 & (df["method"] == "ppo"))
+        ppo_rounds = _rounds(next(iter(df.loc[t & (df["part"] == "interleaved") & (df["method"] == "ppo"),
+                                              "round_sps"]), ""))
         for i in df.index[t]:
             part, method, k, v = df.at[i, "part"], df.at[i, "method"], df.at[i, "seeds"], sps[i]
-            if part in ("ours", "seeds", "brax") and not math.isnan(v):
+            if part in ("ours", "seeds", "brax", "interleaved") and not math.isnan(v):
                 df.at[i, "vs_floor"] = v / floor
             if part == "ours" and method == "ppo":
                 df.at[i, "vs_brax"] = v / brax
             if part == "ours" and method != "ppo":
                 df.at[i, "vs_ppo"] = v / ppo
+            if part == "interleaved" and method != "ppo":
+                mine = _rounds(df.at[i, "round_sps"])
+                if mine and len(mine) == len(ppo_rounds):
+                    df.at[i, "vs_ppo"] = float(np.median([a / b for a, b in zip(mine, ppo_rounds)]))
             if part == "seeds":
                 df.at[i, "vs_1seed"] = v / one(ours1 & (df["method"] == method))
             if part == "cache":
@@ -244,7 +264,7 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
     seeds_list: K values of the `seeds` rows (K seeds vmapped in one program).
     include_brax / include_eval: shortcuts that drop the `brax` / `eval` rows.
     log: called with one progress line (timestamped) per event.
-    parts: subset of floor, brax, ours, seeds, eval, cache (None: all of them).
+    parts: subset of floor, brax, ours, seeds, eval, cache, interleaved (None: all of them).
     seeds_methods: methods measured with each K of seeds_list.
     cache_dir: JAX persistent compilation cache directory, used for this run only (JAX's previous
         settings come back afterwards). None: keep JAX's current settings; the `cache` row then uses
@@ -259,7 +279,7 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
     effort: overrides of EFFORT[scale] (min_iters, min_seconds, max_iters, brax_epochs, ...).
     order: 'priority' (default: every task's floor, ours ppo, brax, ours asa rows first, then the
         first K of seeds_list above one, the eval grid, the other K, the other methods and the
-        cache rows) or 'task' (one task after another, in that order).
+        cache rows, then the interleaved rows) or 'task' (one task after another, in that order).
     """
     t_start = time.monotonic()
     from asabench.config import ConfigError
@@ -358,14 +378,13 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
 
     rows: list[dict[str, Any]] = []
 
-    part_rank = {p: i for i, p in enumerate(("floor", "brax", "ours", "seeds", "eval", "cache"))}
     method_rank = {m: i for i, m in enumerate(["ppo"] + [m for m in methods if m != "ppo"])}
 
     def snapshot():
         df = pd.DataFrame(rows, columns=COLUMNS) if rows else pd.DataFrame(columns=COLUMNS)
         if len(df):
             _add_ratios(df)
-            key = [(list(tasks).index(r.task) if r.task in tasks else 99, part_rank.get(r.part, 99),
+            key = [(list(tasks).index(r.task) if r.task in tasks else 99, PART_RANK.get(r.part, 99),
                     method_rank.get(r.method, 99), r.seeds) for r in df.itertuples()]
             df = df.iloc[sorted(range(len(df)), key=key.__getitem__)].reset_index(drop=True)
         return df
@@ -449,6 +468,24 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
         if "cache" in wanted:
             add(8, task, f"cache hit: {cache_method} iterate", "cache", cache_method, 1, n,
                 lambda task=task: measure_cache_probe(task, cache_method, scale, cache_path, overrides))
+        if "interleaved" in wanted:
+            # One measurement makes every method's row: the first row to run it keeps the result
+            # (or its error) for the others, so a deadline skips all of them or none.
+            both = ["ppo"] + [m for m in methods if m != "ppo"]
+            memo: dict[str, Any] = {}
+
+            def rounds_of(m, task=task, both=both, memo=memo):
+                if not memo:
+                    try:
+                        memo["rows"] = measure_interleaved(programs[task], {x: cfg_of(task, x) for x in both}, eff)
+                    except Exception as e:  # noqa: BLE001 - recorded in every row by record()
+                        memo["error"] = e
+                if "error" in memo:
+                    raise memo["error"]
+                return memo["rows"][m]
+
+            for m in both:
+                add(9, task, f"interleaved {m}", "interleaved", m, 1, n, lambda m=m, f=rounds_of: f(m))
     jobs.sort(key=(lambda j: (j[0], j[1])) if order == "priority" else (lambda j: (j[1], j[0])))
 
     old_precision = jax.config.jax_default_matmul_precision
@@ -508,14 +545,16 @@ def merge_results(csv_paths: Sequence[str | Path], out_md: str | Path):
         f["_file"], f["_i"] = i, range(len(f))
         frames.append(f)
     df = pd.concat(frames, ignore_index=True)
+    for col in COLUMNS:  # files written before a column existed (round_sps came with `interleaved`)
+        if col not in df.columns:
+            df[col] = np.nan
     for col in ("notes", "error", "cache", "method"):
         df[col] = df[col].fillna("").astype(str)
     df["_ok"] = df["error"] == ""
     df = df.sort_values(["_ok", "_file", "_i"]).drop_duplicates(["task", "row"], keep="last")
     task_order = list(dict.fromkeys(df.sort_values(["_file", "_i"])["task"]))
-    part_rank = {p: i for i, p in enumerate(("floor", "brax", "ours", "seeds", "eval", "cache"))}
     method_rank = {m: i for i, m in enumerate(("ppo",) + tuple(m for m in ALL_METHODS if m != "ppo"))}
-    df["_k"] = [(task_order.index(r.task), part_rank.get(r.part, 99), method_rank.get(r.method, 99), r.seeds)
+    df["_k"] = [(task_order.index(r.task), PART_RANK.get(r.part, 99), method_rank.get(r.method, 99), r.seeds)
                 for r in df.itertuples()]
     df = df.sort_values("_k").drop(columns=["_file", "_i", "_ok", "_k"]).reset_index(drop=True)
     _add_ratios(df)
@@ -558,7 +597,8 @@ def bench_command(tasks: str | Sequence[str] = ",".join(PAPER_TASKS),
 
     tasks: comma-separated task names.  methods: comma-separated methods of the `ours` rows.
     scale: 'paper' or 'cpu'.  out_dir: results directory.  seeds: K values for the `seeds` rows,
-    e.g. "1,2,5".  parts: comma-separated subset of floor,brax,ours,seeds,eval,cache.
+    e.g. "1,2,5".  parts: comma-separated subset of
+    floor,brax,ours,seeds,eval,cache,interleaved.
     seeds_methods: methods measured with each K.  cache_dir: persistent compilation cache ('' or
     'none': off).  grid_size/grid_episodes/grid_seeds: the evaluation grid.  overrides: TrainConfig
     `key=value` items applied on top of the scale.  tag: file-name suffix.  deadline_s: wall-clock

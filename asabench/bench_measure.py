@@ -25,7 +25,7 @@ import numpy as np
 
 PAPER_TASKS = ("PendulumSwingup", "CheetahRun", "FingerSpin")
 ALL_METHODS = ("ppo", "nr", "atla", "nhybrid", "asa")
-ALL_PARTS = ("floor", "brax", "ours", "seeds", "eval", "cache")
+ALL_PARTS = ("floor", "brax", "ours", "seeds", "eval", "cache", "interleaved")
 DEFAULT_CACHE_DIR = "~/.cache/asabench/jax"
 BUDGET = 0.05
 
@@ -42,12 +42,15 @@ SCALES: dict[str, dict[str, Any]] = {
 
 # Per-scale measurement effort: timed iterations (at least `min_iters`, and at least `min_seconds`
 # in all, at most `max_iters`), brax epochs (the first holds the compile), training steps per
-# brax epoch, floor scans of 100 steps.
+# brax epoch, floor scans of 100 steps, and the `interleaved` rows' rounds and seconds per method
+# per round.
 EFFORT: dict[str, dict[str, Any]] = {
     "paper": {"min_iters": 2, "min_seconds": 3.0, "max_iters": 30, "brax_epochs": 3,
-              "brax_steps_per_epoch": 1, "floor_scan": 100, "floor_min_seconds": 2.0},
+              "brax_steps_per_epoch": 1, "floor_scan": 100, "floor_min_seconds": 2.0,
+              "rounds": 5, "round_seconds": 2.0},
     "cpu": {"min_iters": 2, "min_seconds": 0.5, "max_iters": 10, "brax_epochs": 3,
-            "brax_steps_per_epoch": 2, "floor_scan": 100, "floor_min_seconds": 0.5},
+            "brax_steps_per_epoch": 2, "floor_scan": 100, "floor_min_seconds": 0.5,
+            "rounds": 5, "round_seconds": 1.0},
 }
 
 
@@ -453,6 +456,51 @@ def measure_ours(programs: _Programs, cfg, seeds: int, effort: dict[str, Any]) -
             "peak_mem_mib": _peak_mib(), "program_mem_mib": float("nan"), "cache": mon.cache,
             "notes": (f"eta={cfg.eta} kappa={cfg.kappa}; {cfg.env_steps_per_iteration:,} env steps/iteration/seed; "
                       f"{per_iter:.3f}s/iteration; {mon.describe()}")}
+
+
+def measure_interleaved(programs: _Programs, cfgs: dict[str, Any], effort: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Every method's one-seed `iterate`, timed round-robin: -> {method: row}.
+
+    The `ours` rows are timed one after another, so a machine whose speed drifts over minutes
+    (a shared CPU; a GPU whose clocks settle) moves their ratio by more than the effect measured.
+    Here each program is compiled and warmed first; then round r times each method for
+    `round_seconds`, in turn, odd rounds in reverse order, so drift hits every method alike.
+    A row's env_steps_per_s is its median over the rounds, and `round_sps` keeps every round's
+    rate, from which `_add_ratios` takes vs_ppo as the median of per-round ratios.
+    """
+    live = {}
+    with CompileMonitor() as mon:
+        for m, cfg in cfgs.items():
+            trainer = programs.trainer(cfg)
+            state, _ = _block(trainer.iterate(init_states(trainer, 1), trainer.phase(0)))
+            live[m] = [trainer, state, 1]
+    rounds, seconds = int(effort["rounds"]), float(effort["round_seconds"])
+    rates: dict[str, list[float]] = {m: [] for m in cfgs}
+    order = list(cfgs)
+    with CompileMonitor() as timed:
+        for r in range(rounds):
+            for m in (order if r % 2 == 0 else order[::-1]):
+                trainer, state, i = live[m]
+                n, t0 = 0, time.perf_counter()
+                while n == 0 or time.perf_counter() - t0 < seconds:
+                    state = _block(trainer.iterate(state, trainer.phase(i + n)))[0]
+                    n += 1
+                # Rounded as stored in the CSV, so that a ratio recomputed from the file matches.
+                rates[m].append(round(cfgs[m].env_steps_per_iteration * n / (time.perf_counter() - t0), 1))
+                live[m][1:] = [state, i + n]
+    if timed.programs:
+        raise RuntimeError(f"{timed.programs} program(s) compiled during the timed rounds: "
+                           "the carried state changes type between calls")
+    live.clear()
+    out = {}
+    for m, v in rates.items():
+        out[m] = {"env_steps_per_s": float(np.median(v)), "compile_s": float("nan"),
+                  "measured_s": rounds * seconds, "iterations": float("nan"),
+                  "env_steps": float("nan"), "peak_mem_mib": _peak_mib(), "program_mem_mib": float("nan"),
+                  "cache": mon.cache, "round_sps": ";".join(f"{x:.1f}" for x in v),
+                  "notes": (f"median of {rounds} interleaved rounds of {seconds:g}s (odd rounds reversed), "
+                            f"min..max {min(v):,.0f}..{max(v):,.0f}; warm-up {mon.describe()}")}
+    return out
 
 
 def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, seeds: int) -> dict[str, Any]:

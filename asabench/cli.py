@@ -689,7 +689,9 @@ def bench(
     tasks: str = typer.Option("PendulumSwingup,CheetahRun,FingerSpin", help="Comma-separated tasks."),
     methods: str = typer.Option("ppo,nr,atla,nhybrid,asa", help="Our methods to time."),
     scale: str = typer.Option("paper", help="paper (2048 envs, unroll 25, 32 minibatches, batch 1024) or cpu."),
-    parts: str = typer.Option("floor,brax,ours,seeds,eval,cache", help="Which rows to measure."),
+    parts: str = typer.Option("floor,brax,ours,seeds,eval,cache,interleaved",
+                              help="Which rows to measure; interleaved re-times every method round-robin "
+                                   "(the vs_ppo to trust on a noisy machine)."),
     seeds: str = typer.Option("1,2,5", help="K values for vmapped-seed rows."),
     grid_size: int = typer.Option(5, help="Evaluation grid is grid_size x grid_size budgets."),
     grid_episodes: int = typer.Option(20, help="Episodes per evaluation cell."),

@@ -31,16 +31,20 @@ def test_bench_cpu_rows_ratios_and_files(tmp_path):
         ["PendulumSwingup"], ["ppo", "asa"], "cpu", tmp_path / "results", seeds_list=(1, 2),
         include_brax=False, include_eval=True, log=lines.append, cache_dir=cache_dir,
         grid_size=2, grid_episodes=2, grid_seeds=2, overrides=overrides, tag="test",
-        effort={"min_iters": 2, "min_seconds": 0.0, "max_iters": 2, "floor_min_seconds": 0.0},
+        effort={"min_iters": 2, "min_seconds": 0.0, "max_iters": 2, "floor_min_seconds": 0.0,
+                "rounds": 3, "round_seconds": 0.2},
         command_line="pytest tests/test_bench.py")
 
     assert list(df["row"]) == ["floor (random actions)", "ours ppo", "ours asa", "asa x2 seeds",
-                               "eval grid 2x2 (asa)", "cache hit: asa iterate"], df[["row", "error"]]
+                               "eval grid 2x2 (asa)", "cache hit: asa iterate", "interleaved ppo",
+                               "interleaved asa"], df[["row", "error"]]
     assert (df["error"] == "").all(), df[["row", "error"]].to_string()
     measured = df[df["part"] != "cache"]
     for _, r in measured.iterrows():
         assert math.isfinite(r["env_steps_per_s"]) and r["env_steps_per_s"] > 0, r["row"]
-        if r["part"] in ("ours", "seeds"):  # the first call less a steady one, floored at 0 when cached
+        if r["part"] == "interleaved":  # no compile of its own: the programs are the ours rows'
+            assert math.isnan(r["compile_s"]), r["row"]
+        elif r["part"] in ("ours", "seeds"):  # the first call less a steady one, floored at 0 when cached
             assert 0 <= r["compile_s"] <= r["first_call_s"], r["row"]
         else:  # timed apart from any execution
             assert math.isfinite(r["compile_s"]) and r["compile_s"] > 0, r["row"]
@@ -49,6 +53,12 @@ def test_bench_cpu_rows_ratios_and_files(tmp_path):
         v = by_row.loc[row, col]
         assert math.isfinite(v) and v > 0, (row, col, v)
     assert math.isnan(by_row.loc["ours ppo", "vs_brax"])  # no brax row
+    # The interleaved ratio is the median of per-round ratios, recomputed here from the rounds.
+    asa_r, ppo_r = ([float(x) for x in by_row.loc[f"interleaved {m}", "round_sps"].split(";")] for m in ("asa", "ppo"))
+    assert len(asa_r) == len(ppo_r) == 3
+    assert by_row.loc["interleaved asa", "vs_ppo"] == pytest.approx(sorted(a / b for a, b in zip(asa_r, ppo_r))[1])
+    assert by_row.loc["interleaved asa", "env_steps_per_s"] == pytest.approx(sorted(asa_r)[1])
+    assert math.isnan(by_row.loc["interleaved ppo", "vs_ppo"])
     assert by_row.loc["cache hit: asa iterate", "compile_s"] >= 0
     assert by_row.loc["asa x2 seeds", "env_steps"] == 2 * 2 * bench.bench_config(
         "PendulumSwingup", "asa", "cpu", overrides).env_steps_per_iteration

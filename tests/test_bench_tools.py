@@ -313,3 +313,24 @@ def test_interleaved_bench_refuses_bad_input_before_any_worker_compiles(args, ex
     assert tool.main(["--trees", str(path.parents[1]), *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and expect in err[0], err
+
+
+def test_interleaved_vs_ppo_is_the_median_of_per_round_ratios():
+    """Not the ratio of the two medians: with these rounds that would be 100/200 = 0.5x."""
+    import math
+
+    import numpy as np
+
+    from asabench.bench import COLUMNS, _add_ratios
+
+    def row(method, rounds, sps):
+        r = {c: np.nan for c in COLUMNS}
+        r.update(task="T", row=f"interleaved {method}", part="interleaved", method=method, seeds=1,
+                 env_steps_per_s=sps, round_sps=rounds, notes="", error="")
+        return r
+
+    df = pd.DataFrame([row("ppo", "100;200;300", 200.0), row("asa", "90;100;330", 100.0),
+                       row("nr", "90;100", 95.0)], columns=COLUMNS)  # nr lost a round: no ratio
+    _add_ratios(df)
+    assert df.loc[1, "vs_ppo"] == pytest.approx(0.9)  # rounds: 0.9, 0.5, 1.1
+    assert math.isnan(df.loc[2, "vs_ppo"]) and math.isnan(df.loc[0, "vs_ppo"])

@@ -12,7 +12,7 @@
 # Environment (all optional):
 #   BENCH_TASKS     comma-separated tasks       (PendulumSwingup,CheetahRun,FingerSpin)
 #   BENCH_METHODS   methods of the `ours` rows  (ppo,nr,atla,nhybrid,asa)
-#   BENCH_PARTS     subset of floor,brax,ours,seeds,eval,cache (all)
+#   BENCH_PARTS     subset of floor,brax,ours,seeds,eval,cache,interleaved (all)
 #   BENCH_SEEDS     K values of the seeds rows  (1,5,2: K=5, the target, runs before K=2)
 #   BENCH_SEEDS_METHODS  methods of the seeds rows (asa)
 #   BENCH_SCALE     paper | cpu                 (paper)
@@ -47,7 +47,7 @@ cd "$REPO"
 
 DEFAULT_TASKS="PendulumSwingup,CheetahRun,FingerSpin"
 DEFAULT_METHODS="ppo,nr,atla,nhybrid,asa"
-DEFAULT_PARTS="floor,brax,ours,seeds,eval,cache"
+DEFAULT_PARTS="floor,brax,ours,seeds,eval,cache,interleaved"
 TASKS="${BENCH_TASKS:-$DEFAULT_TASKS}"
 METHODS="${BENCH_METHODS:-$DEFAULT_METHODS}"
 PARTS="${BENCH_PARTS:-$DEFAULT_PARTS}"
