@@ -400,7 +400,8 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
             say(f"{task} {row}: start")
             try:
                 base.update(fn())
-                say(f"{task} {row}: {base['env_steps_per_s']:,.0f} env steps/s, compile {base['compile_s']:.1f}s"
+                compiled = (f", compile {base['compile_s']:.1f}s" if math.isfinite(base["compile_s"]) else "")
+                say(f"{task} {row}: {base['env_steps_per_s']:,.0f} env steps/s{compiled}"
                     + (f" ({base['cache']})" if base.get("cache") else ""))
             except Exception as e:  # noqa: BLE001 - one failing row must not end the run
                 msg = f"{type(e).__name__}: {e}".strip()

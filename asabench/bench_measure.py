@@ -499,7 +499,8 @@ def measure_interleaved(programs: _Programs, cfgs: dict[str, Any], effort: dict[
                   "env_steps": float("nan"), "peak_mem_mib": _peak_mib(), "program_mem_mib": float("nan"),
                   "cache": mon.cache, "round_sps": ";".join(f"{x:.1f}" for x in v),
                   "notes": (f"median of {rounds} interleaved rounds of {seconds:g}s (odd rounds reversed), "
-                            f"min..max {min(v):,.0f}..{max(v):,.0f}; warm-up {mon.describe()}")}
+                            f"min..max {min(v):,.0f}..{max(v):,.0f}; "
+                            + (f"warm-up {mon.describe()}" if mon.programs else "programs already compiled"))}
     return out
 
 
