@@ -50,7 +50,7 @@ EFFORT: dict[str, dict[str, Any]] = {
               "rounds": 5, "round_seconds": 2.0},
     "cpu": {"min_iters": 2, "min_seconds": 0.5, "max_iters": 10, "brax_epochs": 3,
             "brax_steps_per_epoch": 2, "floor_scan": 100, "floor_min_seconds": 0.5,
-            "rounds": 5, "round_seconds": 1.0},
+            "rounds": 5, "round_seconds": 3.0},
 }
 
 
