@@ -683,6 +683,9 @@ def report(
   asabench bench --scale cpu --tasks PendulumSwingup --methods ppo,asa --seeds 1,2 --grid-size 2
 
   asabench bench --tasks PendulumSwingup,CheetahRun,FingerSpin      (paper scale, on a GPU)
+
+  asabench bench --scale cpu --tasks CheetahRun --methods ppo,asa --parts interleaved
+      (asa/ppo timed round-robin: the ratio to trust on a noisy machine)
 """)
 @command
 def bench(
