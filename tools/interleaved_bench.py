@@ -3,7 +3,9 @@
     python tools/interleaved_bench.py --task CheetahRun --methods ppo,asa --trees .,/tmp/old --rounds 5
 
 On a shared 2-core CPU the speed drifts by tens of percent over minutes, so rows timed one after
-another (as `asabench bench` times them) can differ by more than the effect being measured. Here
+another (as `asabench bench`'s `ours` rows are) can differ by more than the effect being measured.
+Within one code version, `asabench bench --parts interleaved` times the methods the same way in the
+harness's own results file; this tool is for comparing code versions against each other. Here
 every (tree, method) program is compiled once in a warm worker process per tree, and then the
 timed rounds go round-robin over all of them: round r times each program for --seconds, in turn
 (odd rounds in reverse order). Drift then hits every program alike. The table gives each program's median env steps/s over the
