@@ -471,7 +471,7 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
                 lambda task=task: measure_cache_probe(task, cache_method, scale, cache_path, overrides))
         if "interleaved" in wanted:
             # One measurement makes every method's row: the first row to run it keeps the result
-            # (or its error) for the others, so a deadline skips all of them or none. ppo is timed
+            # (or its error), and the other rows only read it. ppo is timed
             # even when --methods leaves it out: it is every interleaved ratio's anchor.
             both = ["ppo"] + [m for m in methods if m != "ppo"]
             memo: dict[str, Any] = {}

@@ -476,6 +476,7 @@ def measure_interleaved(programs: _Programs, cfgs: dict[str, Any], effort: dict[
             live[m] = [trainer, state, 1]
     rounds, seconds = int(effort["rounds"]), float(effort["round_seconds"])
     rates: dict[str, list[float]] = {m: [] for m in cfgs}
+    spent, iters = dict.fromkeys(cfgs, 0.0), dict.fromkeys(cfgs, 0)
     order = list(cfgs)
     with CompileMonitor() as timed:
         for r in range(rounds):
@@ -485,8 +486,10 @@ def measure_interleaved(programs: _Programs, cfgs: dict[str, Any], effort: dict[
                 while n == 0 or time.perf_counter() - t0 < seconds:
                     state = _block(trainer.iterate(state, trainer.phase(i + n)))[0]
                     n += 1
+                dt = time.perf_counter() - t0
+                spent[m], iters[m] = spent[m] + dt, iters[m] + n
                 # Rounded as stored in the CSV, so that a ratio recomputed from the file matches.
-                rates[m].append(round(cfgs[m].env_steps_per_iteration * n / (time.perf_counter() - t0), 1))
+                rates[m].append(round(cfgs[m].env_steps_per_iteration * n / dt, 1))
                 live[m][1:] = [state, i + n]
     if timed.programs:
         raise RuntimeError(f"{timed.programs} program(s) compiled during the timed rounds: "
@@ -495,8 +498,8 @@ def measure_interleaved(programs: _Programs, cfgs: dict[str, Any], effort: dict[
     out = {}
     for m, v in rates.items():
         out[m] = {"env_steps_per_s": float(np.median(v)), "compile_s": float("nan"),
-                  "measured_s": rounds * seconds, "iterations": float("nan"),
-                  "env_steps": float("nan"), "peak_mem_mib": _peak_mib(), "program_mem_mib": float("nan"),
+                  "measured_s": spent[m], "iterations": iters[m],
+                  "env_steps": iters[m] * cfgs[m].env_steps_per_iteration, "peak_mem_mib": _peak_mib(), "program_mem_mib": float("nan"),
                   "cache": mon.cache, "round_sps": ";".join(f"{x:.1f}" for x in v),
                   "notes": (f"median of {rounds} interleaved rounds of {seconds:g}s (odd rounds reversed), "
                             f"min..max {min(v):,.0f}..{max(v):,.0f}; "
