@@ -482,11 +482,9 @@ def measure_interleaved(programs: _Programs, cfgs: dict[str, Any], effort: dict[
         for r in range(rounds):
             for m in (order if r % 2 == 0 else order[::-1]):
                 trainer, state, i = live[m]
-                n, t0 = 0, time.perf_counter()
-                while n == 0 or time.perf_counter() - t0 < seconds:
-                    state = _block(trainer.iterate(state, trainer.phase(i + n)))[0]
-                    n += 1
-                dt = time.perf_counter() - t0
+                state, times = _timed_loop(lambda s, j, t=trainer: t.iterate(s, t.phase(j))[0], state,
+                                           1, seconds, 10**9, start=i)
+                n, dt = len(times), sum(times)
                 spent[m], iters[m] = spent[m] + dt, iters[m] + n
                 # Rounded as stored in the CSV, so that a ratio recomputed from the file matches.
                 rates[m].append(round(cfgs[m].env_steps_per_iteration * n / dt, 1))
