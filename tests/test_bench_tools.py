@@ -334,3 +334,20 @@ def test_interleaved_vs_ppo_is_the_median_of_per_round_ratios():
     _add_ratios(df)
     assert df.loc[1, "vs_ppo"] == pytest.approx(0.9)  # rounds: 0.9, 0.5, 1.1
     assert math.isnan(df.loc[2, "vs_ppo"]) and math.isnan(df.loc[0, "vs_ppo"])
+
+
+def test_cli_and_gpu_script_defaults_name_every_bench_part_task_and_method():
+    # The CLI keeps its defaults as literals so that `asabench --help` does not import numpy;
+    # this keeps those literals, and gpu_bench.sh's, from drifting from bench_measure's tuples.
+    import inspect
+    import re
+
+    from asabench import cli
+    from asabench.bench_measure import ALL_METHODS, ALL_PARTS, PAPER_TASKS
+
+    params = inspect.signature(cli.bench).parameters
+    script = (Path(__file__).parents[1] / "tools" / "gpu_bench.sh").read_text()
+    for name, want in (("parts", ALL_PARTS), ("methods", ALL_METHODS), ("tasks", PAPER_TASKS)):
+        assert params[name].default.default == ",".join(want), name
+        m = re.search(rf'^DEFAULT_{name.upper()}="([^"]*)"', script, re.M)
+        assert m is not None and set(m.group(1).split(",")) == set(want), name
