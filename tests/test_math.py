@@ -385,6 +385,33 @@ def test_update_uses_every_trajectory_once_per_epoch():
     assert "grad_norm" in metrics
 
 
+def test_update_shuffles_trajectories_afresh_every_epoch():
+    """The minibatches are random groups of whole trajectories, drawn again each epoch: an update
+    that cut the batch into the same contiguous blocks every time passes the test above."""
+    N, T, M, E = 8, 3, 4, 3
+    idx = jnp.asarray(np.broadcast_to(np.arange(N, dtype=np.float32)[:, None], (N, T)).copy())
+    seen = []
+
+    def loss_fn(params, flat):
+        jax.debug.callback(lambda i: seen.append(tuple(sorted({int(v) for v in np.asarray(i)}))), flat["idx"],
+                           ordered=True)
+        return jnp.mean(flat["idx"]) * params["w"][0], {}
+
+    w0 = jnp.zeros(1, jnp.float32)
+    opt = optax.sgd(1.0)
+    player = PlayerState(params={"w": w0}, opt_state=opt.init({"w": w0}), stats=init_stats(1))
+    ppo.update(player, {"idx": idx}, jax.random.PRNGKey(0), optimizer=opt, loss_fn=loss_fn,
+               num_epochs=E, num_minibatches=M)
+    jax.effects_barrier()
+    assert len(seen) == E * M
+    epochs = [seen[e * M:(e + 1) * M] for e in range(E)]
+    for groups in epochs:  # each epoch: M groups of N/M whole trajectories, together all of them
+        assert all(len(g) == N // M for g in groups) and sorted(sum(groups, ())) == list(range(N))
+    blocks = [tuple(range(i, i + N // M)) for i in range(0, N, N // M)]
+    assert all(groups != blocks for groups in epochs), epochs
+    assert len({tuple(groups) for groups in epochs}) == E, epochs
+
+
 # -------------------------------------------------------------------------- 4. perturbation
 def test_perturbation_formulas_vs_numpy():
     rng = np.random.default_rng(7)
@@ -693,14 +720,15 @@ def test_random_adversary(target):
         # roughly flat: each quarter of [-1, 1] holds about a quarter of the mass
         hist, _ = np.histogram(x.ravel(), bins=4, range=(-1, 1))
         np.testing.assert_allclose(hist / x.size, 0.25, atol=0.02)
-    # a different key gives different noise; mode() stays random
+    # a different key gives different noise; mode() stays random (its draw follows its key)
     b_s, b_a, _, _ = adv.sample({}, obs[:10], jax.random.PRNGKey(8))
     m_s, m_a = adv.mode({}, obs[:10], jax.random.PRNGKey(9))
-    if parts[0]:
-        assert not np.allclose(np_(b_s), np_(a_s)[:10])
-        assert np.abs(np_(m_s)).max() > 0
-    if parts[1]:
-        assert np.abs(np_(m_a)).max() > 0
+    m2_s, m2_a = adv.mode({}, obs[:10], jax.random.PRNGKey(10))
+    for drawn, first, mode, mode2, active in ((b_s, a_s, m_s, m2_s, parts[0]), (b_a, a_a, m_a, m2_a, parts[1])):
+        if active:
+            assert not np.allclose(np_(drawn), np_(first)[:10])
+            assert not np.allclose(np_(mode), np_(mode2))
+            assert np.all(np.abs(np_(mode)) <= 1.0)
 
 
 def test_none_adversary():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import socket
 import sqlite3
@@ -89,7 +90,7 @@ def test_run_id_deterministic_and_distinct():
 
 def test_config_hash_ignores_seed():
     h = config_hash(CFG)
-    assert len(h) == 12 and int(h, 16) >= 0
+    assert re.fullmatch(r"[0-9a-f]{12}", h), h
     assert config_hash({**CFG, "seed": 99}) == h
     assert config_hash({**CFG, "lr": 1.0}) != h
 

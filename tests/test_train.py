@@ -324,8 +324,11 @@ def test_the_tanh_entropy_estimator_trains_both_players():
         state = tr.init_seeds(trainer.seed_keys([0]))
         out = {}
         for i, player in enumerate(("protagonist", "adversary")):  # the alternating schedule's first two
+            before = jax.tree_util.tree_leaves(jax.device_get(getattr(state, player).params))
             state, m = tr.iterate(state, tr.phase(i))
             out[f"{player}/entropy"] = float(np.asarray(m[f"{player}/entropy"]).ravel()[0])
+            after = jax.tree_util.tree_leaves(jax.device_get(getattr(state, player).params))
+            assert any(not np.array_equal(x, y) for x, y in zip(before, after)), (estimator, player)
         return out
 
     gauss, tanh = entropies("gaussian"), entropies("tanh")
@@ -425,3 +428,37 @@ def test_a_description_without_what_loading_needs_is_a_checkpoint_error(tmp_path
     (tmp_path / checkpoint.DESCRIPTION).write_text("[1, 2]")
     with pytest.raises(checkpoint.CheckpointError, match="lacks config, obs_size, action_size"):
         checkpoint.read_description(tmp_path)
+
+
+def test_attacker_trains_against_its_own_seeds_victim_and_leaves_it_frozen(tmp_path):
+    # Attacker seed s must attack victim seed s: its protagonist is that victim's final weights and
+    # normaliser, bit for bit, at every checkpoint, while its adversary learns.
+    from asabench.attacks.learned import attacker_config, train_attackers
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path / "r")
+    cfg = tiny_config(method="ppo")
+    victims = runner.train(cfg, [0, 1], reg, progress=False, log=lambda *_: None)
+    attackers = train_attackers(reg, victims, "hybrid", 0.1, 0.1, cfg.env_steps_per_iteration * 2,
+                                progress=False, log=lambda *_: None)
+    assert [reg.get_run(a)["parent"] for a in attackers] == victims
+
+    def final(run_id, run_cfg):
+        tmpl = jax.eval_shape(trainer.make_train(run_cfg).init, jax.random.PRNGKey(0))
+        return checkpoint.restore_state(checkpoint.latest(reg.run_dir(run_id)), tmpl)
+
+    leaves = lambda t: jax.tree_util.tree_leaves(jax.device_get(t))  # noqa: E731
+    att_cfg = attacker_config(cfg, "hybrid", 0.1, 0.1, cfg.env_steps_per_iteration * 2)
+    victim_states = [final(v, cfg) for v in victims]
+    assert any(not np.array_equal(x, y) for x, y in zip(leaves(victim_states[0].protagonist.params),
+                                                        leaves(victim_states[1].protagonist.params)))
+    att_trainer = trainer.make_train(att_cfg)
+    for seed, (attacker, victim) in enumerate(zip(attackers, victim_states)):
+        fresh = att_trainer.init(jax.random.PRNGKey(seed))  # where this seed's adversary started
+        got = final(attacker, att_cfg)
+        for x, y in zip(leaves((got.protagonist.params, got.protagonist.stats)),
+                        leaves((victim.protagonist.params, victim.protagonist.stats))):
+            np.testing.assert_array_equal(x, y)
+        assert int(got.iteration) == 2
+        assert any(not np.array_equal(x, y) for x, y in zip(leaves(got.adversary.params),
+                                                            leaves(fresh.adversary.params)))
