@@ -132,3 +132,45 @@ def test_ship_reference_drops_logs_of_an_unrelated_reference(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "not kept" in r.stdout and not (dest / "logs").exists()
     assert (dest / "report" / "index.html").is_file()
+
+
+@pytest.mark.skipif(not (REF / "registry.sqlite").is_file(), reason="no reference registry shipped")
+def test_every_shipped_table_cell_is_the_median_seed_of_its_stored_episodes():
+    # Every row of Tables 2-5, recomputed from the per-episode returns in the registry with plain
+    # numpy, not the report's code: the seeds of the cell's protagonists (trained at the row's
+    # budget), each seed's mean return under the row's attack and budget at nominal dynamics, the
+    # median seed (lower middle of an even count), and its mean and population std.
+    import json
+    import sqlite3
+
+    import numpy as np
+
+    con = sqlite3.connect(f"file:{REF / 'registry.sqlite'}?mode=ro&immutable=1", uri=True)
+    # The report's protocol also drops unfinished runs and breaks ties between several rows of
+    # one seed; this reference has neither, so the plain query below is the whole protocol.
+    assert {r for r in con.execute("select distinct status from runs")} == {("completed",)}
+    assert con.execute("select count(*) from (select 1 from evaluations group by run_id, attack, "
+                       "coalesce(eta, 0), coalesce(kappa, 0), mass_scale, damping_scale "
+                       "having count(*) > 1)").fetchone()[0] == 0
+    checked = 0
+    for n in range(2, 6):
+        table = pd.read_csv(REF / "report" / f"table{n}.csv")
+        for row in table.itertuples():
+            per_seed = sorted(
+                (float(np.mean(json.loads(ret))), float(np.std(json.loads(ret))), seed)
+                for ret, seed in con.execute(
+                    "select e.returns_json, r.seed from evaluations e join runs r using (run_id) "
+                    "where r.kind='train' and r.task=? and r.method=? and abs(coalesce(e.train_eta, 0)-?)<1e-9 "
+                    "and abs(coalesce(e.train_kappa, 0)-?)<1e-9 and e.attack=? and abs(coalesce(e.eta, 0)-?)<1e-9 "
+                    "and abs(coalesce(e.kappa, 0)-?)<1e-9 and e.mass_scale=1 and e.damping_scale=1",
+                    (row.task, row.method, row.train_eta, row.train_kappa, row.attack, row.eval_eta, row.eval_kappa)))
+            assert row.n_seeds == len(per_seed), (n, row)
+            if not per_seed:
+                assert np.isnan(row.mean) and row.ours == "—", (n, row)
+                continue
+            mean, sd, seed = per_seed[(len(per_seed) - 1) // 2]
+            assert (row.median_seed, row.mean, row.std) == (seed, pytest.approx(mean, abs=1e-6),
+                                                            pytest.approx(sd, abs=1e-6)), (n, row)
+            assert row.ours == f"{mean:.1f} ± {sd:.1f}", (n, row)
+            checked += 1
+    assert checked >= 15  # the quick suite fills most cells of PendulumSwingup's four tables
