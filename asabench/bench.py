@@ -294,8 +294,9 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
         get_method(m)
     wanted = list(ALL_PARTS if parts is None else parts)
     bad = [p for p in wanted if p not in ALL_PARTS]
-    if bad:
-        raise ConfigError(f"unknown parts {bad}; valid: {', '.join(ALL_PARTS)}")
+    if bad or not wanted:
+        raise ConfigError(f"unknown parts {bad}; valid: {', '.join(ALL_PARTS)}" if bad
+                          else f"no parts to measure; valid: {', '.join(ALL_PARTS)}")
     seeds_list = [int(k) for k in seeds_list]
     if not tasks or any(k <= 0 for k in seeds_list):
         raise ConfigError(f"bench needs at least one task and positive seed counts (got tasks {list(tasks)}, "
@@ -313,6 +314,15 @@ def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir:
             raise ConfigError(f"--{name} must be a positive integer (got {value})")
     if deadline_s is not None and not (math.isfinite(deadline_s) and deadline_s > 0):
         raise ConfigError(f"the time budget must be a positive number of seconds (got {deadline_s})")
+    # Every row's config, so that a bad --set fails here and not as a row of errors.
+    for task in tasks:
+        for m in dict.fromkeys(["ppo", *methods, *seeds_methods]):
+            bench_config(task, m, scale, overrides)
+    out_dir = Path(out_dir)
+    try:  # made now: a path that cannot hold the results must not cost the rows' measurements
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"--out {out_dir} cannot hold the results files ({e.strerror}); name a directory") from None
     eff = dict(EFFORT[scale], **(effort or {}))
     methods = list(methods)
     with compilation_cache(cache_dir) as cache_path:

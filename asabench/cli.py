@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import os
+import signal
 import sys
 from pathlib import Path
 from typing import List, Optional
@@ -84,9 +85,12 @@ def setup_jax():
 
 
 def _registry_root(results: Optional[Path]) -> Path:
-    from asabench.registry import default_root
+    from asabench.registry import RegistryError, default_root
 
-    return Path(results or default_root())
+    root = Path(results or default_root())
+    if root.exists() and not root.is_dir():
+        raise RegistryError(f"--results {root} is a file; a registry is a directory (holding registry.sqlite)")
+    return root
 
 
 def check_positive(flag: str, value: Optional[float], what: str = "a positive number") -> None:
@@ -241,6 +245,9 @@ def eval_cmd(
     check_budgets(kind, eta or 0.0, kappa or 0.0, partial=co_trained and (eta is None or kappa is None))
     if backend not in ("mjx", "dm_control"):
         raise AttackError(f"unknown backend '{backend}'; valid backends: mjx, dm_control")
+    if attacker is not None and kind.family != "learned":
+        raise AttackError(f"--attacker goes only with a learned attack (action, obs, naive-hybrid, hybrid), "
+                          f"not '{kind.name}'")
     reg = registry_for(results, must_exist=True)
     setup_jax()
     cells = []
@@ -408,6 +415,8 @@ def ls(
     for label, value, valid in (("--kind", kind, RUN_KINDS), ("--status", status, RUN_STATUSES + SHOWN_STATUSES)):
         if value is not None and value not in valid:
             raise RegistryError(f"unknown {label} '{value}'; valid: {', '.join(valid)}")
+    if evals and (kind is not None or status is not None):
+        raise ConfigError("--kind and --status filter runs, not evaluations; with --evals use --task or --method")
     if method is not None:
         get_method(method)
     if task is not None:
@@ -618,6 +627,7 @@ def sweep(
     spec = suites.load_suite(suite)
     if only is not None and only not in suites.STAGES:
         raise suites.SuiteError(f"unknown stage '{only}'; valid stages: {', '.join(suites.STAGES)}")
+    suites.check_launcher(launcher)  # before a registry is made for it
     check_positive("--time-limit", time_limit, "a positive number of minutes")
     from asabench.registry import Registry
 
@@ -712,6 +722,10 @@ def bench(
     console.print(f"bench results: {path}")
 
 
+def _terminate(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main():
     try:  # typer 0.22 and later vendor click; earlier releases raise click's own exceptions
         from typer._click import exceptions as usage
@@ -719,6 +733,9 @@ def main():
         from click import exceptions as usage
     UsageError = usage.UsageError
     NoArgsIsHelpError = getattr(usage, "NoArgsIsHelpError", ())  # click < 8.2 has none: catch nothing
+    # SIGTERM (a scheduler's kill, `timeout`) takes Ctrl-C's path, so running seeds are marked
+    # paused with their last checkpoint rather than left to look stale.
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         rc = app(standalone_mode=False, prog_name="asabench")
     except NoArgsIsHelpError:  # the help is already printed
@@ -737,7 +754,7 @@ def main():
             raise
         first = escape(str(e).splitlines()[0]) if str(e) else ""
         err.print(f"[red]error:[/red] {type(e).__name__}: {first} "
-                  "(set ASABENCH_DEBUG=1 for the traceback)", highlight=False)
+                  "(set ASABENCH_DEBUG=1 for the traceback)", highlight=False, soft_wrap=True)
         sys.exit(1)
     sys.exit(rc if type(rc) is int else 0)  # typer.Exit(n) comes back as n outside standalone mode (not a bool)
 

@@ -203,6 +203,8 @@ def parse_overrides(items: list[str] | None) -> dict[str, str]:
 def read_toml(path: str | Path, what: str = "config file", hint: str = "", error=ConfigError) -> dict[str, Any]:
     """Parse a TOML file, or raise `error` with one line naming the file and the problem."""
     p = Path(path)
+    if p.is_dir():
+        raise error(f"{what} '{p}' is a directory; name a .toml file in it{hint}")
     if not p.is_file():
         raise error(f"{what} '{p}' does not exist{hint}")
     try:

@@ -217,7 +217,7 @@ def check_cell(cell: EvalCell) -> None:
     """Reject a cell no evaluation can run, before anything is planned, trained or stored."""
     check_budgets(get_attack(cell.attack), cell.eta, cell.kappa)
     if not (MASS_RANGE[0] - 1e-9 <= cell.mass_scale <= 4.0 and 0.0 < cell.damping_scale <= 4.0):
-        raise AttackError(f"--mass-scale must lie in [{MASS_RANGE[0]:g}, 4] and --damping-scale in (0, 4] "
+        raise AttackError(f"a mass scale must lie in [{MASS_RANGE[0]:g}, 4] and a damping scale in (0, 4] "
                           f"(got {cell.mass_scale:g}, {cell.damping_scale:g}); the paper's range is 0.25-2.0")
     if cell.episodes <= 0:
         raise AttackError(f"--episodes must be positive (got {cell.episodes})")

@@ -62,6 +62,22 @@ def _check_keys(table: dict, allowed: set, where: str):
             raise SuiteError(f"unknown key '{k}' in [{where}]; valid keys: {', '.join(sorted(allowed))}")
 
 
+def _list(table: dict, key: str, where: str, default=()) -> list:
+    """A list value: a bare string would otherwise be read one character at a time."""
+    value = table.get(key, default)
+    if not isinstance(value, (list, tuple)):
+        raise SuiteError(f"[{where}] {key} must be a list, e.g. {key} = [...] (got {value!r})")
+    return list(value)
+
+
+def _numbers(table: dict, key: str, where: str, default=()) -> tuple[float, ...]:
+    values = _list(table, key, where, default)
+    try:
+        return tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise SuiteError(f"[{where}] {key} must be a list of numbers (got {values!r})") from None
+
+
 def load_suite(path: str | Path) -> Suite:
     p = Path(path)
     shipped = sorted(f.stem for f in Path("suites").glob("*.toml"))  # those of the checkout it runs in
@@ -79,7 +95,9 @@ def _parse_suite(p: Path, raw: dict) -> Suite:
     _check_keys(raw, _TOP, "top level")
     s = raw.get("suite", {})
     _check_keys(s, {"name", "description", "tasks", "seeds", "budgets", "table_budget"}, "suite")
-    names = tuple(s.get("tasks", list(PAPER_TABLE_BUDGET)))
+    names = tuple(_list(s, "tasks", "suite", list(PAPER_TABLE_BUDGET)))
+    if not names:
+        raise SuiteError(f"suite file '{p}' names no tasks: [suite] tasks = [...]; valid: {', '.join(tasks.available_tasks())}")
     for t in names:
         tasks.check_task(t)
     table_budget = {**PAPER_TABLE_BUDGET, **{k: float(v) for k, v in s.get("table_budget", {}).items()}}
@@ -108,9 +126,12 @@ def _parse_suite(p: Path, raw: dict) -> Suite:
     _check_keys(a, {"steps", "kinds", "fig6", "fig5", "train"}, "attack")
     e = raw.get("eval", {})
     _check_keys(e, {"episodes", "mass_scales", "damping_scales", "cotrained", "whitebox", "dm_control"}, "eval")
-    for kind in list(a.get("kinds", [])) + list(a.get("fig6", [])) + list(e.get("whitebox", [])):
+    for kind in _list(a, "kinds", "attack") + _list(a, "fig6", "attack") + _list(e, "whitebox", "eval"):
         get_attack(kind)
-    budgets = tuple(float(b) for b in s.get("budgets", grids.PAPER_BUDGETS))
+    budgets = _numbers(s, "budgets", "suite", grids.PAPER_BUDGETS)
+    for where, table, key in (("attack", a, "steps"), ("eval", e, "episodes")):
+        if key in table and (isinstance(table[key], bool) or not isinstance(table[key], (int, float))):
+            raise SuiteError(f"[{where}] {key} must be a number (got {table[key]!r})")
     if any(not (0 < b <= 1) for b in budgets):
         raise SuiteError(f"[suite] budgets must lie in (0, 1]: {budgets}")
     for where, table, keys in (("attack", a, ("fig5",)), ("eval", e, ("cotrained", "dm_control"))):
@@ -121,8 +142,8 @@ def _parse_suite(p: Path, raw: dict) -> Suite:
         name=s.get("name", p.stem), description=s.get("description", ""), tasks=names,
         seeds=tuple(config_mod.parse_seeds(str(s.get("seeds", "0-4")))), budgets=budgets,
         table_budget=table_budget, methods=methods, train=train, train_by_task=by_task,
-        episodes=int(e.get("episodes", 20)), mass_scales=tuple(e.get("mass_scales", ())),
-        damping_scales=tuple(e.get("damping_scales", ())),
+        episodes=int(e.get("episodes", 20)), mass_scales=_numbers(e, "mass_scales", "eval"),
+        damping_scales=_numbers(e, "damping_scales", "eval"),
         attack_steps=None if "steps" not in a else int(float(a["steps"])), attack_train=dict(a.get("train", {})),
         table_attacks=tuple(a.get("kinds", ())), fig6_attacks=tuple(a.get("fig6", ())), fig5=bool(a.get("fig5", False)),
         cotrained=bool(e.get("cotrained", True)), whitebox=tuple(e.get("whitebox", ())),
@@ -313,10 +334,17 @@ def runs_still_needed(suite: Suite, registry) -> set[str]:
 
 # -- the sweep -----------------------------------------------------------------------------------
 
+LAUNCHERS = ("local", "ray")
+
+
+def check_launcher(launcher: str) -> None:
+    if launcher not in LAUNCHERS:
+        raise SuiteError(f"unknown launcher '{launcher}'; valid launchers: {', '.join(LAUNCHERS)}")
+
+
 def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, launcher="local",
           time_limit_s=None, log=print) -> dict:
-    if launcher not in ("local", "ray"):
-        raise SuiteError(f"unknown launcher '{launcher}'; valid launchers: local, ray")
+    check_launcher(launcher)
     if launcher == "ray":
         from asabench.launch import ray_sweep
 

@@ -91,6 +91,16 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["bench", "--grid-episodes", "0"], "--grid-episodes must be a positive integer (got 0)"),
     (["bench", "--seeds", "abc"], "--seeds takes comma-separated seed counts, e.g. 1,2,5 (got 'abc')"),
     (["bench", "--budget-s", "-1"], "the time budget must be a positive number of seconds (got -1.0)"),
+    # every row's config is resolved before the first row: not a results file of traceback rows
+    (["bench", "--scale", "cpu", "--tasks", "PendulumSwingup", "--parts", "floor", "--set", "num_envs=x"],
+     "config key 'num_envs' expects int, got 'x'"),
+    (["bench", "--scale", "cpu", "--parts", ""], "valid: floor, brax, ours, seeds, eval, cache, interleaved"),
+    (["ls", "--evals", "--kind", "attack"], "--kind and --status filter runs, not evaluations"),
+    (["ls", "--evals", "--status", "completed"], "--kind and --status filter runs, not evaluations"),
+    (["train", "--config", "tests"], "config file 'tests' is a directory"),
+    (["eval", "--run", "x", "--attack", "none", "--attacker", "y"],
+     "--attacker goes only with a learned attack (action, obs, naive-hybrid, hybrid), not 'none'"),
+    (["eval", "--run", "x", "--attack", "co-trained", "--attacker", "y"], "--attacker goes only with a learned attack"),
 ])
 def test_bad_input_is_one_clear_line(args, expect, tmp_path):
     from asabench.registry import Registry
@@ -311,7 +321,7 @@ def test_report_refuses_a_file_as_its_output_directory(tmp_path):
     (["--attack", "random-action", "--budgets", "nan"], "--budgets must be non-negative finite numbers"),
     (["--attack", "action", "--budgets", "0"], "learned attack 'action' needs a positive eta (got 0)"),
     (["--attack", "random-obs", "--episodes", "0"], "--episodes must be positive (got 0)"),
-    (["--attack", "none", "--mass-scales", "9"], "--mass-scale must lie in"),
+    (["--attack", "none", "--mass-scales", "9"], "a mass scale must lie in"),
     (["--attack", "random-hybrid", "--budgets", ""], "no cells to evaluate for the 1 matching run(s)"),
     (["--attack", "action", "--train-attackers", "--attack-steps", "-5"],
      "--attack-steps must be a positive number (got -5)"),
@@ -341,6 +351,34 @@ def _cli(*args, results, timeout=600):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.run([sys.executable, "-m", "asabench.cli", *args, "--results", str(results)],
                           capture_output=True, text=True, timeout=timeout, env=env)
+
+
+@pytest.mark.slow
+def test_sigterm_pauses_training_like_ctrl_c_and_it_resumes(tmp_path):
+    # A scheduler's kill or `timeout` sends SIGTERM: the runs must read "paused" (stopped on
+    # purpose, at a checkpoint), not "stale", and resume from there.
+    from asabench.registry import Registry
+
+    results = tmp_path / "results"
+    args = ["train", "--env", "CartpoleBalance", "--method", "ppo", "--steps", "3200",
+            "--set", "checkpoint_every=1", "--no-progress", *TINY]
+    proc = subprocess.Popen([sys.executable, "-m", "asabench.cli", *args, "--results", str(results)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(results.glob("runs/*/checkpoints/*/description.json")):
+        time.sleep(0.5)
+    assert proc.poll() is None, "training ended before it could be stopped"
+    os.kill(proc.pid, signal.SIGTERM)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out
+    assert "interrupted" in out and "Traceback" not in out
+    reg = Registry(results)
+    assert reg.integrity_check() == "ok"
+    (run,) = reg.find_runs()
+    assert reg.shown_status(run) == "paused", run  # stored as failed with the interrupted message
+    done = _cli(*args, "--resume", results=results)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "resuming" in done.stdout and reg.get_run(run["run_id"])["status"] == "completed"
 
 
 @pytest.mark.slow
@@ -492,3 +530,45 @@ def test_co_trained_eval_defaults_to_the_runs_own_training_budget(tmp_path, monk
     text = cells("--run", "t-ppo-cccc-s0")
     assert "run t-ppo-cccc-s0 (ppo) has no learned adversary" in text and "nr, atla, nhybrid, asa" in text, text
     assert not seen and reg.find_evaluations() == []
+
+
+@pytest.mark.parametrize("args", [["ls"], ["train", "--no-progress"], ["sweep", "suites/smoke.toml", "--dry-run"]])
+def test_a_results_path_that_is_a_file_is_refused_and_kept(args, tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("not a registry")
+    result = runner.invoke(app, args + ["--results", str(afile)], env={"COLUMNS": "300"})
+    assert result.exit_code == 2, result.output
+    assert f"--results {afile} is a file" in " ".join(result.output.split())
+    assert afile.read_text() == "not a registry"
+
+
+def test_sweep_refuses_an_unknown_launcher_before_making_a_registry(tmp_path):
+    where = tmp_path / "regz"
+    for extra in ([], ["--dry-run"]):
+        result = runner.invoke(app, ["sweep", "suites/smoke.toml", "--launcher", "zz", "--results", str(where), *extra],
+                               env={"COLUMNS": "300"})
+        assert result.exit_code == 2 and "unknown launcher 'zz'; valid launchers: local, ray" in result.output
+        assert not where.exists() and "plan" not in result.output.lower()
+
+
+def test_bench_refuses_a_file_as_its_output_directory_before_any_row(tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    t0 = time.monotonic()
+    result = runner.invoke(app, ["bench", "--scale", "cpu", "--tasks", "PendulumSwingup", "--parts", "floor",
+                                 "--out", str(afile)], env={"COLUMNS": "300"})
+    assert result.exit_code == 2, result.output
+    assert f"--out {afile} cannot hold the results files" in " ".join(result.output.split())
+    assert afile.read_text() == "keep" and time.monotonic() - t0 < 30  # no row was timed
+
+
+def test_an_attackers_budget_comes_from_its_flags_not_set(tiny):
+    # --set eta=0.5 would skip the budget check that --eta gets, and name another attacker
+    from asabench.attacks import AttackError
+    from asabench.attacks.learned import attacker_config
+
+    victim = tiny(method="ppo")
+    for key in ("eta", "kappa"):
+        with pytest.raises(AttackError, match=f"config key '{key}' of an attacker is its budget: set it with --{key}"):
+            attacker_config(victim, "hybrid", 0.1, 0.1, None, {key: 0.5})
+    assert attacker_config(victim, "hybrid", 0.1, 0.1, None, {"num_envs": 16}).eta == 0.1

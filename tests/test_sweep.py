@@ -120,6 +120,11 @@ def test_every_shipped_suite_loads_and_plans_work(tmp_path):
      "needs a positive budget eta"),
     ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n[methods]\nppo = "clean"\n'
      '[attack]\nkinds = ["fgsm"]\n', "unknown attack 'fgsm'"),
+    ('[suite]\ntasks = "CartpoleBalance"\n[methods]\nppo = "clean"\n',
+     "[suite] tasks must be a list, e.g. tasks = [...] (got 'CartpoleBalance')"),
+    ('[suite]\ntasks = []\n[methods]\nppo = "clean"\n', "names no tasks: [suite] tasks = [...]; valid: "),
+    ('[suite]\ntasks = ["CartpoleBalance"]\nbudgets = 0.1\ntable_budget = { CartpoleBalance = 0.1 }\n'
+     '[methods]\nppo = "clean"\n', "[suite] budgets must be a list"),
 ])
 def test_a_malformed_suite_is_one_clear_error(text, expect, tmp_path):
     path = tmp_path / "bad.toml"
@@ -139,8 +144,15 @@ _OK = '[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 
     ('[attack]\ntrain = { num_envs = -3 }\n', "config key 'num_envs' must be positive (got -3)"),
     ('[attack]\nfig5 = "no"\n', "[attack] fig5 must be true or false (got 'no')"),
     ('[eval]\nepisodes = 0\n', "[eval] episodes must be positive (got 0)"),
-    ('[eval]\nmass_scales = [0.5, 9.0]\n', "[eval] mass_scales / damping_scales: --mass-scale must lie in"),
+    ('[eval]\nmass_scales = [0.5, 9.0]\n', "[eval] mass_scales / damping_scales: a mass scale must lie in"),
     ('[eval]\ndm_control = 1\n', "[eval] dm_control must be true or false (got 1)"),
+    # a bare string where a list goes used to be read one character at a time ("unknown attack 'h'")
+    ('[attack]\nfig6 = "hybrid"\n', "[attack] fig6 must be a list, e.g. fig6 = [...] (got 'hybrid')"),
+    ('[eval]\nwhitebox = "mad"\n', "[eval] whitebox must be a list"),
+    ('[eval]\nmass_scales = "x"\n', "[eval] mass_scales must be a list"),
+    ('[eval]\ndamping_scales = ["x"]\n', "[eval] damping_scales must be a list of numbers (got ['x'])"),
+    ('[attack]\nsteps = "abc"\n', "[attack] steps must be a number (got 'abc')"),
+    ('[eval]\nepisodes = "20"\n', "[eval] episodes must be a number (got '20')"),
 ])
 def test_values_of_later_stages_are_checked_when_the_suite_loads(extra, expect, tmp_path):
     # not only when the attack or eval stage reaches them, after hours of training

@@ -29,6 +29,9 @@ def attacker_config(victim_cfg, attack: str, eta: float, kappa: float, steps: in
     for key, value in (overrides or {}).items():
         if key in ("env", "method", "frozen_protagonist"):
             raise AttackError(f"config key '{key}' of an attacker is set by its victim and attack kind")
+        if key in ("eta", "kappa"):  # they would bypass check_budgets above
+            raise AttackError(f"config key '{key}' of an attacker is its budget: set it with --{key} "
+                              "(a suite's attackers take [suite] budgets and table_budget)")
         values[key] = value
     return config_mod.from_dict(values)
 
