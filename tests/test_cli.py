@@ -353,6 +353,17 @@ def _cli(*args, results, timeout=600):
                           capture_output=True, text=True, timeout=timeout, env=env)
 
 
+def _train_until_its_first_checkpoint(args, results):
+    """A training process, returned once its first checkpoint is on disk and it is still running."""
+    proc = subprocess.Popen([sys.executable, "-m", "asabench.cli", *args, "--results", str(results)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(results.glob("runs/*/checkpoints/*/description.json")):
+        time.sleep(0.5)
+    assert proc.poll() is None, "training ended before it could be stopped"
+    return proc
+
+
 @pytest.mark.slow
 def test_sigterm_pauses_training_like_ctrl_c_and_it_resumes(tmp_path):
     # A scheduler's kill or `timeout` sends SIGTERM: the runs must read "paused" (stopped on
@@ -362,12 +373,7 @@ def test_sigterm_pauses_training_like_ctrl_c_and_it_resumes(tmp_path):
     results = tmp_path / "results"
     args = ["train", "--env", "CartpoleBalance", "--method", "ppo", "--steps", "3200",
             "--set", "checkpoint_every=1", "--no-progress", *TINY]
-    proc = subprocess.Popen([sys.executable, "-m", "asabench.cli", *args, "--results", str(results)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    deadline = time.time() + 300
-    while time.time() < deadline and not list(results.glob("runs/*/checkpoints/*/description.json")):
-        time.sleep(0.5)
-    assert proc.poll() is None, "training ended before it could be stopped"
+    proc = _train_until_its_first_checkpoint(args, results)
     os.kill(proc.pid, signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 130, out
@@ -390,12 +396,7 @@ def test_killed_training_and_evaluation_leave_a_consistent_resumable_registry(tm
     # 30 s of checkpoints against a 0.5 s poll), few enough that the resumed run costs CI seconds.
     args = ["train", "--env", "CartpoleBalance", "--method", "nr", "--eta", "0.1", "--steps", "3200",
             "--set", "checkpoint_every=1", "--no-progress", *TINY]
-    proc = subprocess.Popen([sys.executable, "-m", "asabench.cli", *args, "--results", str(results)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    deadline = time.time() + 300
-    while time.time() < deadline and not list(results.glob("runs/*/checkpoints/*/description.json")):
-        time.sleep(0.5)
-    assert proc.poll() is None, "training ended before it could be killed"
+    proc = _train_until_its_first_checkpoint(args, results)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     reg = Registry(results)
