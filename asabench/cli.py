@@ -235,7 +235,7 @@ def eval_cmd(
     """Evaluate protagonist run(s) under one attack; the rows go into the registry."""
 
     from asabench import grids
-    from asabench.attacks import AttackError, check_budgets, get_attack
+    from asabench.attacks import LEARNED, AttackError, check_budgets, get_attack
     from asabench.evaluation import EvalCell, evaluate_cells
 
     kind = get_attack(attack, target)
@@ -246,8 +246,7 @@ def eval_cmd(
     if backend not in ("mjx", "dm_control"):
         raise AttackError(f"unknown backend '{backend}'; valid backends: mjx, dm_control")
     if attacker is not None and kind.family != "learned":
-        raise AttackError(f"--attacker goes only with a learned attack (action, obs, naive-hybrid, hybrid), "
-                          f"not '{kind.name}'")
+        raise AttackError(f"--attacker goes only with a learned attack ({', '.join(LEARNED)}), not '{kind.name}'")
     reg = registry_for(results, must_exist=True)
     setup_jax()
     cells = []
@@ -325,6 +324,7 @@ def cross_evaluate(
 
     from asabench import config as config_mod
     from asabench import grids
+    from asabench.attacks import ATTACKS, AttackError
     from asabench.attacks.learned import train_attackers as train_attacker_runs
     from asabench.evaluation import check_cell, evaluate_cells
     from asabench.methods import get_method
@@ -332,6 +332,10 @@ def cross_evaluate(
     check_positive("--attack-steps", attack_steps)
     attacks = grids.check_attacks([a.strip() for a in attack.split(",") if a.strip()])
     levels = grids.parse_floats(budgets, "budgets")
+    if not attacks:
+        raise AttackError(f"--attack names no attack; valid attacks: {', '.join(ATTACKS)}")
+    if not levels and set(attacks) - {"none"}:
+        raise AttackError("--budgets names no budget; give evaluation budgets, e.g. --budgets 0.05,0.1")
     masses, dampings = grids.parse_floats(mass_scales, "mass-scales"), grids.parse_floats(damping_scales, "damping-scales")
     methods = [m.strip() for m in method.split(",")] if method else [None]
     for m in methods:

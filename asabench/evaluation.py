@@ -144,11 +144,12 @@ class PolicyCache:
         return self._cache[run_id]
 
 
-def require_completed(run: dict, role: str = "run") -> None:
+def require_completed(run: dict, role: str = "run", registry=None) -> None:
     """Only a finished policy is evaluated or used as an attacker: a paused run's checkpoint would
     be stored under the same evaluation identity as the final policy and outlive it."""
     if run["status"] != "completed":
-        raise AttackError(f"{role} {run['run_id']} is {run['status']}, not completed; finish it first "
+        shown = registry.shown_status(run) if registry is not None else run["status"]  # as `ls` shows it
+        raise AttackError(f"{role} {run['run_id']} is {shown}, not completed; finish it first "
                           f"(asabench train --resume; for an attacker, rerun asabench attack)")
 
 
@@ -158,13 +159,13 @@ def resolve_cell(registry, cell: EvalCell) -> EvalCell:
     run = registry.get_run(cell.run_id, kind="train")
     if run["kind"] != "train":
         raise AttackError(f"run {run['run_id']} is an attacker; evaluate a protagonist (a 'train' run)")
-    require_completed(run)
+    require_completed(run, registry=registry)
     cell = replace(cell, run_id=run["run_id"])
     if cell.attacker:
         attacker = registry.get_run(cell.attacker, kind="attack")
         if attacker["kind"] != "attack":
             raise AttackError(f"--attacker {attacker['run_id']} is a protagonist; name an attacker (asabench attack trains one)")
-        require_completed(attacker, "attacker")
+        require_completed(attacker, "attacker", registry)
         cell = replace(cell, attacker=attacker["run_id"])
     return cell
 

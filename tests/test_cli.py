@@ -101,6 +101,7 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["eval", "--run", "x", "--attack", "none", "--attacker", "y"],
      "--attacker goes only with a learned attack (action, obs, naive-hybrid, hybrid), not 'none'"),
     (["eval", "--run", "x", "--attack", "co-trained", "--attacker", "y"], "--attacker goes only with a learned attack"),
+    (["cross-evaluate", "--attack", ""], "--attack names no attack; valid attacks: none, random-obs"),
 ])
 def test_bad_input_is_one_clear_line(args, expect, tmp_path):
     from asabench.registry import Registry
@@ -258,7 +259,7 @@ def test_only_completed_runs_are_evaluated(tmp_path):
     reg.fail_run("t-ppo-aaaa-s0", "paused at a checkpoint by --time-limit")
     result = runner.invoke(app, ["eval", "--run", "t-ppo-aaaa-s0", "--results", str(tmp_path)], env={"COLUMNS": "300"})
     text = " ".join(result.output.split())
-    assert result.exit_code == 2 and "run t-ppo-aaaa-s0 is failed, not completed" in text, text
+    assert result.exit_code == 2 and "run t-ppo-aaaa-s0 is paused, not completed" in text, text
     assert reg.find_evaluations() == []
 
 
@@ -322,7 +323,7 @@ def test_report_refuses_a_file_as_its_output_directory(tmp_path):
     (["--attack", "action", "--budgets", "0"], "learned attack 'action' needs a positive eta (got 0)"),
     (["--attack", "random-obs", "--episodes", "0"], "--episodes must be positive (got 0)"),
     (["--attack", "none", "--mass-scales", "9"], "a mass scale must lie in"),
-    (["--attack", "random-hybrid", "--budgets", ""], "no cells to evaluate for the 1 matching run(s)"),
+    (["--attack", "random-hybrid", "--budgets", ""], "--budgets names no budget"),
     (["--attack", "action", "--train-attackers", "--attack-steps", "-5"],
      "--attack-steps must be a positive number (got -5)"),
 ])

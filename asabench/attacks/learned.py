@@ -45,7 +45,8 @@ def group_victims(registry, victims: list[str]) -> list[tuple[object, dict[int, 
         if run["kind"] != "train":
             raise AttackError(f"run {run['run_id']} is an attacker; attack a protagonist (a 'train' run)")
         if run["status"] != "completed":
-            raise AttackError(f"victim {run['run_id']} is {run['status']}, not completed; finish training it first")
+            raise AttackError(f"victim {run['run_id']} is {registry.shown_status(run)}, not completed; "
+                              "finish training it first")
         victim_cfg, _, _ = runner.load_policy(registry, run["run_id"])
         cfg, seeds = groups.setdefault(victim_cfg.hash(), (victim_cfg, {}))
         seeds[int(run["seed"])] = run["run_id"]
