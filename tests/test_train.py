@@ -432,7 +432,7 @@ def test_a_description_without_what_loading_needs_is_a_checkpoint_error(tmp_path
 
 def test_attacker_trains_against_its_own_seeds_victim_and_leaves_it_frozen(tmp_path):
     # Attacker seed s must attack victim seed s: its protagonist is that victim's final weights and
-    # normaliser, bit for bit, at every checkpoint, while its adversary learns.
+    # normaliser, bit for bit, in its final checkpoint, while its adversary learns.
     from asabench.attacks.learned import attacker_config, train_attackers
     from asabench.registry import Registry
 
