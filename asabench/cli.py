@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import os
-import signal
 import sys
 from pathlib import Path
 from typing import List, Optional
@@ -12,6 +11,8 @@ from typing import List, Optional
 import typer
 from rich.console import Console
 from rich.markup import escape
+
+from asabench import interrupt
 
 app = typer.Typer(
     help="Adversarially robust RL benchmarks: ASA-PPO and its baselines on MuJoCo Playground (MJX).",
@@ -60,6 +61,7 @@ def command(fn):
         try:
             return fn(*args, **kwargs)
         except KeyboardInterrupt:
+            interrupt.clear()
             err.print("[red]interrupted[/red]: completed work is in the registry; rerun with --resume to continue")
             raise typer.Exit(130)
         except typer.Exit:
@@ -726,10 +728,6 @@ def bench(
     console.print(f"bench results: {path}")
 
 
-def _terminate(signum, frame):
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
 def main():
     try:  # typer 0.22 and later vendor click; earlier releases raise click's own exceptions
         from typer._click import exceptions as usage
@@ -739,7 +737,7 @@ def main():
     NoArgsIsHelpError = getattr(usage, "NoArgsIsHelpError", ())  # click < 8.2 has none: catch nothing
     # SIGTERM (a scheduler's kill, `timeout`) takes Ctrl-C's path, so running seeds are marked
     # paused with their last checkpoint rather than left to look stale.
-    signal.signal(signal.SIGTERM, _terminate)
+    interrupt.install()
     try:
         rc = app(standalone_mode=False, prog_name="asabench")
     except NoArgsIsHelpError:  # the help is already printed

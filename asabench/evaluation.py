@@ -50,7 +50,7 @@ from dataclasses import dataclass, replace  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from asabench import provenance, tasks  # noqa: E402
+from asabench import interrupt, provenance, tasks  # noqa: E402
 from asabench.attacks import AttackError, check_budgets, get_attack  # noqa: E402
 from asabench.attacks.whitebox import WhiteBoxAdversary  # noqa: E402
 from asabench.envs import TaskEnv  # noqa: E402
@@ -256,6 +256,7 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
     for key, members in groups.items():
         program = _grid_program(*key)
         for start in range(0, len(members), chunk):
+            interrupt.check()
             part = members[start:start + chunk]
             size = min(chunk, len(members))
             padded = part + [part[-1]] * (size - len(part))  # one shape per group: no recompiles

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asabench import checkpoint, provenance, sharding
+from asabench import checkpoint, interrupt, provenance, sharding
 from asabench.config import TrainConfig
 from asabench.registry import CURVE_KINDS, Registry, make_run_id
 from asabench.trainer import ADVERSARY, PROTAGONIST, Trainer, make_train
@@ -293,6 +293,7 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
     beat = time.time()
     try:
         for it in range(start, cfg.num_iterations):
+            interrupt.check()
             if it > start and ((deadline is not None and time.time() > deadline)
                                or (max_iterations is not None and it - start >= max_iterations)):
                 if (it % cfg.checkpoint_every) != 0:

@@ -1,0 +1,54 @@
+"""Ctrl-C and SIGTERM as a stop request that the work loops also poll.
+
+Python runs a signal handler between bytecodes, wherever the main thread is. When that is inside
+a callback whose exceptions are printed and dropped (JAX's `_xla_gc_callback` during XLA's
+start-up is one), the KeyboardInterrupt never reaches the command, and a run would go on after
+the user asked it to stop. The handler therefore also records the request, and the training and
+evaluation loops call `check()` at each iteration or batch, where nothing can drop the exception.
+"""
+from __future__ import annotations
+
+import signal
+import sys
+
+_requested: int | None = None  # the signal number of a stop request not yet acted on
+
+
+def _handler(signum, frame):
+    global _requested
+    _requested = signum
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+_previous_hook = sys.unraisablehook
+
+
+def _unraisable(info):
+    # The dropped KeyboardInterrupt would print a traceback; the recorded request stands for it.
+    if isinstance(info.exc_value, KeyboardInterrupt) and _requested is not None:
+        return
+    _previous_hook(info)
+
+
+def install() -> None:
+    """Route SIGINT and SIGTERM here (the CLI calls this; a library user keeps their own handlers)."""
+    signal.signal(signal.SIGINT, _handler)
+    signal.signal(signal.SIGTERM, _handler)
+    global _previous_hook
+    if sys.unraisablehook is not _unraisable:
+        _previous_hook = sys.unraisablehook
+    sys.unraisablehook = _unraisable
+
+
+def check() -> None:
+    """Raise KeyboardInterrupt if a stop was requested and not yet acted on (and mark it acted on)."""
+    global _requested
+    if _requested is not None:
+        signum, _requested = _requested, None
+        raise KeyboardInterrupt(f"signal {signum}")
+
+
+def clear() -> None:
+    """The interrupt has reached the command: a later loop in the same process must not see it again."""
+    global _requested
+    _requested = None

@@ -1,0 +1,69 @@
+"""A Ctrl-C or SIGTERM that something swallowed still stops the work at the next loop boundary."""
+
+import signal
+
+import pytest
+import typer
+
+from asabench import interrupt, runner
+from asabench.cli import command
+from asabench.registry import Registry
+from conftest import tiny_config
+
+
+def _swallowed(signum):
+    """The handler runs and its KeyboardInterrupt is dropped, as JAX's _xla_gc_callback drops it."""
+    try:
+        interrupt._handler(signum, None)
+    except KeyboardInterrupt:
+        pass
+
+
+def test_check_raises_once_per_request_and_clear_forgets_it():
+    interrupt.check()  # nothing requested: no-op
+    _swallowed(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt, match=f"signal {int(signal.SIGTERM)}"):
+        interrupt.check()
+    interrupt.check()  # acted on: a later loop in the same process runs
+    _swallowed(signal.SIGINT)
+    interrupt.clear()
+    interrupt.check()
+
+
+def test_a_swallowed_interrupt_pauses_training_before_its_next_iteration(tmp_path):
+    reg = Registry(tmp_path)
+    _swallowed(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt):
+        runner.train(tiny_config(method="ppo"), [0], reg, progress=False, log=lambda *_: None)
+    (run,) = reg.find_runs()
+    assert reg.shown_status(run) == "paused" and run["message"] == runner.INTERRUPTED, run
+    assert run["steps_done"] == 0
+    interrupt.check()  # the request was used up
+
+
+def test_the_command_wrapper_exits_130_and_forgets_the_request():
+    @command
+    def work():
+        interrupt._requested = signal.SIGINT  # as if the raise had been swallowed after it was recorded
+        raise KeyboardInterrupt
+
+    with pytest.raises(typer.Exit) as e:
+        work()
+    assert e.value.exit_code == 130
+    assert interrupt._requested is None
+
+
+def test_the_dropped_interrupt_prints_no_traceback_but_other_dropped_errors_still_do(monkeypatch):
+    from types import SimpleNamespace
+
+    shown = []
+    monkeypatch.setattr(interrupt, "_previous_hook", shown.append)
+    dropped = SimpleNamespace(exc_value=KeyboardInterrupt("signal 2"))
+    other = SimpleNamespace(exc_value=ValueError("a real bug"))
+    _swallowed(signal.SIGINT)
+    interrupt._unraisable(dropped)
+    interrupt._unraisable(other)
+    assert shown == [other]
+    interrupt.clear()
+    interrupt._unraisable(dropped)  # no request on record: not ours to hide
+    assert shown == [other, dropped]
