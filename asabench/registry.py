@@ -31,6 +31,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import difflib
+import functools
 import hashlib
 import json
 import math
@@ -385,6 +386,17 @@ def _loads(text: str | None) -> Any:
 # --------------------------------------------------------------------- registry
 
 
+@functools.lru_cache(maxsize=1)
+def _schema_columns() -> dict[str, set[str]]:
+    """Each registry table's columns, as this version's schema creates them."""
+    conn = sqlite3.connect(":memory:")
+    try:
+        conn.executescript(_SCHEMA)
+        return {t: {r[1] for r in conn.execute(f"PRAGMA table_info({t})")} for t in REGISTRY_TABLES}
+    finally:
+        conn.close()
+
+
 class Registry:
     """The results registry of one results directory.
 
@@ -498,6 +510,11 @@ class Registry:
             return
         tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
         foreign = sorted(t for t in tables - set(REGISTRY_TABLES) if not t.startswith("sqlite_"))
+        ours = _schema_columns()
+        # A table of ours by name but not by columns: someone else's `runs`, say.
+        foreign += sorted(f"{t} (without column(s) {', '.join(sorted(ours[t] - cols))})"
+                          for t in tables & set(REGISTRY_TABLES)
+                          if not (cols := {r[1] for r in conn.execute(f"PRAGMA table_info({t})")}) >= ours[t])
         if foreign:
             raise RegistryError(f"{self.db_path} is an SQLite database but not an asabench registry (it holds "
                                 f"table(s) {', '.join(foreign)}); pass --results DIR of a registry, or a new folder")
@@ -770,19 +787,25 @@ class Registry:
         out["packages"] = _loads(out.pop("packages_json"))
         return out
 
-    def _not_found(self, conn: sqlite3.Connection, run_id: str, matches: Sequence[str] = ()) -> RunNotFoundError:
-        known = [r[0] for r in conn.execute("SELECT run_id FROM runs ORDER BY run_id").fetchall()]
+    def _not_found(self, conn: sqlite3.Connection, run_id: str, matches: Sequence[str] = (),
+                   kind: str | None = None) -> RunNotFoundError:
+        # Asked for an attacker, the valid answers are the attack runs, not the protagonists.
+        sql, args = ("SELECT run_id FROM runs ORDER BY run_id", ()) if kind is None else (
+            "SELECT run_id FROM runs WHERE kind = ? ORDER BY run_id", (kind,))
+        known = [r[0] for r in conn.execute(sql, args).fetchall()]
         shown = ", ".join(known[:10]) if known else "none"
         if len(known) > 10:
             shown += f" (and {len(known) - 10} more)"
+        what = {"train": "training run", "attack": "attacker run"}.get(kind, "run")
+        runs = what + "s"
         if not run_id.strip():  # a prefix of every id: an unset shell variable, most likely
-            return RunNotFoundError(f"the run id is empty; known runs in registry {self.root}: {shown}")
+            return RunNotFoundError(f"the run id is empty; known {runs} in registry {self.root}: {shown}")
         if matches:
             more = f" (and {len(matches) - 10} more)" if len(matches) > 10 else ""
             groups = sorted({group_of(m) for m in matches})
             return RunNotFoundError(f"run id '{_one_line(run_id)}' is ambiguous in registry {self.root}: it matches "
                                     f"{len(matches)} runs of {len(groups)} configs: {', '.join(list(matches)[:10])}{more}")
-        msg = f"no run '{_one_line(run_id)}' in registry {self.root}; known runs: {shown}"
+        msg = f"no {what} '{_one_line(run_id)}' in registry {self.root}; known {runs}: {shown}"
         # Ids share long prefixes (task-method-), so only a near-typo is suggested: of a whole id, or
         # of a prefix as long as the one typed (the README recommends prefixes).
         cut = sorted({k[:len(run_id)] for k in known} - set(known))
@@ -810,7 +833,7 @@ class Registry:
                 rows = self._prefix_matches(conn, run_id)
             if len(rows) == 1 and run_id:
                 return self._run_dict(conn.execute("SELECT * FROM runs WHERE run_id = ?", (rows[0],)).fetchone())
-            raise self._not_found(conn, run_id, rows if run_id else ())
+            raise self._not_found(conn, run_id, rows if run_id else (), kind=kind if not rows else None)
 
     @staticmethod
     def _prefix_matches(conn: sqlite3.Connection, prefix: str, kind: str | None = None) -> list[str]:

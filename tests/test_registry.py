@@ -136,14 +136,19 @@ def test_layout_and_schema(tmp_path):
     assert tables == set(reg.REGISTRY_TABLES)  # the foreign-database check knows every table we make
 
 
-def test_some_other_sqlite_database_is_refused_untouched(tmp_path):
+@pytest.mark.parametrize("table, named", [
+    ("notes (x)", "notes"),
+    # our table's name with someone else's columns: before, "SQLite error (no such column: task)"
+    ("runs (run_id TEXT, status TEXT)", r"runs \(without column\(s\) code_version, .*task"),
+])
+def test_some_other_sqlite_database_is_refused_untouched(tmp_path, table, named):
     db = tmp_path / "registry.sqlite"
     conn = sqlite3.connect(str(db))
-    conn.execute("CREATE TABLE notes (x)")
+    conn.execute(f"CREATE TABLE {table}")
     conn.commit()
     conn.close()
     before = db.read_bytes()
-    with pytest.raises(RegistryError, match="not an asabench registry .* table.s. notes"):
+    with pytest.raises(RegistryError, match=f"not an asabench registry .* table.s. {named}"):
         Registry(tmp_path)
     assert db.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["registry.sqlite"]
 
@@ -296,6 +301,12 @@ def test_find_runs_and_prefix_lookup(tmp_path):
     for blank in ("", "  "):  # not a dangling "did you mean" after matching '' to ''
         with pytest.raises(RunNotFoundError, match=r"^the run id is empty; known runs in registry .*: attack-x-s0"):
             r.get_run(blank)
+
+    # Asked for an attacker, the known ones are listed, not the protagonists.
+    with pytest.raises(RunNotFoundError, match=r"^no attacker run 'nope' in registry .*; known attacker runs: attack-x-s0$"):
+        r.get_run("nope", kind="attack")
+    with pytest.raises(RunNotFoundError, match=r"known training runs: cheetahrun"):
+        r.get_run("nope", kind="train")
 
     empty = Registry(tmp_path / "empty")
     with pytest.raises(RunNotFoundError, match="known runs: none"):
