@@ -33,6 +33,14 @@ def tiny_config(**overrides):
     return config.resolve(values)
 
 
+def params_differ(a, b) -> bool:
+    """Whether two pytrees of parameters differ anywhere (a learning step changed something)."""
+    import numpy as np
+
+    leaves = jax.tree_util.tree_leaves
+    return any(not np.array_equal(x, y) for x, y in zip(leaves(jax.device_get(a)), leaves(jax.device_get(b))))
+
+
 @pytest.fixture
 def tiny():
     return tiny_config

@@ -43,12 +43,15 @@ def test_learned_action_attacker_beats_random_noise_of_the_same_budget():
                  ETA, 0.0, cfg.normalize_observations)
 
     @jax.jit
-    def attacked_returns(state, key):
+    def returns_on_device(state, key):
         def one(st, k):
             k_l, k_n = jax.random.split(k)
             return (evaluation.episode_returns(learned, st.protagonist, st.adversary, k_l, 32).mean(),
                     evaluation.episode_returns(noise, st.protagonist, st.adversary, k_n, 32).mean())
-        return jax.device_get(jax.vmap(one)(state, jax.random.split(key, len(SEEDS))))
+        return jax.vmap(one)(state, jax.random.split(key, len(SEEDS)))
+
+    def attacked_returns(state, key):
+        return jax.device_get(returns_on_device(state, key))
 
     state = tr.init_seeds(trainer.seed_keys(SEEDS))
     victim_before = jax.device_get(state.protagonist)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from asabench import checkpoint, runner, trainer
-from conftest import tiny_config
+from conftest import params_differ, tiny_config
 
 
 def _params(state):
@@ -32,8 +32,9 @@ def test_same_seed_same_result_and_seeds_differ():
     _, s2, _ = _run(cfg, [0, 1], 2)
     for a, b in zip(_params(s1), _params(s2)):
         np.testing.assert_array_equal(a, b)
-    differ = any(not np.array_equal(a[0], a[1]) for a in _params(s1))
-    assert differ, "two seeds produced identical parameters"
+    params = (s1.protagonist.params, s1.adversary.params)
+    assert params_differ(*(jax.tree_util.tree_map(lambda x, i=i: x[i], params) for i in (0, 1))), \
+        "two seeds produced identical parameters"
 
 
 def test_vmapped_seed_equals_seed_alone():
@@ -324,11 +325,10 @@ def test_the_tanh_entropy_estimator_trains_both_players():
         state = tr.init_seeds(trainer.seed_keys([0]))
         out = {}
         for i, player in enumerate(("protagonist", "adversary")):  # the alternating schedule's first two
-            before = jax.tree_util.tree_leaves(jax.device_get(getattr(state, player).params))
+            before = jax.device_get(getattr(state, player).params)
             state, m = tr.iterate(state, tr.phase(i))
             out[f"{player}/entropy"] = float(np.asarray(m[f"{player}/entropy"]).ravel()[0])
-            after = jax.tree_util.tree_leaves(jax.device_get(getattr(state, player).params))
-            assert any(not np.array_equal(x, y) for x, y in zip(before, after)), (estimator, player)
+            assert params_differ(before, getattr(state, player).params), (estimator, player)
         return out
 
     gauss, tanh = entropies("gaussian"), entropies("tanh")
@@ -450,8 +450,7 @@ def test_attacker_trains_against_its_own_seeds_victim_and_leaves_it_frozen(tmp_p
     leaves = lambda t: jax.tree_util.tree_leaves(jax.device_get(t))  # noqa: E731
     att_cfg = attacker_config(cfg, "hybrid", 0.1, 0.1, cfg.env_steps_per_iteration * 2)
     victim_states = [final(v, cfg) for v in victims]
-    assert any(not np.array_equal(x, y) for x, y in zip(leaves(victim_states[0].protagonist.params),
-                                                        leaves(victim_states[1].protagonist.params)))
+    assert params_differ(victim_states[0].protagonist.params, victim_states[1].protagonist.params)
     att_trainer = trainer.make_train(att_cfg)
     for seed, (attacker, victim) in enumerate(zip(attackers, victim_states)):
         fresh = att_trainer.init(jax.random.PRNGKey(seed))  # where this seed's adversary started
@@ -460,5 +459,4 @@ def test_attacker_trains_against_its_own_seeds_victim_and_leaves_it_frozen(tmp_p
                         leaves((victim.protagonist.params, victim.protagonist.stats))):
             np.testing.assert_array_equal(x, y)
         assert int(got.iteration) == 2
-        assert any(not np.array_equal(x, y) for x, y in zip(leaves(got.adversary.params),
-                                                            leaves(fresh.adversary.params)))
+        assert params_differ(got.adversary.params, fresh.adversary.params)
