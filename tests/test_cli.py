@@ -354,27 +354,34 @@ def _cli(*args, results, timeout=600):
                           capture_output=True, text=True, timeout=timeout, env=env)
 
 
-def _train_until_its_first_checkpoint(args, results):
-    """A training process, returned once its first checkpoint is on disk and it is still running."""
+def _train_until_a_new_checkpoint(args, results):
+    """A training process, returned once it has put a checkpoint on disk and is still running."""
+    pattern = "runs/*/checkpoints/*/description.json"
+    before = set(results.glob(pattern))
     proc = subprocess.Popen([sys.executable, "-m", "asabench.cli", *args, "--results", str(results)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})  # its lines survive a SIGKILL
     deadline = time.time() + 300
-    while time.time() < deadline and not list(results.glob("runs/*/checkpoints/*/description.json")):
+    while time.time() < deadline and not set(results.glob(pattern)) - before:
         time.sleep(0.5)
     assert proc.poll() is None, "training ended before it could be stopped"
     return proc
 
 
 @pytest.mark.slow
-def test_sigterm_pauses_training_like_ctrl_c_and_it_resumes(tmp_path):
-    # A scheduler's kill or `timeout` sends SIGTERM: the runs must read "paused" (stopped on
-    # purpose, at a checkpoint), not "stale", and resume from there.
+def test_stopped_training_and_evaluation_leave_a_consistent_resumable_registry(tmp_path):
+    # One training run, stopped twice: by SIGTERM, then (resumed) by SIGKILL, then resumed to the end.
     from asabench.registry import Registry
 
     results = tmp_path / "results"
-    args = ["train", "--env", "CartpoleBalance", "--method", "ppo", "--steps", "3200",
+    # 40 iterations, each checkpointed: enough left after a checkpoint to be stopped (about 30 s
+    # of checkpoints against a 0.5 s poll), few enough that the resumed run costs CI seconds.
+    args = ["train", "--env", "CartpoleBalance", "--method", "nr", "--eta", "0.1", "--steps", "3200",
             "--set", "checkpoint_every=1", "--no-progress", *TINY]
-    proc = _train_until_its_first_checkpoint(args, results)
+
+    # A scheduler's kill or `timeout` sends SIGTERM: the run must read "paused" (stopped on
+    # purpose, at a checkpoint), not "stale".
+    proc = _train_until_a_new_checkpoint(args, results)
     os.kill(proc.pid, signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 130, out
@@ -383,27 +390,16 @@ def test_sigterm_pauses_training_like_ctrl_c_and_it_resumes(tmp_path):
     assert reg.integrity_check() == "ok"
     (run,) = reg.find_runs()
     assert reg.shown_status(run) == "paused", run  # stored as failed with the interrupted message
-    done = _cli(*args, "--resume", results=results)
-    assert done.returncode == 0, done.stdout + done.stderr
-    assert "resuming" in done.stdout and reg.get_run(run["run_id"])["status"] == "completed"
 
-
-@pytest.mark.slow
-def test_killed_training_and_evaluation_leave_a_consistent_resumable_registry(tmp_path):
-    from asabench.registry import Registry
-
-    results = tmp_path / "results"
-    # 40 iterations, each checkpointed: enough left after the first checkpoint to be killed (about
-    # 30 s of checkpoints against a 0.5 s poll), few enough that the resumed run costs CI seconds.
-    args = ["train", "--env", "CartpoleBalance", "--method", "nr", "--eta", "0.1", "--steps", "3200",
-            "--set", "checkpoint_every=1", "--no-progress", *TINY]
-    proc = _train_until_its_first_checkpoint(args, results)
+    # SIGKILL leaves no chance to write anything: the row still reads running, and its dead
+    # process makes it stale, which the next claim resumes.
+    proc = _train_until_a_new_checkpoint([*args, "--resume"], results)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    reg = Registry(results)
+    assert "resuming" in proc.stdout.read()
     assert reg.integrity_check() == "ok"
     (run,) = reg.find_runs()
-    assert run["status"] == "running" and reg.shown_status(run) == "stale"  # left by a dead process: resumable
+    assert run["status"] == "running" and reg.shown_status(run) == "stale"
     done = _cli(*args, "--resume", results=results)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "resuming" in done.stdout and reg.get_run(run["run_id"])["status"] == "completed"
