@@ -6,6 +6,7 @@ which first records the true final observation (needed to bootstrap at a time li
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -33,11 +34,13 @@ class TaskEnv:
         self.action_repeat = int(action_repeat)
         self.episode_steps = -(-int(episode_length) // self.action_repeat)
 
-    @property
+    # Playground answers observation_size by tracing reset (about a second on a CPU, per ask),
+    # and networks, normalisers and adversaries each ask.
+    @functools.cached_property
     def obs_size(self) -> int:
         return int(self.env.observation_size)
 
-    @property
+    @functools.cached_property
     def action_size(self) -> int:
         return int(self.env.action_size)
 

@@ -243,8 +243,6 @@ def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, 
 
 def _initial_state(trainer: Trainer, todo: list[SeedRun], registry: Registry, victim_policy):
     """Fresh or restored per-seed states, stacked; all seeds restart from a common iteration."""
-    key0 = jax.random.PRNGKey(0)
-    template = jax.eval_shape(trainer.init, key0)
     latest = {r.run_id: checkpoint.complete_checkpoints(registry.run_dir(r.run_id)) for r in todo}
     common = None
     if all(latest[r.run_id] for r in todo):
@@ -252,6 +250,7 @@ def _initial_state(trainer: Trainer, todo: list[SeedRun], registry: Registry, vi
         shared = set.intersection(*sets)
         common = max(shared) if shared else None
     if common is not None:
+        template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))  # tracing init costs seconds: only here
         states = [checkpoint.restore_state(registry.run_dir(r.run_id) / "checkpoints" / f"{common:08d}", template)
                   for r in todo]
         return _stack(states), common
