@@ -1,11 +1,13 @@
 """Attacks stay inside their budgets, zero budgets are exact identities, and grids are idempotent."""
 
+import signal
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asabench import evaluation, tasks
+from asabench import evaluation, interrupt, tasks
 from asabench.attacks import AttackError, get_attack
 from asabench.attacks.whitebox import WhiteBoxAdversary
 from asabench.envs import TaskEnv
@@ -118,6 +120,11 @@ def test_grid_is_idempotent_and_scales_change_dynamics(registry):
     cells = [evaluation.EvalCell(run_id, "none", episodes=3),
              evaluation.EvalCell(run_id, "none", mass_scale=2.0, episodes=3),
              evaluation.EvalCell(run_id, "random-hybrid", 0.1, 0.1, episodes=3)]
+    # A Ctrl-C that something swallowed stops the grid before its next batch, and stores nothing.
+    interrupt._requested = signal.SIGINT
+    with pytest.raises(KeyboardInterrupt):
+        evaluation.evaluate_cells(registry, cells, log=lambda *_: None)
+    assert registry.find_evaluations() == []
     ids = evaluation.evaluate_cells(registry, cells, log=lambda *_: None)
     assert len(set(ids)) == 3 and len(registry.find_evaluations()) == 3
     rows = {r["eval_id"]: r for r in registry.find_evaluations()}
