@@ -56,7 +56,7 @@ def test_top_level_help_has_examples_and_names_every_command():
      "--steps must be a positive number (got nan)"),
     (["train", "--seeds", "4-1"], "--seeds expects"),
     (["show", "no-such-run"], "no run 'no-such-run'"),
-    (["eval", "--run", "no-such-run"], "no run 'no-such-run'"),
+    (["eval", "--run", "no-such-run"], "no training run 'no-such-run'"),
     (["eval", "--run", "x", "--attack", "fgsm"], "unknown attack 'fgsm'"),
     (["eval", "--run", "x", "--attack", "mad", "--target", "obs"],
      "--target only goes with --attack random (got --attack mad --target obs)"),
@@ -101,6 +101,9 @@ def test_top_level_help_has_examples_and_names_every_command():
     (["eval", "--run", "x", "--attack", "none", "--attacker", "y"],
      "--attacker goes only with a learned attack (action, obs, naive-hybrid, hybrid), not 'none'"),
     (["eval", "--run", "x", "--attack", "co-trained", "--attacker", "y"], "--attacker goes only with a learned attack"),
+    # the valid names are the attackers, not the protagonists
+    (["eval", "--run", "x", "--attack", "hybrid", "--eta", "0.1", "--kappa", "0.1", "--attacker", "nope"],
+     "no attacker run 'nope' in registry"),
     (["cross-evaluate", "--attack", ""], "--attack names no attack; valid attacks: none, random-obs"),
 ])
 def test_bad_input_is_one_clear_line(args, expect, tmp_path):
