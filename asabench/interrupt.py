@@ -8,16 +8,39 @@ evaluation loops call `check()` at each iteration or batch, where nothing can dr
 """
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 
 _requested: int | None = None  # the signal number of a stop request not yet acted on
+_deferring = 0  # inside `deferred()`: record a first request, raise at its end
 
 
 def _handler(signum, frame):
     global _requested
+    first = _requested is None
     _requested = signum
+    if _deferring and first:
+        return  # a second request while deferring is the user insisting: it raises at once
     raise KeyboardInterrupt(f"signal {signum}")
+
+
+@contextlib.contextmanager
+def deferred():
+    """Hold a stop request until the block is done, then act on it.
+
+    For writes that must finish once begun: a checkpoint stopped half-way leaves orbax's writer
+    threads running into interpreter shutdown (a traceback at exit), and the registry without
+    the curve points of a checkpoint that is on disk.
+    """
+    global _deferring
+    _deferring += 1
+    try:
+        yield
+    finally:
+        _deferring -= 1
+    if not _deferring:
+        check()
 
 
 _previous_hook = sys.unraisablehook

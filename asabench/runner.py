@@ -378,13 +378,14 @@ def _evaluate(trainer, state, todo, registry, seeds, it, per_iter) -> float:
 
 def _checkpoint(cfg, trainer, state, todo, registry, iteration, pending):
     host = jax.device_get(state)
-    for i, r in enumerate(todo):
-        checkpoint.save(registry.run_dir(r.run_id), iteration, _seed_slice(host, i),
-                        description(cfg, trainer, r, iteration))
-        for kind, points in pending[r.run_id].items():
-            registry.add_curve(r.run_id, kind, points)
-        pending[r.run_id] = {}
-        registry.heartbeat(r.run_id, iteration * cfg.env_steps_per_iteration)
+    with interrupt.deferred():  # a stop waits for every seed's checkpoint and its registry rows
+        for i, r in enumerate(todo):
+            checkpoint.save(registry.run_dir(r.run_id), iteration, _seed_slice(host, i),
+                            description(cfg, trainer, r, iteration))
+            for kind, points in pending[r.run_id].items():
+                registry.add_curve(r.run_id, kind, points)
+            pending[r.run_id] = {}
+            registry.heartbeat(r.run_id, iteration * cfg.env_steps_per_iteration)
 
 
 def load_policy(registry: Registry, run_id: str):

@@ -67,3 +67,22 @@ def test_the_dropped_interrupt_prints_no_traceback_but_other_dropped_errors_stil
     interrupt.clear()
     interrupt._unraisable(dropped)  # no request on record: not ours to hide
     assert shown == [other, dropped]
+
+
+def test_a_request_during_a_deferred_write_waits_for_its_end_and_a_second_one_does_not():
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with interrupt.deferred():
+            interrupt._handler(signal.SIGTERM, None)  # recorded, not raised: the write goes on
+            done.append("written")
+    assert done == ["written"] and interrupt._requested is None
+    with pytest.raises(KeyboardInterrupt):
+        with interrupt.deferred():
+            interrupt._handler(signal.SIGINT, None)
+            interrupt._handler(signal.SIGINT, None)  # the user insists: at once
+            done.append("not reached")
+    assert done == ["written"]
+    interrupt.clear()
+    with interrupt.deferred():  # no request: nothing raised
+        done.append("quiet")
+    assert done == ["written", "quiet"]
