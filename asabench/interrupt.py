@@ -21,7 +21,7 @@ def _handler(signum, frame):
     first = _requested is None
     _requested = signum
     if _deferring and first:
-        return  # a second request while deferring is the user insisting: it raises at once
+        return  # the first request waits for the block; a second (the user insisting) raises now
     raise KeyboardInterrupt(f"signal {signum}")
 
 
