@@ -11,6 +11,14 @@ from asabench.registry import Registry
 from conftest import tiny_config
 
 
+@pytest.fixture(autouse=True)
+def _no_request_left_behind():
+    # The request is process-wide: one left set would stop the next file's training in this worker.
+    yield
+    interrupt.clear()
+    interrupt._deferring = 0
+
+
 def _swallowed(signum):
     """The handler runs and its KeyboardInterrupt is dropped, as JAX's _xla_gc_callback drops it."""
     try:
