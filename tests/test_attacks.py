@@ -122,8 +122,11 @@ def test_grid_is_idempotent_and_scales_change_dynamics(registry):
              evaluation.EvalCell(run_id, "random-hybrid", 0.1, 0.1, episodes=3)]
     # A Ctrl-C that something swallowed stops the grid before its next batch, and stores nothing.
     interrupt._requested = signal.SIGINT
-    with pytest.raises(KeyboardInterrupt):
-        evaluation.evaluate_cells(registry, cells, log=lambda *_: None)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            evaluation.evaluate_cells(registry, cells, log=lambda *_: None)
+    finally:
+        interrupt.clear()  # process-wide: a request left set would stop pytest itself later
     assert registry.find_evaluations() == []
     ids = evaluation.evaluate_cells(registry, cells, log=lambda *_: None)
     assert len(set(ids)) == 3 and len(registry.find_evaluations()) == 3
