@@ -36,21 +36,14 @@ RESULTS_HELP = "Results registry directory (default: $ASABENCH_RESULTS or ./resu
 
 
 def _known_errors():
+    from asabench.attacks import AttackError
     from asabench.checkpoint import CheckpointError
     from asabench.config import ConfigError
+    from asabench.dmc_backend import DMCError
     from asabench.registry import RegistryError
     from asabench.runner import RunStoppedError, TrainingDiverged
 
-    from asabench.dmc_backend import DMCError
-
-    errors = [ConfigError, RegistryError, CheckpointError, RunStoppedError, TrainingDiverged, DMCError]
-    try:
-        from asabench.attacks import AttackError
-
-        errors.append(AttackError)
-    except ImportError:
-        pass
-    return tuple(errors)
+    return (ConfigError, RegistryError, CheckpointError, RunStoppedError, TrainingDiverged, DMCError, AttackError)
 
 
 def command(fn):
@@ -77,7 +70,7 @@ def command(fn):
 
 
 def setup_jax():
-    """Persistent compilation cache (compiles dominate on CPU) and matmul precision defaults."""
+    """JAX's persistent compilation cache (compiles dominate on CPU); `$ASABENCH_JAX_CACHE=off` disables it."""
     import jax
 
     cache = os.environ.get("ASABENCH_JAX_CACHE", str(Path.home() / ".cache" / "asabench" / "jax"))
@@ -190,10 +183,10 @@ def attack(
 ):
     """Train a fresh attacker against frozen protagonist(s); only the adversary learns."""
     from asabench import config as config_mod
-    from asabench.attacks import check_budgets, get_attack
-    from asabench.attacks.learned import train_attackers
+    from asabench.attacks import check_budgets
+    from asabench.attacks.learned import learned_attack, train_attackers
 
-    check_budgets(get_attack(attack), eta, kappa)  # bad input first, before the registry is read
+    check_budgets(learned_attack(attack), eta, kappa)  # bad input first, before the registry is read
     check_positive("--steps", steps)
     overrides = config_mod.parse_overrides(set_)
     reg = registry_for(results, must_exist=True)
@@ -538,6 +531,10 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
         if pts:
             shown = "" if len(pts) <= 8 else f" (last 8 of {len(pts)} points)"
             console.print(f"[bold]{kind} curve[/bold]{shown}: " + ", ".join(f"{s:,}:{v:.1f}" for s, v in pts[-8:]))
+    diverged = reg.get_curve(run["run_id"], "diverged")
+    if diverged:
+        console.print(f"[bold]diverged[/bold]: {sum(v for _, v in diverged):,.0f} training episodes ended by a "
+                      f"diverged simulation, in {len(diverged)} iterations")
     from asabench.registry import CURVE_KINDS
 
     diagnostics = []

@@ -57,8 +57,12 @@ class TaskEnv:
         def body(carry, _):
             inner, reward, done = carry
             nxt = self.env.step(inner, action)
-            reward = reward + jnp.where(done, 0.0, nxt.reward)
-            return (nxt, reward, done | (nxt.done > 0)), None
+            # A simulation that diverged (a NaN state, which Playground's DM Control tasks mark done)
+            # ends its episode, and the step that diverged pays nothing: its reward is computed from
+            # the NaN state, and dm_control's PhysicsError likewise ends an episode unpaid.
+            diverged = ~jnp.all(jnp.isfinite(nxt.obs)) | ~jnp.isfinite(nxt.reward)
+            reward = reward + jnp.where(done | diverged, 0.0, nxt.reward)
+            return (nxt, reward, done | (nxt.done > 0) | diverged), None
 
         init = (state.inner, jnp.zeros((), jnp.float32), jnp.zeros((), bool))
         if self.action_repeat == 1:

@@ -31,7 +31,7 @@ def episode_returns(game: Game, prot, adv, key, num_episodes: int, deterministic
         else:
             action = game.protagonist.sample(prot.params, x, k_p)[0]
         nxt, reward, term, trunc = v_step(state, perturb_action(action, a_a, game.eta))
-        total = total + reward * alive
+        total = total + jnp.where(alive > 0, reward, 0.0)
         alive = alive * (1.0 - jnp.maximum(term, trunc))
         return (nxt, total, alive), None
 

@@ -91,7 +91,7 @@ PLAYER_METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "total_lo
 # attack/*: the mean |a_bar| of the adversary's state and action outputs (the fraction of kappa and
 # eta it used), every iteration of a run whose budget of that kind is above 0.
 ATTACK_METRICS = ("attack/obs_budget_used", "attack/action_budget_used")
-CURVE_KINDS = ("train", "eval") + tuple(f"{player}/{m}" for player in ("protagonist", "adversary")
+CURVE_KINDS = ("train", "eval", "diverged") + tuple(f"{player}/{m}" for player in ("protagonist", "adversary")
                                         for m in PLAYER_METRICS) + ATTACK_METRICS
 
 # The fields that make two evaluations "the same measurement".  make_eval_id,

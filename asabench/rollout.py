@@ -68,9 +68,13 @@ def unroll(game: Game, prot, adv, env_state: EnvState, first_state: EnvState, ke
         fields, env_action = game.act(prot, adv, obs, k)
         nxt, reward, term, trunc = v_step(state, env_action)
         done = jnp.maximum(term, trunc)
+        diverged = ~jnp.all(jnp.isfinite(nxt.obs), axis=-1)
+        # A diverged state's observation is NaN; it is only ever a terminal one (TaskEnv ends the
+        # episode), whose value GAE multiplies by zero, and NaN * 0 would still be NaN.
+        final_obs = jnp.where(diverged[:, None], 0.0, nxt.obs)
         fields.update(obs_a=obs, reward=reward, termination=term, done=done,
-                      final_obs=nxt.obs, ep_return=nxt.ep_return * done,
-                      finite=jnp.all(jnp.isfinite(nxt.obs), axis=-1))
+                      final_obs=final_obs, ep_return=nxt.ep_return * done,
+                      diverged=diverged.astype(jnp.float32))
         return select(done, first_state, nxt), fields
 
     keys = jax.random.split(key, length + 1)

@@ -280,7 +280,9 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
     if len(jax.devices()) > 1:
         log(sharding.describe(state))
     per_iter = cfg.env_steps_per_iteration
-    evals = eval_iterations(cfg)
+    # An attacker's protagonist is frozen: its clean return is the victim's, measured already.
+    evals = set() if cfg.frozen_protagonist else eval_iterations(cfg)
+    diverged = {r.run_id: 0 for r in todo}
     label = f"{cfg.env} {cfg.method}" + (f" eta={cfg.eta:g} kappa={cfg.kappa:g}" if cfg.eta or cfg.kappa else "")
     label += f" seeds {','.join(map(str, seeds))}"
     if start:
@@ -306,14 +308,16 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
             if not np.all(m["finite"]):
                 bad = [todo[i].run_id for i in np.flatnonzero(~np.asarray(m["finite"]))]
                 raise TrainingDiverged(
-                    f"non-finite loss, parameter or observation at iteration {it + 1} in {', '.join(bad)}; "
+                    f"non-finite loss or parameter at iteration {it + 1} in {', '.join(bad)}; "
                     "the last good checkpoint is kept")
             steps = (it + 1) * per_iter
             learned = _learned(trainer, it)
             for i, r in enumerate(todo):
-                ret = float(m["train_return"][i])
-                if np.isfinite(ret):
-                    pending[r.run_id].setdefault("train", []).append((steps, ret))
+                if m["episodes"][i] > 0:  # train_return carries the last value through iterations with none
+                    pending[r.run_id].setdefault("train", []).append((steps, float(m["train_return"][i])))
+                if m["diverged"][i] > 0:
+                    pending[r.run_id].setdefault("diverged", []).append((steps, float(m["diverged"][i])))
+                    diverged[r.run_id] += int(m["diverged"][i])
                 for kind in CURVE_KINDS:
                     if kind in m and kind.split("/")[0] in learned:
                         pending[r.run_id].setdefault(kind, []).append((steps, float(m[kind][i])))
@@ -344,6 +348,9 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
             registry.fail_run(r.run_id, PAUSED)
         log(f"paused {len(todo)} run(s) at iteration {paused_at}/{cfg.num_iterations}; continue with --resume")
         return
+    if any(diverged.values()):
+        log("training episodes ended by a diverged simulation (curve `diverged`): "
+            + ", ".join(f"{run} {n}" for run, n in diverged.items() if n))
     for r in todo:
         registry.complete_run(r.run_id, cfg.num_iterations * per_iter)
     rate = bar.rate(len(todo))

@@ -103,8 +103,7 @@ class Trainer:
         n = self.cfg.num_envs
         # One reset program looped twice, not two call sites: a reset can be long (CheetahRun's
         # settles for 200 physics steps) and XLA compiles each call site apart. Each env keeps the
-        # key it had and the batch stays n; the floats can differ from two separate resets in the
-        # last bits (the loop body compiles on its own), so same-seed runs of older versions do too.
+        # key it had and the batch stays n.
         keys = jnp.stack([jax.random.split(k_env, n), jax.random.split(k_pool, n)])
         both = jax.lax.map(jax.vmap(self.env.reset), keys)
         env_state = jax.tree.map(lambda x: x[0], both)
@@ -182,11 +181,11 @@ class Trainer:
         episodes = traj["done"].sum()
         mean_return = traj["ep_return"].sum() / jnp.maximum(episodes, 1.0)
         last_return = jnp.where(episodes > 0, mean_return, state.last_return)
-        finite = jnp.all(traj["finite"])
+        finite = jnp.array(True)
         for tree in (prot.params, adv.params, metrics):
             for leaf in jax.tree_util.tree_leaves(tree):
                 finite = finite & jnp.all(jnp.isfinite(leaf))
-        metrics.update(train_return=last_return, episodes=episodes, finite=finite,
+        metrics.update(train_return=last_return, episodes=episodes, finite=finite, diverged=traj["diverged"].sum(),
                        **{"attack/obs_budget_used": traj["obs_budget_used"].mean(),
                           "attack/action_budget_used": traj["action_budget_used"].mean()})
         new = TrainState(protagonist=prot, adversary=adv, env_state=env_state, reset_pool=state.reset_pool, key=key,

@@ -442,6 +442,9 @@ def test_attacker_trains_against_its_own_seeds_victim_and_leaves_it_frozen(tmp_p
     attackers = train_attackers(reg, victims, "hybrid", 0.1, 0.1, cfg.env_steps_per_iteration * 2,
                                 progress=False, log=lambda *_: None)
     assert [reg.get_run(a)["parent"] for a in attackers] == victims
+    # the victims' clean returns are theirs: an attacker evaluates nothing while it trains
+    assert all(reg.get_curve(v, "eval") for v in victims)
+    assert not any(reg.get_curve(a, "eval") for a in attackers)
 
     def final(run_id, run_cfg):
         tmpl = jax.eval_shape(trainer.make_train(run_cfg).init, jax.random.PRNGKey(0))

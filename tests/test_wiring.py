@@ -159,4 +159,87 @@ def test_task_env_and_unroll_hand_example():
     np.testing.assert_array_equal(traj["obs_p"], traj["obs_a"])
     np.testing.assert_allclose(traj["final_obs"][..., 1], np.tanh(traj["raw_p"][..., 0]), rtol=1e-6, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(boot), np.asarray(end.obs))
-    assert traj["finite"].all()
+    assert not traj["diverged"].any()
+
+
+# ------------------------------------------------- a simulation that diverges (a NaN state) ends
+class DivergingEnv(StubEnv):
+    """StubEnv whose state turns NaN at inner step `limit`, as a blown-up MJX simulation does: NaN
+    observation and reward, and done, as Playground's DM Control tasks mark a NaN state; a NaN state
+    stays NaN."""
+
+    def step(self, state, action):
+        t = state.t + 1.0
+        bad = (t >= state.limit) | jnp.isnan(state.obs[0])
+        nan = jnp.full((), jnp.nan, jnp.float32)
+        obs = jnp.where(bad, nan, jnp.stack([t, action[0]]))
+        return StubState(obs=obs, reward=jnp.where(bad, nan, t), done=bad.astype(jnp.float32), t=t, limit=state.limit)
+
+
+def _diverging_game(limits):
+    env = TaskEnv(DivergingEnv(), action_repeat=2, episode_length=6)
+    first = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), len(limits)))
+    first = first.replace(inner=first.inner.replace(limit=jnp.asarray(limits, jnp.float32)))
+    prot_net, adv_net = Protagonist(2, 1, (4,), (4,)), Adversary("naive", 2, 1, (4,), (4,))
+    player = lambda net, k: PlayerState(params=net.init(jax.random.PRNGKey(k)), opt_state=None,  # noqa: E731
+                                        stats=init_stats(2))
+    return Game(env, prot_net, adv_net, eta=0.0, kappa=0.0), first, player(prot_net, 1), player(adv_net, 2)
+
+
+def test_a_diverged_simulation_ends_its_episode_unpaid_and_leaves_everything_finite():
+    """A diverges at inner step 3 (mid-repeat of agent step 2), B never: A's agent step 2 is a
+    termination paying nothing (inner steps 3 and 4 are NaN), its episode return is 1+2, and its
+    final observation is finite, so that GAE's (1 - termination) * V(final) is 0 and not NaN."""
+    game, first, prot, adv = _diverging_game([3.0, 1e9])
+    _, traj, _ = unroll(game, prot, adv, first, first, jax.random.PRNGKey(3), 4)
+    traj = jax.tree.map(np.asarray, traj)
+    np.testing.assert_array_equal(traj["reward"], np.array([[3, 0, 3, 0], [3, 7, 11, 3]], np.float32).T)
+    np.testing.assert_array_equal(traj["termination"], np.array([[0, 1, 0, 1], [0, 0, 0, 0]], np.float32).T)
+    np.testing.assert_array_equal(traj["diverged"], np.array([[0, 1, 0, 1], [0, 0, 0, 0]], np.float32).T)
+    np.testing.assert_array_equal(traj["ep_return"], np.array([[0, 3, 0, 3], [0, 0, 21, 0]], np.float32).T)
+    for k, v in traj.items():
+        assert np.all(np.isfinite(v)), k
+    v = np.ones_like(traj["reward"])
+    adv_, tgt = ppo.compute_gae(jnp.asarray(traj["reward"]), v, v, traj["termination"], traj["done"], 0.9, 0.95)
+    assert np.all(np.isfinite(np.asarray(adv_))) and np.all(np.isfinite(np.asarray(tgt)))
+
+
+def test_evaluation_return_of_a_diverged_episode_is_what_it_earned_before():
+    """Evaluation runs no auto-reset, so a diverged episode keeps stepping its NaN state after it
+    ended; its return is the reward before the divergence (1+2 for A, 1+...+6 for B), not NaN."""
+    from asabench.evaluation import episode_returns
+
+    game, first, prot, adv = _diverging_game([3.0, 1e9])
+    # episode_returns resets by key; the stub's reset has no limit, so give each episode its own
+    game.env.env.reset = lambda key: first.inner.replace(  # noqa: E731
+        limit=jnp.where(key[-1] % 2 == 0, 3.0, 1e9).astype(jnp.float32), obs=jnp.zeros(2, jnp.float32),
+        reward=jnp.zeros((), jnp.float32), done=jnp.zeros((), jnp.float32), t=jnp.zeros((), jnp.float32))
+    keys = jax.random.split(jax.random.PRNGKey(1), 9)
+    limits = np.where(np.asarray(keys[1:])[:, -1] % 2 == 0, 3.0, 1e9)
+    got = np.asarray(episode_returns(game, prot, adv, jax.random.PRNGKey(1), 8))
+    np.testing.assert_array_equal(got, np.where(limits == 3.0, 3.0, 21.0))
+    assert 0 < (limits == 3.0).sum() < 8  # both kinds of episode are in the test
+
+
+def test_a_training_iteration_with_diverging_environments_carries_on_and_counts_them(monkeypatch):
+    """Brax and Playground treat a NaN state as a termination and train on; so does the trainer.
+    The iteration's parameters and losses stay finite, and `diverged` counts the episodes."""
+    from asabench import tasks
+
+    class Diverging5(DivergingEnv):  # diverges at inner step 5 of every episode
+        observation_size = 2
+
+        def reset(self, key):
+            return super().reset(key).replace(limit=jnp.full((), 5.0, jnp.float32))
+
+    monkeypatch.setattr(tasks, "load_env", lambda name, impl="jax": Diverging5())
+    cfg = tiny_config(method="asa", eta=0.05, kappa=0.05, action_repeat=1)
+    tr = trainer.make_train(cfg)
+    state = tr.init_seeds(trainer.seed_keys([0]))
+    for it in range(2):
+        state, m = tr.iterate(state, tr.phase(it))
+        m = jax.device_get(m)
+        assert bool(m["finite"][0]), m
+        assert int(m["diverged"][0]) == int(m["episodes"][0]) > 0
+    for leaf in jax.tree_util.tree_leaves(jax.device_get((state.protagonist.params, state.adversary.params))):
+        assert np.all(np.isfinite(leaf))
