@@ -92,7 +92,7 @@ def update(player: PlayerState, data: dict, key, *, optimizer, loss_fn: Callable
         return (params, opt_state), metrics
 
     def epoch(carry, k):
-        perm = jax.random.permutation(k, n)  # as before entropy_noise existed: the default is unchanged
+        perm = jax.random.permutation(k, n)  # the noise key is folded off k, so the shuffle is entropy_noise's either way
         noisy = data if not entropy_noise else {
             **data, "noise": jax.random.normal(jax.random.fold_in(k, 1), data["raw"].shape, data["raw"].dtype)}
         shuffled = jax.tree_util.tree_map(

@@ -627,3 +627,22 @@ def test_configs_csv_names_protagonists_by_method_and_attackers_by_attack():
     table = config_table(runs)
     assert list(table["method"]) == ["hybrid attacker", "action attacker", "ASA-PPO"]
     assert table.iloc[-1]["seeds"] == "0,1" and table.iloc[-1]["status"] == "completed 1, paused 1"
+
+
+def test_figure5_change_is_one_agents_own(tmp_path):
+    """Fig. 5 divides the cross-type return of Fig. 4's median seed by that same seed's return.
+    Here the same-type median is seed 1 (200); under the cross attack seed 1 scores 100, while
+    the cross cell's own median (seed 2, 200) would give a spurious 0%."""
+    from asabench.report.common import CellIndex
+    from asabench.report.series import cross_type_grid
+
+    reg = Registry(tmp_path)
+    same, cross = {0: 100.0, 1: 200.0, 2: 300.0}, {0: 300.0, 1: 100.0, 2: 200.0}
+    for seed in SEEDS:
+        rid = _train(reg, PEND, "nr", 0.05, 0.0, seed)
+        _eval(reg, rid, PEND, "nr", seed, "co-trained", 0.05, 0.0, value=(same[seed], 1.0))
+        _eval(reg, rid, PEND, "nr", seed, "obs", 0.0, 0.05, value=(cross[seed], 1.0))
+    cells = CellIndex.from_frames(reg.evaluations_frame(), reg.runs_frame())
+    src, rows, cols, vals = cross_type_grid(cells, PEND, "nr")
+    assert (src, rows, cols) == ("co-trained", [0.05], [0.05])
+    np.testing.assert_allclose(vals, [[-50.0]])

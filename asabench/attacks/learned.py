@@ -11,14 +11,21 @@ from __future__ import annotations
 
 from asabench import config as config_mod
 from asabench import runner
-from asabench.attacks import AttackError, check_budgets, get_attack
+from asabench.attacks import ATTACKS, LEARNED, AttackError, check_budgets, get_attack
+
+
+def learned_attack(attack: str):
+    """The attack kind of a name that `asabench attack` can train, or a one-line error."""
+    if attack not in LEARNED:
+        what = f"attack '{attack}' is not learned (`asabench eval` runs it)" if attack in ATTACKS \
+            else f"unknown attack '{attack}'"
+        raise AttackError(f"{what}; learned attacks: {', '.join(LEARNED)}")
+    return get_attack(attack)
 
 
 def attacker_config(victim_cfg, attack: str, eta: float, kappa: float, steps: int | None,
                     overrides: dict | None = None):
-    kind = get_attack(attack)
-    if kind.family != "learned":
-        raise AttackError(f"attack '{attack}' is not learned; learned attacks: action, obs, naive-hybrid, hybrid")
+    kind = learned_attack(attack)
     check_budgets(kind, eta, kappa)
     values = victim_cfg.to_dict()
     values.update(method=kind.method, eta=eta, kappa=kappa, frozen_protagonist=f"victims:{victim_cfg.hash()}")

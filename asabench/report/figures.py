@@ -236,10 +236,10 @@ def fig5_transfer(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
                          f"evaluation budget {esym}")
         fig.colorbar(im, ax=axes, label="change vs same type (%)", shrink=0.9)
         fig.suptitle(f"Cross-type attacks — {task}")
-        caption = (f"Figure 5, {task}: relative change (%) of the median-seed mean return under the other attack type "
+        caption = (f"Figure 5, {task}: relative change (%) of the mean return under the other attack type "
                    "(NR-PPO under a learned observation attacker, ATLA-PPO under a learned action attacker) with respect "
-                   "to Figure 4's value at the same training budget and the same numeric evaluation budget; "
-                   "negative (red) = worse. Hatched n/a: either value missing.")
+                   "to Figure 4's value at the same training budget and the same numeric evaluation budget, both of "
+                   "Figure 4's median seed; negative (red) = worse. Hatched n/a: either value missing.")
         return save(fig, path, "fig5", task, caption, stamp)
 
     return _per_task("fig5", out_dir, _tasks(cells.rows, tasks), draw, stamp)

@@ -84,7 +84,9 @@ def cross_type_grid(cells: CellIndex, task: str, method: str):
     """Fig. 5: % change under the other attack type vs Fig. 4's value at the same budgets.
 
     nr victims under 'obs' (eval kappa), atla victims under 'action' (eval eta); the reference is the
-    same-type attack at the same training budget and the same numeric evaluation budget.
+    same-type attack at the same training budget and the same numeric evaluation budget. The change
+    is one agent's: the seed that is the median of the reference cell, under both attacks (picking
+    each cell's median apart could divide one seed's return by another's).
     """
     src, rows, _, _ = same_type_grid(cells, task, method)
     attack = CROSS_TYPE[method][0]
@@ -92,10 +94,10 @@ def cross_type_grid(cells: CellIndex, task: str, method: str):
     vals = np.full((len(rows), len(cols)), np.nan)
     for i, r in enumerate(rows):
         for j, c in enumerate(cols):
-            got = cells.get(task, method, _pair(method, r), attack, _pair(method, c, cross=True))
             ref = cells.get(task, method, _pair(method, r), src, _pair(method, c))
-            if got and ref:
-                vals[i, j] = relative_change(got["mean"], ref["mean"])
+            got = cells.seed_means(task, method, _pair(method, r), attack, _pair(method, c, cross=True))
+            if ref and ref["seed"] in got:
+                vals[i, j] = relative_change(got[ref["seed"]], ref["mean"])
     return src, rows, cols, vals
 
 
