@@ -20,7 +20,7 @@ from asabench.trainer import ADVERSARY, PROTAGONIST, Trainer, make_train
 
 
 class TrainingDiverged(RuntimeError):
-    """NaN/inf in losses, parameters or observations; the message names the iteration."""
+    """NaN/inf in a seed's losses or parameters; the message names the seeds and the iteration."""
 
 
 class RunStoppedError(RuntimeError):
@@ -283,6 +283,7 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
     # An attacker's protagonist is frozen: its clean return is the victim's, measured already.
     evals = set() if cfg.frozen_protagonist else eval_iterations(cfg)
     diverged = {r.run_id: 0 for r in todo}
+    lost: dict[str, str] = {}  # run id -> why: seeds whose parameters went non-finite
     label = f"{cfg.env} {cfg.method}" + (f" eta={cfg.eta:g} kappa={cfg.kappa:g}" if cfg.eta or cfg.kappa else "")
     label += f" seeds {','.join(map(str, seeds))}"
     if start:
@@ -298,21 +299,30 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
             if it > start and ((deadline is not None and time.time() > deadline)
                                or (max_iterations is not None and it - start >= max_iterations)):
                 if (it % cfg.checkpoint_every) != 0:
-                    _checkpoint(cfg, trainer, state, todo, registry, it, pending)
+                    _checkpoint(cfg, trainer, state, todo, registry, it, pending, lost)
                 paused_at = it
                 break
             if it in evals:
-                last_eval = _evaluate(trainer, state, todo, registry, seeds, it, per_iter)
+                last_eval = _evaluate(trainer, state, todo, registry, seeds, it, per_iter, lost)
             state, metrics = trainer.iterate(state, trainer.phase(it))
             m = jax.device_get(metrics)
-            if not np.all(m["finite"]):
-                bad = [todo[i].run_id for i in np.flatnonzero(~np.asarray(m["finite"]))]
-                raise TrainingDiverged(
-                    f"non-finite loss or parameter at iteration {it + 1} in {', '.join(bad)}; "
-                    "the last good checkpoint is kept")
+            for i in np.flatnonzero(~np.asarray(m["finite"])):
+                # Seeds are independent programs in one vmap: the others train on. This one's state
+                # is NaN from here, so it is neither checkpointed nor recorded again.
+                r = todo[i]
+                if r.run_id not in lost:
+                    lost[r.run_id] = f"diverged: non-finite loss or parameter at iteration {it + 1}; " \
+                                     "the last good checkpoint is kept"
+                    registry.fail_run(r.run_id, lost[r.run_id])
+                    log(f"{r.run_id}: {lost[r.run_id]}")
+            if len(lost) == len(todo):
+                raise TrainingDiverged("every seed diverged: " + "; ".join(f"{run} {why}" for run, why in lost.items()))
+            live = np.array([r.run_id not in lost for r in todo])
             steps = (it + 1) * per_iter
             learned = _learned(trainer, it)
             for i, r in enumerate(todo):
+                if not live[i]:
+                    continue
                 if m["episodes"][i] > 0:  # train_return carries the last value through iterations with none
                     pending[r.run_id].setdefault("train", []).append((steps, float(m["train_return"][i])))
                 if m["diverged"][i] > 0:
@@ -326,42 +336,57 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
                         pending[r.run_id].setdefault(kind, []).append((steps, float(m[kind][i])))
             done = it + 1 == cfg.num_iterations
             if done and cfg.num_iterations in evals:  # before the bar's last update, which shows it
-                last_eval = _evaluate(trainer, state, todo, registry, seeds, it + 1, per_iter)
-            bar.update(steps, float(np.nanmean(m["train_return"])) if np.any(np.isfinite(m["train_return"])) else float("nan"),
-                       last_eval)
+                last_eval = _evaluate(trainer, state, todo, registry, seeds, it + 1, per_iter, lost)
+            train_return = _mean_finite(m["train_return"][live])
+            bar.update(steps, train_return, last_eval)
             if time.time() - beat > HEARTBEAT_EVERY_S:  # another host's claim reads a silent run as dead
                 for r in todo:
-                    registry.touch(r.run_id)
+                    if r.run_id not in lost:
+                        registry.touch(r.run_id)
                 beat = time.time()
             if done or (it + 1) % cfg.checkpoint_every == 0:
-                _checkpoint(cfg, trainer, state, todo, registry, it + 1, pending)
+                _checkpoint(cfg, trainer, state, todo, registry, it + 1, pending, lost)
                 if not progress:
                     rate = bar.rate(len(todo))
-                    log(f"  iteration {it + 1}/{cfg.num_iterations}: train return "
-                        f"{float(np.nanmean(m['train_return'])) if np.any(np.isfinite(m['train_return'])) else float('nan'):.1f}"
+                    log(f"  iteration {it + 1}/{cfg.num_iterations}: train return {train_return:.1f}"
                         + (f", eval {last_eval:.1f}" if last_eval is not None else "")
                         + (f", {rate:,.0f} steps/s" if rate else ""))
     finally:
         bar.close()
+    rate = bar.rate(len(todo))  # every seed was computed, the lost ones too
+    survivors = [r for r in todo if r.run_id not in lost]
     if paused_at is not None:
-        for r in todo:
+        for r in survivors:
             registry.fail_run(r.run_id, PAUSED)
-        log(f"paused {len(todo)} run(s) at iteration {paused_at}/{cfg.num_iterations}; continue with --resume")
+        log(f"paused {len(survivors)} run(s) at iteration {paused_at}/{cfg.num_iterations}; continue with --resume")
+        _raise_lost(lost)
         return
     if any(diverged.values()):
         log("training episodes ended by a diverged simulation (curve `diverged`): "
             + ", ".join(f"{run} {n}" for run, n in diverged.items() if n))
-    for r in todo:
+    for r in survivors:
         registry.complete_run(r.run_id, cfg.num_iterations * per_iter)
-    rate = bar.rate(len(todo))
     if cfg.frozen_protagonist:  # an attacker: the frozen victim's clean return says nothing of the attack
-        last = m["train_return"] if cfg.num_iterations > start else np.array([np.nan])
-        result = (f"; the victim's return under it {np.nanmean(last):.1f} in the last training episodes "
-                  "(mean over seeds; `asabench eval` measures it)" if np.any(np.isfinite(last)) else "")
+        last = _mean_finite(m["train_return"][live]) if cfg.num_iterations > start else float("nan")
+        result = (f"; the victim's return under it {last:.1f} in the last training episodes "
+                  "(mean over seeds; `asabench eval` measures it)" if np.isfinite(last) else "")
     else:
         result = f"; final clean eval return {last_eval:.1f} (mean over seeds)" if last_eval is not None else ""
-    log(f"completed {len(todo)} run(s): {', '.join(r.run_id for r in todo)}"
+    log(f"completed {len(survivors)} run(s): {', '.join(r.run_id for r in survivors)}"
         + (f"; {rate:,.0f} env steps/s over all seeds after the first iteration" if rate else "") + result)
+    _raise_lost(lost)
+
+
+def _mean_finite(values) -> float:
+    values = np.asarray(values, dtype=float)
+    return float(values[np.isfinite(values)].mean()) if np.any(np.isfinite(values)) else float("nan")
+
+
+def _raise_lost(lost: dict[str, str]):
+    """After the other seeds are stored: a non-zero exit that names the seeds that diverged."""
+    if lost:
+        raise TrainingDiverged(f"{len(lost)} seed(s) diverged, the others are stored: "
+                               + "; ".join(f"{run} {why}" for run, why in lost.items()))
 
 
 def _learned(trainer: Trainer, iteration: int) -> set[str]:
@@ -376,17 +401,23 @@ def _learned(trainer: Trainer, iteration: int) -> set[str]:
     return out
 
 
-def _evaluate(trainer, state, todo, registry, seeds, it, per_iter) -> float:
+def _evaluate(trainer, state, todo, registry, seeds, it, per_iter, lost) -> float:
+    """Every live seed's clean return, stored as its `eval` point; -> their mean."""
     returns = np.asarray(jax.device_get(trainer.evaluate(state, _eval_keys(seeds, it))))
+    means = []
     for i, r in enumerate(todo):
-        registry.add_curve(r.run_id, "eval", [(it * per_iter, float(returns[i].mean()))])
-    return float(returns.mean())
+        if r.run_id not in lost:
+            means.append(float(returns[i].mean()))
+            registry.add_curve(r.run_id, "eval", [(it * per_iter, means[-1])])
+    return float(np.mean(means))
 
 
-def _checkpoint(cfg, trainer, state, todo, registry, iteration, pending):
+def _checkpoint(cfg, trainer, state, todo, registry, iteration, pending, lost):
     host = jax.device_get(state)
     with interrupt.deferred():  # a stop waits for every seed's checkpoint and its registry rows
         for i, r in enumerate(todo):
+            if r.run_id in lost:  # its last good checkpoint stays the latest
+                continue
             checkpoint.save(registry.run_dir(r.run_id), iteration, _seed_slice(host, i),
                             description(cfg, trainer, r, iteration))
             for kind, points in pending[r.run_id].items():

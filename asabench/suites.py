@@ -358,6 +358,7 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
     # Cells another process holds are skipped, not waited for (waiting would idle this worker);
     # the summary says so, and a rerun after that process ends picks them up.
     busy = 0
+    diverged: list[str] = []  # cells with a seed that diverged: their other seeds are stored
 
     # Stage 1: protagonists.
     todo = [(t, m, e, k, cfg) for t, m, e, k, cfg in prot.cells if not _all_completed(registry, runner.run_ids(cfg, suite.seeds))]
@@ -375,6 +376,9 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
             except RunBusyError as err:  # another sweep on this registry holds it: take the next cell
                 log(f"  skipped, held by another process ({err})")
                 busy += 1
+            except runner.TrainingDiverged as err:
+                log(f"  {err}")
+                diverged.append(f"train {t} {m}")
 
     # Stage 2: attackers.
     jobs = attacker_jobs(suite, prot)
@@ -397,6 +401,9 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
             except RunBusyError as err:
                 log(f"  skipped, held by another process ({err})")
                 busy += 1
+            except runner.TrainingDiverged as err:
+                log(f"  {err}")
+                diverged.append(f"attack {kind} eta={eta:g} kappa={kappa:g}")
 
     # Stage 3: evaluations.
     cells, waiting = eval_cells(suite, prot, registry)
@@ -426,6 +433,8 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
         log(f"[bold]summary[/bold]: train {prot_done}/{len(prot.cells)}, attackers {att_done}/{len(jobs)}, "
             f"evaluations {ev_done}/{len(cells)} (+{waiting} waiting)"
             + (f"; {busy} cell(s) skipped while another process held them, rerun once it is done" if busy else "")
+            + (f"; a seed diverged in {len(diverged)} cell(s) ({', '.join(diverged)}): `asabench ls` names it"
+               if diverged else "")
             + ("; stopped at the time limit, rerun to carry on" if out_of_time() else ""))
     return summary
 

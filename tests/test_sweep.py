@@ -29,6 +29,24 @@ def test_sweep_skips_a_cell_another_process_holds(monkeypatch, tmp_path):
     assert "1 cell(s) skipped while another process held them" in str(lines[-1])  # and the summary says to rerun
 
 
+def test_sweep_goes_on_past_a_cell_whose_seed_diverged(monkeypatch, tmp_path):
+    suite = suites.load_suite(ROOT / "suites" / "smoke.toml")
+    cells = suites.protagonists(suite).cells
+    calls, lines = [], []
+
+    def fake_train(cfg, seeds, registry, **kw):
+        calls.append(cfg.hash())
+        if len(calls) == 1:
+            raise runner.TrainingDiverged("1 seed(s) diverged, the others are stored: x-s1 diverged: ...")
+
+    monkeypatch.setattr(runner, "train", fake_train)
+    suites.sweep(suite, Registry(tmp_path / "results"), only="train", progress=False, log=lines.append)
+    assert len(calls) == len(cells)
+    t, m = cells[0][:2]
+    assert sum("x-s1 diverged" in str(ln) for ln in lines) == 1
+    assert f"a seed diverged in 1 cell(s) (train {t} {m})" in str(lines[-1])
+
+
 PLAN = """
 [suite]
 name = "plan"

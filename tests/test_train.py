@@ -463,3 +463,42 @@ def test_attacker_trains_against_its_own_seeds_victim_and_leaves_it_frozen(tmp_p
             np.testing.assert_array_equal(x, y)
         assert int(got.iteration) == 2
         assert params_differ(got.adversary.params, fresh.adversary.params)
+
+
+def test_a_seed_that_diverges_fails_alone_and_resumes_from_its_last_good_checkpoint(tmp_path, monkeypatch):
+    """Seeds are independent inside one vmapped program: when seed 1's parameters turn NaN at
+    iteration 3, seed 0 trains on and completes; seed 1 fails, keeps its iteration-2 checkpoint
+    and no curve point after it, and the command ends non-zero naming it. `--resume` then
+    finishes seed 1 from that checkpoint."""
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path / "r")
+    cfg = tiny_config(method="ppo")
+    real = trainer.Trainer.iterate
+
+    def poisoned(self, state, phase):
+        state, metrics = real(self, state, phase)
+        if int(state.iteration[1]) == 3:  # the iteration just run was the third
+            nan = lambda x: x.at[1].set(jnp.nan) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
+            state = state.replace(protagonist=state.protagonist.replace(
+                params=jax.tree.map(nan, state.protagonist.params)))
+            metrics = {**metrics, "finite": metrics["finite"].at[1].set(False)}
+        return state, metrics
+
+    monkeypatch.setattr(trainer.Trainer, "iterate", poisoned)
+    ids = runner.run_ids(cfg, [0, 1])
+    with pytest.raises(runner.TrainingDiverged, match=rf"1 seed\(s\) diverged, the others are stored: {ids[1]} "
+                                                     r"diverged: non-finite loss or parameter at iteration 3"):
+        runner.train(cfg, [0, 1], reg, progress=False, log=lambda *_: None)
+    assert reg.get_run(ids[0])["status"] == "completed"
+    lost = reg.get_run(ids[1])
+    assert lost["status"] == "failed" and lost["message"].startswith("diverged")
+    assert int(checkpoint.latest(reg.run_dir(ids[1])).name) == 2
+    per_iter = cfg.env_steps_per_iteration
+    assert max(s for s, _ in reg.get_curve(ids[0], "protagonist/policy_loss")) == 4 * per_iter
+    assert max(s for s, _ in reg.get_curve(ids[1], "protagonist/policy_loss")) == 2 * per_iter
+
+    monkeypatch.setattr(trainer.Trainer, "iterate", real)
+    assert runner.train(cfg, [0, 1], reg, resume=True, progress=False, log=lambda *_: None) == ids
+    assert reg.get_run(ids[1])["status"] == "completed"
+    assert int(checkpoint.latest(reg.run_dir(ids[1])).name) == 4
