@@ -56,10 +56,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asabench.evaluation import (EvalCell, PolicyCache, _adversary_for, _identity_stats, _key_for, check_cell,
-                                 resolve_cell)
+from asabench.evaluation import (EvalCell, PolicyCache, _adversary_for, _key_for, check_cell, evaluation_action,
+                                 resolve_cell, whitebox_state)
 from asabench.networks import Protagonist
-from asabench.perturbation import perturb_action, perturb_observation
+from asabench.normalizer import init_stats
 from asabench.ppo import PlayerState
 from asabench.rollout import Game
 
@@ -414,28 +414,15 @@ def step_env(env, task: str, action, repeat: int):
 
 @functools.lru_cache(maxsize=64)
 def _action_program(protagonist: Protagonist, adversary, deterministic: bool):
-    """jit: (prot, adv, obs [N, d_s], step key, eta, kappa) -> env actions [N, d_a].
-
-    The body of `evaluation.episode_returns`'s scan step, minus the environment.
-    """
+    """jit: (prot, adv, obs [N, d_s], step key, eta, kappa) -> env actions [N, d_a], as MJX evaluation acts."""
     from asabench.attacks.whitebox import WhiteBoxAdversary
 
     whitebox = isinstance(adversary, WhiteBoxAdversary)
 
     def act(prot, adv, obs, k, eta, kappa):
         if whitebox:
-            adv = PlayerState(params={"victim": {"params": prot.params, "stats": prot.stats}, "kappa": kappa},
-                              opt_state=None, stats=_identity_stats(protagonist.obs_size))
-        game = Game(None, protagonist, adversary, eta, kappa)
-        k_a, k_p = jax.random.split(k)
-        a_s, a_a, _, _ = game.perturbation(adv, obs, k_a)
-        obs_p = perturb_observation(obs, a_s, game.kappa)
-        x = game.protagonist_input(prot, obs_p)
-        if deterministic:
-            action = protagonist.mode(prot.params, x)
-        else:
-            action = protagonist.sample(prot.params, x, k_p)[0]
-        return perturb_action(action, a_a, game.eta)
+            adv = whitebox_state(prot, kappa, protagonist.obs_size)
+        return evaluation_action(Game(None, protagonist, adversary, eta, kappa), prot, adv, obs, k, deterministic)
 
     return jax.jit(act)
 
@@ -519,7 +506,7 @@ def _prepare(registry, cell: EvalCell, policies: PolicyCache):
     protagonist = Protagonist(d_s, d_a, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
     adv_net, adv_state = _adversary_for(cell, cfg, policies, d_s, d_a, protagonist)
     if adv_state is None:  # white-box: built from the victim inside the program
-        adv_state = PlayerState({}, None, _identity_stats(d_s))
+        adv_state = PlayerState({}, None, init_stats(d_s))
     prot_state = PlayerState(policy["protagonist"]["params"], None, policy["protagonist"]["stats"])
     return cell, cfg, protagonist, adv_net, prot_state, adv_state
 

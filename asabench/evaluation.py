@@ -10,8 +10,30 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from asabench.normalizer import init_stats
 from asabench.perturbation import perturb_action, perturb_observation
+from asabench.ppo import PlayerState
 from asabench.rollout import Game
+
+
+def evaluation_action(game: Game, prot, adv, obs, key, deterministic: bool = True):
+    """The action that reaches the environment in an evaluation step: the adversary perturbs the
+    observation, the protagonist acts on it (its mean action if `deterministic`), the adversary
+    perturbs the action. Both backends step with it (dm_control's outside JAX)."""
+    k_a, k_p = jax.random.split(key)
+    a_s, a_a, _, _ = game.perturbation(adv, obs, k_a)
+    x = game.protagonist_input(prot, perturb_observation(obs, a_s, game.kappa))
+    if deterministic:
+        action = game.protagonist.mode(prot.params, x)
+    else:
+        action = game.protagonist.sample(prot.params, x, k_p)[0]
+    return perturb_action(action, a_a, game.eta)
+
+
+def whitebox_state(prot, kappa, obs_size: int):
+    """A white-box attacker's 'parameters': the victim it differentiates through, and its budget."""
+    return PlayerState(params={"victim": {"params": prot.params, "stats": prot.stats}, "kappa": kappa},
+                       opt_state=None, stats=init_stats(obs_size))
 
 
 def episode_returns(game: Game, prot, adv, key, num_episodes: int, deterministic: bool = True):
@@ -22,15 +44,7 @@ def episode_returns(game: Game, prot, adv, key, num_episodes: int, deterministic
 
     def step(carry, k):
         state, total, alive = carry
-        k_a, k_p = jax.random.split(k)
-        a_s, a_a, _, _ = game.perturbation(adv, state.obs, k_a)
-        obs_p = perturb_observation(state.obs, a_s, game.kappa)
-        x = game.protagonist_input(prot, obs_p)
-        if deterministic:
-            action = game.protagonist.mode(prot.params, x)
-        else:
-            action = game.protagonist.sample(prot.params, x, k_p)[0]
-        nxt, reward, term, trunc = v_step(state, perturb_action(action, a_a, game.eta))
+        nxt, reward, term, trunc = v_step(state, evaluation_action(game, prot, adv, state.obs, k, deterministic))
         total = total + jnp.where(alive > 0, reward, 0.0)
         alive = alive * (1.0 - jnp.maximum(term, trunc))
         return (nxt, total, alive), None
@@ -56,8 +70,6 @@ from asabench.attacks.whitebox import WhiteBoxAdversary  # noqa: E402
 from asabench.envs import TaskEnv  # noqa: E402
 from asabench.methods import get_method  # noqa: E402
 from asabench.networks import Adversary, Protagonist  # noqa: E402
-from asabench.normalizer import init_stats  # noqa: E402
-from asabench.ppo import PlayerState  # noqa: E402
 
 MASS_RANGE = (0.25, 2.0)
 
@@ -100,10 +112,6 @@ def scaled_model(env: TaskEnv, mass_scale, damping_scale):
         raw._mjx_model = base
 
 
-def _identity_stats(d):
-    return init_stats(d)
-
-
 @functools.lru_cache(maxsize=64)
 def _grid_program(task: str, impl: str, action_repeat: int, episode_length: int, protagonist: Protagonist,
                   adversary, num_episodes: int, deterministic: bool):
@@ -113,8 +121,7 @@ def _grid_program(task: str, impl: str, action_repeat: int, episode_length: int,
 
     def cell(prot, adv, eta, kappa, mass, damping, key):
         if whitebox:
-            adv = PlayerState(params={"victim": {"params": prot.params, "stats": prot.stats}, "kappa": kappa},
-                              opt_state=None, stats=_identity_stats(env.obs_size))
+            adv = whitebox_state(prot, kappa, env.obs_size)
         game = Game(env, protagonist, adversary, eta, kappa)
         with scaled_model(env, mass, damping):
             return episode_returns(game, prot, adv, key, num_episodes, deterministic)
@@ -174,7 +181,7 @@ def _adversary_for(cell: EvalCell, cfg, policies: PolicyCache, d_s: int, d_a: in
     """-> (adversary network, its PlayerState) for one cell."""
     kind = get_attack(cell.attack)
     check_budgets(kind, cell.eta, cell.kappa)
-    none_stats = _identity_stats(d_s)
+    none_stats = init_stats(d_s)
     if kind.family == "none":
         return Adversary("none", d_s, d_a), PlayerState({}, None, none_stats)
     if kind.family == "random":
@@ -251,7 +258,7 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
                cell.deterministic)
         prot_state = PlayerState(policy["protagonist"]["params"], None, policy["protagonist"]["stats"])
         if adv_state is None:  # white-box: filled inside the program from the victim
-            adv_state = PlayerState({}, None, _identity_stats(d_s))
+            adv_state = PlayerState({}, None, init_stats(d_s))
         groups.setdefault(key, []).append((cell, prot_state, adv_state, cfg))
     for key, members in groups.items():
         program = _grid_program(*key)
