@@ -272,6 +272,7 @@ def eval_cmd(
         console.print(f"{cell.run_id}  {kind.name} eta={cell.eta:g} kappa={cell.kappa:g}{dynamics}: "
                       f"[bold]{row['mean']:.1f} ± {row['std']:.1f}[/bold] over {len(row['returns'])} episodes ({backend})"
                       + (f", attacker {row['attacker']}" if row.get("attacker") else "")
+                      + (f", [yellow]{row['diverged']} diverged[/yellow] (returns cut short)" if row.get("diverged") else "")
                       + (" [dim](stored earlier; --force recomputes)[/dim]" if cell in stored else ""))
 
 

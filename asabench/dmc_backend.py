@@ -530,8 +530,8 @@ def evaluate_dmc(registry, cell: EvalCell, log=print, *, policies: PolicyCache |
         settings=settings, stats=stats)
     returns = [float(x) for x in returns]
     if store:
-        registry.put_evaluation({**cell.spec(), "returns": returns, "code_version": provenance.code_version(),
-                                 "device": "cpu:dm_control"})
+        registry.put_evaluation({**cell.spec(), "returns": returns, "diverged": stats["diverged"],
+                                 "code_version": provenance.code_version(), "device": "cpu:dm_control"})
     note = f", {stats['diverged']} diverged" if stats.get("diverged") else ""
     log(f"evaluated {cfg.env} / {cell.attack} on {cell.backend}: {cell.episodes} episodes in "
         f"{stats['total_s']:.1f}s (mean return {np.mean(returns):.1f}{note})")

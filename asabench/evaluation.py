@@ -36,22 +36,31 @@ def whitebox_state(prot, kappa, obs_size: int):
                        opt_state=None, stats=init_stats(obs_size))
 
 
-def episode_returns(game: Game, prot, adv, key, num_episodes: int, deterministic: bool = True):
-    """-> [num_episodes] returns. Traceable: callers jit and vmap it."""
+def episode_outcomes(game: Game, prot, adv, key, num_episodes: int, deterministic: bool = True):
+    """-> ([num_episodes] returns, [num_episodes] diverged flags). Traceable: callers jit and vmap it.
+
+    A diverged episode (its simulation turned NaN; TaskEnv ends it there, unpaid) keeps what it
+    earned before, which is a return the policy did not finish: its flag says so."""
     keys = jax.random.split(key, num_episodes + 1)
     state = jax.vmap(game.env.reset)(keys[1:])
     v_step = jax.vmap(game.env.step)
 
     def step(carry, k):
-        state, total, alive = carry
+        state, total, alive, diverged = carry
         nxt, reward, term, trunc = v_step(state, evaluation_action(game, prot, adv, state.obs, k, deterministic))
         total = total + jnp.where(alive > 0, reward, 0.0)
+        diverged = diverged | ((alive > 0) & ~jnp.all(jnp.isfinite(nxt.obs), axis=-1))
         alive = alive * (1.0 - jnp.maximum(term, trunc))
-        return (nxt, total, alive), None
+        return (nxt, total, alive, diverged), None
 
-    init = (state, jnp.zeros(num_episodes), jnp.ones(num_episodes))
-    (_, total, _), _ = jax.lax.scan(step, init, jax.random.split(keys[0], game.env.episode_steps))
-    return total
+    init = (state, jnp.zeros(num_episodes), jnp.ones(num_episodes), jnp.zeros(num_episodes, bool))
+    (_, total, _, diverged), _ = jax.lax.scan(step, init, jax.random.split(keys[0], game.env.episode_steps))
+    return total, diverged
+
+
+def episode_returns(game: Game, prot, adv, key, num_episodes: int, deterministic: bool = True):
+    """-> [num_episodes] returns (see `episode_outcomes`)."""
+    return episode_outcomes(game, prot, adv, key, num_episodes, deterministic)[0]
 
 
 # -- grids of evaluation cells ------------------------------------------------------------------
@@ -115,7 +124,7 @@ def scaled_model(env: TaskEnv, mass_scale, damping_scale):
 @functools.lru_cache(maxsize=64)
 def _grid_program(task: str, impl: str, action_repeat: int, episode_length: int, protagonist: Protagonist,
                   adversary, num_episodes: int, deterministic: bool):
-    """jit(vmap over cells) of episode_returns; cached so a grid compiles once per shape."""
+    """jit(vmap over cells) of episode_outcomes; cached so a grid compiles once per shape."""
     env = TaskEnv(tasks.load_env(task, impl), action_repeat, episode_length)
     whitebox = isinstance(adversary, WhiteBoxAdversary)
 
@@ -124,7 +133,7 @@ def _grid_program(task: str, impl: str, action_repeat: int, episode_length: int,
             adv = whitebox_state(prot, kappa, env.obs_size)
         game = Game(env, protagonist, adversary, eta, kappa)
         with scaled_model(env, mass, damping):
-            return episode_returns(game, prot, adv, key, num_episodes, deterministic)
+            return episode_outcomes(game, prot, adv, key, num_episodes, deterministic)
 
     return jax.jit(jax.vmap(cell))
 
@@ -268,17 +277,19 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
             size = min(chunk, len(members))
             padded = part + [part[-1]] * (size - len(part))  # one shape per group: no recompiles
             t0 = time.time()
-            returns = program(
+            returns, diverged = program(
                 _stack([m[1] for m in padded]), _stack([m[2] for m in padded]),
                 jnp.asarray([m[0].eta for m in padded], jnp.float32),
                 jnp.asarray([m[0].kappa for m in padded], jnp.float32),
                 jnp.asarray([m[0].mass_scale for m in padded], jnp.float32),
                 jnp.asarray([m[0].damping_scale for m in padded], jnp.float32),
                 jnp.stack([_key_for(m[0].run_id, m[0].episodes) for m in padded]))
-            returns = np.asarray(jax.device_get(returns))
-            for (cell, _, _, cfg), r in zip(part, returns):
+            returns, diverged = map(np.asarray, jax.device_get((returns, diverged)))
+            for (cell, _, _, cfg), r, d in zip(part, returns, diverged):
                 registry.put_evaluation({**cell.spec(), "returns": [float(x) for x in r],
-                                         "code_version": provenance.code_version(),
+                                         "diverged": int(d.sum()), "code_version": provenance.code_version(),
                                          "device": provenance.device_description()})
-            log(f"evaluated {len(part)} cell(s) of {key[0]} / {part[0][0].attack} in {time.time() - t0:.1f}s")
+            lost = int(diverged[:len(part)].sum())
+            note = f"; {lost} episode(s) diverged (their returns stop there)" if lost else ""
+            log(f"evaluated {len(part)} cell(s) of {key[0]} / {part[0][0].attack} in {time.time() - t0:.1f}s{note}")
     return ids

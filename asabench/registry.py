@@ -64,7 +64,8 @@ __all__ = [
 ]
 
 # 2: run_segments (which code version and device trained which part of a resumed run).
-SCHEMA_VERSION = 2
+# 3: evaluations.diverged (how many of a cell's episodes ended in a diverged simulation).
+SCHEMA_VERSION = 3
 DB_NAME = "registry.sqlite"
 REGISTRY_TABLES = ("runs", "curves", "evaluations", "run_segments")
 RUNS_DIR = "runs"
@@ -122,7 +123,7 @@ _EVAL_COLUMNS = (
     "eval_id", "run_id", "task", "method", "train_eta", "train_kappa", "seed",
     "attack", "eta", "kappa", "attacker", "mass_scale", "damping_scale", "episodes",
     "deterministic", "backend", "returns_json", "mean", "std", "created",
-    "code_version", "device",
+    "code_version", "device", "diverged",
 )
 _EVAL_FLOAT_COLUMNS = {"train_eta", "train_kappa", "eta", "kappa", "mass_scale", "damping_scale",
                        "mean", "std", "created"}
@@ -184,7 +185,8 @@ CREATE TABLE IF NOT EXISTS evaluations (
     std           REAL,
     created       REAL,
     code_version  TEXT,
-    device        TEXT
+    device        TEXT,
+    diverged      INTEGER
 );
 CREATE INDEX IF NOT EXISTS evaluations_by_run ON evaluations (run_id);
 CREATE TABLE IF NOT EXISTS run_segments (
@@ -499,6 +501,11 @@ class Registry:
                         conn.execute("INSERT INTO run_segments (run_id, from_step, code_version, device, host, started) "
                                      "SELECT run_id, 0, code_version, device, host, COALESCE(created, 0) FROM runs "
                                      "WHERE run_id NOT IN (SELECT run_id FROM run_segments)")
+                    columns = {r[1] for r in conn.execute("PRAGMA table_info(evaluations)")}
+                    if "diverged" not in columns:
+                        # Before schema 3 nobody counted diverged episodes: NULL says "not counted",
+                        # which is not the same as 0.
+                        conn.execute("ALTER TABLE evaluations ADD COLUMN diverged INTEGER")
                     conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             except BaseException:
                 conn.execute("ROLLBACK")
@@ -927,7 +934,8 @@ class Registry:
 
         ``row`` holds the identity fields (see :func:`eval_identity`), ``returns``
         (every per-episode return; or ``returns_json``), and optionally eval_id,
-        code_version, device, created.  task, method, train_eta, train_kappa and
+        code_version, device, created and diverged (how many episodes ended in a
+        diverged simulation; None: not counted).  task, method, train_eta, train_kappa and
         seed are copied from the protagonist run when not given (the run must then
         exist).  ``mean`` and ``std`` are always computed from the returns
         (population std, ddof=0) so a stored row is never inconsistent; passed
@@ -947,6 +955,13 @@ class Registry:
         else:
             mean = std = float("nan")
 
+        diverged = row.get("diverged")
+        if diverged is not None:
+            diverged = int(diverged)
+            if not 0 <= diverged <= len(returns):
+                raise RegistryError(f"evaluation {eval_id}: diverged={diverged} episodes, but it has "
+                                    f"{len(returns)} returns")
+
         record: dict[str, Any] = dict(ident)
         record.update(
             eval_id=eval_id,
@@ -957,6 +972,7 @@ class Registry:
             created=float(row.get("created") or time.time()),
             code_version=row.get("code_version"),
             device=row.get("device"),
+            diverged=diverged,
         )
         copied = ("task", "method", "train_eta", "train_kappa", "seed")
         for key in copied:

@@ -137,6 +137,7 @@ def test_grid_is_idempotent_and_scales_change_dynamics(registry):
     clean, heavy = registry.get_evaluation(ids[0]), registry.get_evaluation(ids[1])
     assert len(clean["returns"]) == 3
     assert clean["returns"] != heavy["returns"]  # a doubled mass changes the episode
+    assert [registry.get_evaluation(i)["diverged"] for i in ids] == [0, 0, 0]  # counted, and none diverged
     with pytest.raises(AttackError, match="attacker"):
         evaluation.evaluate_cells(registry, [evaluation.EvalCell(run_id, "hybrid", 0.1, 0.1)], log=lambda *_: None)
 

@@ -186,5 +186,6 @@ def test_evaluate_dmc_on_a_tiny_trained_policy(tiny_run):
     evaluate_cells(registry, [EvalCell(run_id, episodes=n)], log=lambda *_: None)
     [mjx] = registry.find_evaluations(run_id=run_id, backend="mjx", attack="none")
     np.testing.assert_allclose(pg, mjx["returns"], atol=1e-3 * cfg.episode_length)
+    assert mjx["diverged"] == 0 and row["diverged"] == 0  # both backends count their diverged episodes
     with pytest.raises(D.DMCError):
         D.evaluate_dmc(registry, replace(cell, backend="dm_control+warp"), log=lambda *_: None)

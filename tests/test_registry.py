@@ -234,6 +234,35 @@ def test_schema_1_registry_gains_segments_and_keeps_its_runs(tmp_path):
     conn.close()
 
 
+def test_schema_2_registry_gains_diverged_counts_as_not_counted(tmp_path):
+    r = Registry(tmp_path)
+    _claim(r, "run-a")
+    eid = r.put_evaluation({**_spec("run-a"), "returns": [1.0, 3.0]})
+    conn = sqlite3.connect(str(r.db_path))
+    with conn:  # what a registry written before schema 3 looks like
+        conn.execute("ALTER TABLE evaluations DROP COLUMN diverged")
+        conn.execute("PRAGMA user_version = 2")
+    conn.close()
+    r2 = Registry(tmp_path)
+    old = r2.get_evaluation(eid)
+    assert old["returns"] == [1.0, 3.0] and old["diverged"] is None  # not counted, which is not 0
+    new = r2.put_evaluation({**_spec("run-a", i=1), "returns": [1.0, 2.0, 3.0], "diverged": 2})
+    assert r2.get_evaluation(new)["diverged"] == 2
+    assert list(r2.evaluations_frame().sort_values("created")["diverged"].fillna(-1)) == [-1, 2]
+    conn = sqlite3.connect(str(r2.db_path))
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == reg.SCHEMA_VERSION
+    conn.close()
+
+
+def test_put_evaluation_refuses_more_diverged_episodes_than_returns(tmp_path):
+    r = Registry(tmp_path)
+    _claim(r, "run-a")
+    for bad in (3, -1):
+        with pytest.raises(RegistryError, match="diverged"):
+            r.put_evaluation({**_spec("run-a"), "returns": [1.0, 2.0], "diverged": bad})
+    assert r.find_evaluations(run_id="run-a") == []  # nothing half-written
+
+
 def test_claim_config_mismatch(tmp_path):
     r = Registry(tmp_path)
     _claim(r, "x-run")

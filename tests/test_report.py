@@ -596,6 +596,30 @@ def test_a_cell_pooling_runs_of_two_configs_is_a_warning(tmp_path):
     assert json.loads((tmp_path / "r" / "manifest.json").read_text())["provenance"]["cells_with_mixed_configs"] == 1
 
 
+def test_evaluations_with_diverged_episodes_are_a_warning(tmp_path):
+    # A diverged episode's return stops at the divergence: a cell holding some understates the
+    # policy, so the report names those rows first and lists them all in diverged.csv.
+    from asabench.report import build_report
+
+    reg = Registry(tmp_path)
+    for seed in SEEDS:
+        rid = _train(reg, PEND, "ppo", 0.0, 0.0, seed)
+        _eval(reg, rid, PEND, "ppo", seed, "none")
+        m, s = mean_std(PEND, "ppo", seed, "none", mass=2.0)
+        reg.put_evaluation(dict(run_id=rid, attack="none", mass_scale=2.0, episodes=20, deterministic=True,
+                                backend="mjx", returns=returns(m, s), diverged=seed, device="cpu:test"))
+    manifest = build_report(tmp_path, tmp_path / "r")
+    assert len(manifest["warnings"]) == 1
+    warning = manifest["warnings"][0]
+    assert warning.startswith("Warning: 3 evaluation episode(s) in 2 row(s) ended in a diverged simulation")
+    assert f"{PEND} PPO under none (0, 0) mass 2 damping 1: 1 of 20" in warning
+    assert warning in (tmp_path / "r" / "index.md").read_text()
+    listed = pd.read_csv(tmp_path / "r" / "diverged.csv")
+    assert sorted(listed["diverged"]) == [1, 2] and set(listed["mass_scale"]) == {2.0}
+    prov = json.loads((tmp_path / "r" / "manifest.json").read_text())["provenance"]
+    assert prov["diverged_episodes"] == 3
+
+
 def test_the_synthetic_report_has_no_warning(built):
     _, _, manifest = built  # every cell's seeds share one config there
     assert manifest["warnings"] == [] and "Warning:" not in Path(manifest["index_md"]).read_text()

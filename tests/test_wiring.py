@@ -218,6 +218,12 @@ def test_evaluation_return_of_a_diverged_episode_is_what_it_earned_before():
     limits = np.where(np.asarray(keys[1:])[:, -1] % 2 == 0, 3.0, 1e9)
     got = np.asarray(episode_returns(game, prot, adv, jax.random.PRNGKey(1), 8))
     np.testing.assert_array_equal(got, np.where(limits == 3.0, 3.0, 21.0))
+    # and each episode that diverged is flagged, so the stored cell can say its returns stop short
+    from asabench.evaluation import episode_outcomes
+
+    returns, diverged = map(np.asarray, episode_outcomes(game, prot, adv, jax.random.PRNGKey(1), 8))
+    np.testing.assert_array_equal(returns, got)
+    np.testing.assert_array_equal(diverged, limits == 3.0)
     assert 0 < (limits == 3.0).sum() < 8  # both kinds of episode are in the test
 
 

@@ -64,7 +64,7 @@ class WhiteBoxAdversary:
         delta, _ = jax.lax.scan(step, delta, None, length=self.steps)
         return jax.lax.stop_gradient(delta)
 
-    def sample(self, params, obs, key, kappa=None):
+    def sample(self, params, obs, key):
         k_s, k_a = jax.random.split(key)
         a_s = self.attack(params["victim"], obs, k_s, params["kappa"])
         batch = obs.shape[:-1]

@@ -16,8 +16,8 @@ from asabench.report import tables as tab
 from asabench.report.common import (MISSING, PAPER_TASKS, CellIndex, budget_for, inferred_table_budget,
                                     order_tasks, resolve_table_budget)
 from asabench.report.render import Doc
-from asabench.report.sources import (add_provenance, config_table, figure_stamp, mixed_configs, mixed_configs_warning,
-                                     provenance, suite_label)
+from asabench.report.sources import (add_provenance, config_table, diverged_evaluations, diverged_warning, figure_stamp,
+                                     mixed_configs, mixed_configs_warning, provenance, suite_label)
 from asabench.report.style import relpath
 
 PROTOCOL_TEXT = (
@@ -141,6 +141,8 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     cells.summary_frame().to_csv(cells_csv, index=False)
     config_csv = out / "configs.csv"
     config_table(runs).to_csv(config_csv, index=False)
+    diverged_csv = out / "diverged.csv"
+    diverged_evaluations(evals).to_csv(diverged_csv, index=False)
 
     # statistics
     iqms = agg.iqm_frame(cells, tasks, tbud)
@@ -173,14 +175,14 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
                 f"{figs.NEEDS.get(f.figure, 'see its caption')}" for f in empty]
     diag_files = figs.diagnostics_figures(curves, out, ftasks, runs, stamp)  # beyond the paper: never "missing"
 
-    warnings = _warnings(runs)
+    warnings = _warnings(runs, evals)
     doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois,
                  stability_table, missing, runs, evals, segments, suite_description, stamp, warnings, inferred)
     index_md, index_html = out / "index.md", out / "index.html"
     index_md.write_text(doc.to_markdown(), encoding="utf-8")
     index_html.write_text(doc.to_html(), encoding="utf-8")
 
-    all_tables = table_files + stat_files + [cells_csv, config_csv]
+    all_tables = table_files + stat_files + [cells_csv, config_csv, diverged_csv]
     manifest = {"figures": [str(f.path) for f in fig_files + diag_files], "tables": [str(p) for p in all_tables],
                 "index": str(index_html), "index_md": str(index_md), "missing": missing,
                 "empty_figures": [str(f.path) for f in empty], "warnings": warnings}
@@ -192,9 +194,10 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     return manifest
 
 
-def _warnings(runs) -> list[str]:
+def _warnings(runs, evals) -> list[str]:
     """What a reader must know before trusting any number of the report (also printed by the CLI)."""
-    return [w for w in (mixed_configs_warning(mixed_configs(runs)),) if w]
+    return [w for w in (mixed_configs_warning(mixed_configs(runs)), diverged_warning(diverged_evaluations(evals)))
+            if w]
 
 
 def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, stability_table, missing,

@@ -134,6 +134,29 @@ def mixed_configs_warning(mixed: pd.DataFrame) -> str | None:
             "lists every config hash.")
 
 
+def diverged_evaluations(evals: pd.DataFrame) -> pd.DataFrame:
+    """Evaluation rows with episodes whose simulation diverged (their returns stop there)."""
+    cols = ["task", "method", "run_id", "attack", "eta", "kappa", "mass_scale", "damping_scale", "diverged", "episodes"]
+    if evals.empty or "diverged" not in evals.columns:
+        return pd.DataFrame(columns=cols)
+    d = pd.to_numeric(evals["diverged"], errors="coerce").fillna(0)
+    return evals.loc[d > 0, cols].reset_index(drop=True)
+
+
+def diverged_warning(diverged: pd.DataFrame) -> str | None:
+    """One paragraph for the top of the index, or None when no stored episode diverged."""
+    if diverged.empty:
+        return None
+    named = "; ".join(f"{r.task} {label(r.method)} under {r.attack} ({r.eta:g}, {r.kappa:g})"
+                      + ("" if (r.mass_scale, r.damping_scale) == (1, 1) else f" mass {r.mass_scale:g} damping {r.damping_scale:g}")
+                      + f": {int(r.diverged)} of {int(r.episodes)}" for r in diverged.head(4).itertuples())
+    more = f"; and {len(diverged) - 4} more" if len(diverged) > 4 else ""
+    return (f"Warning: {int(diverged['diverged'].sum())} evaluation episode(s) in {len(diverged)} row(s) ended in a "
+            f"diverged simulation ({named}{more}). Their returns count only the steps before the divergence, "
+            "so those cells understate what the policy would have earned in a stable simulator; "
+            "diverged.csv lists every such row.")
+
+
 def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, notes: dict,
                registry_path: Path | str, segments: pd.DataFrame | None = None) -> dict:
     """Plain facts for manifest.json."""
@@ -148,6 +171,8 @@ def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, no
         "attack_runs": int((runs["kind"] == "attack").sum()) if not runs.empty else 0,
         "curve_points": int(len(curves)),
         "evaluations": int(len(evals)),
+        "diverged_episodes": int(pd.to_numeric(evals["diverged"], errors="coerce").fillna(0).sum())
+        if "diverged" in evals.columns else 0,
         "evaluations_left_out": {k: int(v) for k, v in notes.items() if k != "evaluations"},
         "code_versions": sorted({str(v) for df in (trained, evals) if not df.empty
                                  for v in df["code_version"].dropna() if v != "(none)"}),
