@@ -430,13 +430,14 @@ def ls(
     wide = width >= 150
     if evals:
         rows = reg.find_evaluations(task=task, method=method)
-        cols = ("run", "attack", "eta", "kappa", "mass", "damping", "episodes", "mean ± std", "backend", "attacker") if wide else \
+        cols = ("run", "attack", "eta", "kappa", "mass", "damping", "episodes", "diverged", "mean ± std", "backend",
+                "attacker") if wide else \
             ("run", "attack", "eta/kappa", "mass/damping", "mean ± std")
         title = f"evaluations in {reg.root} ({len(rows)})"
         cells = [{"run": r["run_id"], "attack": r["attack"], "eta": f"{r['eta']:g}", "kappa": f"{r['kappa']:g}",
                   "eta/kappa": f"{r['eta']:g}/{r['kappa']:g}", "mass": f"{r['mass_scale']:g}",
                   "damping": f"{r['damping_scale']:g}", "mass/damping": f"{r['mass_scale']:g}/{r['damping_scale']:g}",
-                  "episodes": str(r["episodes"]),
+                  "episodes": str(r["episodes"]), "diverged": "-" if r.get("diverged") is None else str(r["diverged"]),
                   "mean ± std": f"{r['mean']:.1f} ± {r['std']:.1f}", "backend": r["backend"],
                   "attacker": r.get("attacker") or ""} for r in rows[-limit:]]
     else:
@@ -549,7 +550,8 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
     for e in evs:
         console.print(f"eval {e['attack']} eta={e['eta']:g} kappa={e['kappa']:g} mass={e['mass_scale']:g} "
                       f"damping={e['damping_scale']:g}: {e['mean']:.1f} ± {e['std']:.1f} ({e['episodes']} episodes)"
-                      + (f", attacker {e['attacker']}" if e.get("attacker") else ""))
+                      + (f", attacker {e['attacker']}" if e.get("attacker") else "")
+                      + (f", [yellow]{e['diverged']} diverged[/yellow]" if e.get("diverged") else ""))
 
 
 @app.command("config", epilog="""[bold]Examples[/bold]

@@ -270,6 +270,25 @@ def test_only_completed_runs_are_evaluated(tmp_path):
     assert reg.find_evaluations() == []
 
 
+def test_ls_evals_shows_how_many_episodes_diverged(tmp_path):
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path)
+    reg.claim_run("t-ppo-aaaa-s0", kind="train", task="PendulumSwingup", method="ppo", eta=0.0, kappa=0.0, seed=0,
+                  config={}, code_version=None, packages=None, device=None, num_timesteps=100)
+    spec = dict(run_id="t-ppo-aaaa-s0", attack="none", episodes=3, deterministic=True, backend="mjx")
+    reg.put_evaluation({**spec, "returns": [1.0, 2.0, 3.0], "diverged": 2})
+    reg.put_evaluation({**spec, "mass_scale": 2.0, "returns": [4.0, 5.0, 6.0]})  # stored uncounted
+    result = runner.invoke(app, ["ls", "--evals", "--results", str(tmp_path)], env={"COLUMNS": "250"})
+    assert result.exit_code == 0, result.output
+    header = next(line for line in result.output.splitlines() if "diverged" in line)
+    col = header.index("diverged")
+    shown = [line[col:col + 8].strip() for line in result.output.splitlines() if line.startswith("t-ppo-aaaa-s0")]
+    assert shown == ["2", "-"], result.output
+    shown = runner.invoke(app, ["show", "t-ppo-aaaa-s0", "--results", str(tmp_path)], env={"COLUMNS": "250"})
+    assert shown.exit_code == 0 and "(3 episodes), 2 diverged" in shown.output, shown.output
+
+
 @pytest.mark.parametrize("body,expect", [
     ("[train]\nnum_envs = 4\n[trian]\nnum_envs = 8\n", "has 'trian' outside its [train] section"),
     ("num_envz = 3\n[train]\nnum_envs = 4\n", "has 'num_envz' outside its [train] section"),
