@@ -617,7 +617,8 @@ def test_evaluations_with_diverged_episodes_are_a_warning(tmp_path):
     listed = pd.read_csv(tmp_path / "r" / "diverged.csv")
     assert sorted(listed["diverged"]) == [1, 2] and set(listed["mass_scale"]) == {2.0}
     prov = json.loads((tmp_path / "r" / "manifest.json").read_text())["provenance"]
-    assert prov["diverged_episodes"] == 3
+    assert prov["diverged_episodes"] == 3 and prov["evaluations_divergence_not_counted"] == 3  # the clean rows
+    assert "3 evaluation rows were stored before asabench counted them" in (tmp_path / "r" / "index.md").read_text()
 
 
 def test_the_synthetic_report_has_no_warning(built):

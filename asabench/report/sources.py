@@ -157,6 +157,14 @@ def diverged_warning(diverged: pd.DataFrame) -> str | None:
             "diverged.csv lists every such row.")
 
 
+def _divergence_counts(evals: pd.DataFrame) -> dict:
+    """Diverged episodes over the rows that counted them, and how many rows (stored before schema
+    3) did not: 0 diverged of uncounted rows is not a clean bill."""
+    d = pd.to_numeric(evals["diverged"], errors="coerce") if "diverged" in evals.columns else pd.Series(dtype=float)
+    d = d.reindex(evals.index)
+    return {"diverged_episodes": int(d.fillna(0).sum()), "evaluations_divergence_not_counted": int(d.isna().sum())}
+
+
 def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, notes: dict,
                registry_path: Path | str, segments: pd.DataFrame | None = None) -> dict:
     """Plain facts for manifest.json."""
@@ -171,8 +179,7 @@ def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, no
         "attack_runs": int((runs["kind"] == "attack").sum()) if not runs.empty else 0,
         "curve_points": int(len(curves)),
         "evaluations": int(len(evals)),
-        "diverged_episodes": int(pd.to_numeric(evals["diverged"], errors="coerce").fillna(0).sum())
-        if "diverged" in evals.columns else 0,
+        **_divergence_counts(evals),
         "evaluations_left_out": {k: int(v) for k, v in notes.items() if k != "evaluations"},
         "code_versions": sorted({str(v) for df in (trained, evals) if not df.empty
                                  for v in df["code_version"].dropna() if v != "(none)"}),
@@ -226,6 +233,10 @@ def add_provenance(doc: Doc, prov: dict, runs: pd.DataFrame, evals: pd.DataFrame
         f"{left.get('before_last_training', 0)} made before their run or attacker trained further, "
         f"{left.get('no_returns', 0)} without returns, {left.get('duplicates', 0)} superseded by another row "
         "of the same cell and seed (selection rule above).",
+        f"Diverged simulations: {prov['diverged_episodes']} evaluation episode(s)"
+        + (f"; {prov['evaluations_divergence_not_counted']} evaluation rows were stored before asabench counted "
+           "them (registry schema 3), so for those rows it is not known."
+           if prov["evaluations_divergence_not_counted"] else "."),
         f"{prov['config_hashes']} distinct config hashes"
         + (f" (all listed in [{config_csv}]({config_csv}))." if config_csv else "."),
     ])
