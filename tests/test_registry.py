@@ -215,43 +215,43 @@ def test_segments_record_who_trained_which_steps(tmp_path):
     assert [(s["from_step"], s["code_version"]) for s in r.segments(rid)] == [(0, "new3")]
 
 
+def _reopen_as_schema(r: Registry, version: int, *statements: str) -> Registry:
+    """Turn r's file into what a registry of an older schema looks like, then open it again
+    (which migrates it) and check that it is at today's schema."""
+    conn = sqlite3.connect(str(r.db_path))
+    with conn:
+        for statement in statements:
+            conn.execute(statement)
+        conn.execute(f"PRAGMA user_version = {version}")
+    conn.close()
+    r2 = Registry(r.root)
+    conn = sqlite3.connect(str(r2.db_path))
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == reg.SCHEMA_VERSION
+    conn.close()
+    return r2
+
+
 def test_schema_1_registry_gains_segments_and_keeps_its_runs(tmp_path):
     r = Registry(tmp_path)
     rid = make_run_id("train", CFG, 0)
     _claim(r, rid)
     r.complete_run(rid, 1000)
-    conn = sqlite3.connect(str(r.db_path))
-    with conn:  # what a registry written before schema 2 looks like
-        conn.execute("DROP TABLE run_segments")
-        conn.execute("PRAGMA user_version = 1")
-    conn.close()
-    r2 = Registry(tmp_path)
+    r2 = _reopen_as_schema(r, 1, "DROP TABLE run_segments")
     assert r2.get_run(rid)["status"] == "completed"
     # what the old runs row knew becomes the run's first stretch, so a later resume shows as a second
     assert [(s["from_step"], s["code_version"], s["device"]) for s in r2.segments(rid)] == [(0, "abc123", "cpu")]
-    conn = sqlite3.connect(str(r2.db_path))
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == reg.SCHEMA_VERSION
-    conn.close()
 
 
 def test_schema_2_registry_gains_diverged_counts_as_not_counted(tmp_path):
     r = Registry(tmp_path)
     _claim(r, "run-a")
     eid = r.put_evaluation({**_spec("run-a"), "returns": [1.0, 3.0]})
-    conn = sqlite3.connect(str(r.db_path))
-    with conn:  # what a registry written before schema 3 looks like
-        conn.execute("ALTER TABLE evaluations DROP COLUMN diverged")
-        conn.execute("PRAGMA user_version = 2")
-    conn.close()
-    r2 = Registry(tmp_path)
+    r2 = _reopen_as_schema(r, 2, "ALTER TABLE evaluations DROP COLUMN diverged")
     old = r2.get_evaluation(eid)
     assert old["returns"] == [1.0, 3.0] and old["diverged"] is None  # not counted, which is not 0
     new = r2.put_evaluation({**_spec("run-a", i=1), "returns": [1.0, 2.0, 3.0], "diverged": 2})
     assert r2.get_evaluation(new)["diverged"] == 2
     assert list(r2.evaluations_frame().sort_values("created")["diverged"].fillna(-1)) == [-1, 2]
-    conn = sqlite3.connect(str(r2.db_path))
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == reg.SCHEMA_VERSION
-    conn.close()
 
 
 def test_put_evaluation_refuses_more_diverged_episodes_than_returns(tmp_path):
