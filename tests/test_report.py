@@ -608,6 +608,9 @@ def test_evaluations_with_diverged_episodes_are_a_warning(tmp_path):
         m, s = mean_std(PEND, "ppo", seed, "none", mass=2.0)
         reg.put_evaluation(dict(run_id=rid, attack="none", mass_scale=2.0, episodes=20, deterministic=True,
                                 backend="mjx", returns=returns(m, s), diverged=seed, device="cpu:test"))
+        # a stochastic row of the same cell is superseded by the deterministic one: in no number
+        reg.put_evaluation(dict(run_id=rid, attack="none", mass_scale=2.0, episodes=20, deterministic=False,
+                                backend="mjx", returns=returns(m, s), diverged=20, device="cpu:test"))
     manifest = build_report(tmp_path, tmp_path / "r")
     assert len(manifest["warnings"]) == 1
     warning = manifest["warnings"][0]
@@ -618,7 +621,7 @@ def test_evaluations_with_diverged_episodes_are_a_warning(tmp_path):
     assert sorted(listed["diverged"]) == [1, 2] and set(listed["mass_scale"]) == {2.0}
     prov = json.loads((tmp_path / "r" / "manifest.json").read_text())["provenance"]
     assert prov["diverged_episodes"] == 3 and prov["evaluations_divergence_not_counted"] == 3  # the clean rows
-    assert "3 evaluation rows were stored before asabench counted them" in (tmp_path / "r" / "index.md").read_text()
+    assert "3 of those rows were stored before asabench counted them" in (tmp_path / "r" / "index.md").read_text()
 
 
 def test_the_synthetic_report_has_no_warning(built):

@@ -142,7 +142,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     config_csv = out / "configs.csv"
     config_table(runs).to_csv(config_csv, index=False)
     diverged_csv = out / "diverged.csv"
-    diverged_evaluations(evals).to_csv(diverged_csv, index=False)
+    diverged_evaluations(cells.rows).to_csv(diverged_csv, index=False)
 
     # statistics
     iqms = agg.iqm_frame(cells, tasks, tbud)
@@ -162,7 +162,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
         stat_files.append(out / name)
 
     # figures
-    prov = provenance(runs, curves, evals, cells.notes, registry_label or reg.db_path, segments)
+    prov = provenance(runs, curves, evals, cells.notes, registry_label or reg.db_path, segments, read=cells.rows)
     stamp = figure_stamp(prov, suite_name)
     ftasks = tasks or None
     fig_files = (figs.fig3_learning_curves(curves, out, ftasks, runs, stamp)
@@ -175,7 +175,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
                 f"{figs.NEEDS.get(f.figure, 'see its caption')}" for f in empty]
     diag_files = figs.diagnostics_figures(curves, out, ftasks, runs, stamp)  # beyond the paper: never "missing"
 
-    warnings = _warnings(runs, evals)
+    warnings = _warnings(runs, cells.rows)
     doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois,
                  stability_table, missing, runs, evals, segments, suite_description, stamp, warnings, inferred)
     index_md, index_html = out / "index.md", out / "index.html"
@@ -194,9 +194,10 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     return manifest
 
 
-def _warnings(runs, evals) -> list[str]:
-    """What a reader must know before trusting any number of the report (also printed by the CLI)."""
-    return [w for w in (mixed_configs_warning(mixed_configs(runs)), diverged_warning(diverged_evaluations(evals)))
+def _warnings(runs, read) -> list[str]:
+    """What a reader must know before trusting any number of the report (also printed by the CLI);
+    `read`: the evaluation rows the report's cells are made of."""
+    return [w for w in (mixed_configs_warning(mixed_configs(runs)), diverged_warning(diverged_evaluations(read)))
             if w]
 
 

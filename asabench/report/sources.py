@@ -135,7 +135,8 @@ def mixed_configs_warning(mixed: pd.DataFrame) -> str | None:
 
 
 def diverged_evaluations(evals: pd.DataFrame) -> pd.DataFrame:
-    """Evaluation rows with episodes whose simulation diverged (their returns stop there)."""
+    """Evaluation rows with episodes whose simulation diverged (their returns stop there). The
+    report passes the rows its cells are made of: a superseded row's episodes are in no number."""
     cols = ["task", "method", "run_id", "attack", "eta", "kappa", "mass_scale", "damping_scale", "diverged", "episodes"]
     if evals.empty or "diverged" not in evals.columns:
         return pd.DataFrame(columns=cols)
@@ -166,8 +167,10 @@ def _divergence_counts(evals: pd.DataFrame) -> dict:
 
 
 def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, notes: dict,
-               registry_path: Path | str, segments: pd.DataFrame | None = None) -> dict:
-    """Plain facts for manifest.json."""
+               registry_path: Path | str, segments: pd.DataFrame | None = None,
+               read: pd.DataFrame | None = None) -> dict:
+    """Plain facts for manifest.json; `read`: the evaluation rows the report's cells are made of
+    (the divergence counts are theirs; all of `evals` if not given)."""
     trained = trained_under(runs, segments)
     return {
         "generated": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -179,7 +182,7 @@ def provenance(runs: pd.DataFrame, curves: pd.DataFrame, evals: pd.DataFrame, no
         "attack_runs": int((runs["kind"] == "attack").sum()) if not runs.empty else 0,
         "curve_points": int(len(curves)),
         "evaluations": int(len(evals)),
-        **_divergence_counts(evals),
+        **_divergence_counts(evals if read is None else read),
         "evaluations_left_out": {k: int(v) for k, v in notes.items() if k != "evaluations"},
         "code_versions": sorted({str(v) for df in (trained, evals) if not df.empty
                                  for v in df["code_version"].dropna() if v != "(none)"}),
@@ -233,9 +236,9 @@ def add_provenance(doc: Doc, prov: dict, runs: pd.DataFrame, evals: pd.DataFrame
         f"{left.get('before_last_training', 0)} made before their run or attacker trained further, "
         f"{left.get('no_returns', 0)} without returns, {left.get('duplicates', 0)} superseded by another row "
         "of the same cell and seed (selection rule above).",
-        f"Diverged simulations: {prov['diverged_episodes']} evaluation episode(s)"
-        + (f"; {prov['evaluations_divergence_not_counted']} evaluation rows were stored before asabench counted "
-           "them (registry schema 3), so for those rows it is not known."
+        f"Diverged simulations: {prov['diverged_episodes']} episode(s) in the evaluation rows the report reads"
+        + (f"; {prov['evaluations_divergence_not_counted']} of those rows were stored before asabench counted "
+           "them (registry schema 3), so for them it is not known."
            if prov["evaluations_divergence_not_counted"] else "."),
         f"{prov['config_hashes']} distinct config hashes"
         + (f" (all listed in [{config_csv}]({config_csv}))." if config_csv else "."),
