@@ -134,18 +134,24 @@ def mixed_configs_warning(mixed: pd.DataFrame) -> str | None:
             "lists every config hash.")
 
 
+def _diverged_column(evals: pd.DataFrame) -> pd.Series:
+    """Each row's count of diverged episodes; NaN where it was not counted (before schema 3)."""
+    if "diverged" not in evals.columns:
+        return pd.Series(float("nan"), index=evals.index)
+    return pd.to_numeric(evals["diverged"], errors="coerce")
+
+
 def diverged_evaluations(evals: pd.DataFrame) -> pd.DataFrame:
     """Evaluation rows with episodes whose simulation diverged (their returns stop there). The
     report passes the rows its cells are made of: a superseded row's episodes are in no number."""
     cols = ["task", "method", "run_id", "attack", "eta", "kappa", "mass_scale", "damping_scale", "diverged", "episodes"]
     if evals.empty or "diverged" not in evals.columns:
         return pd.DataFrame(columns=cols)
-    d = pd.to_numeric(evals["diverged"], errors="coerce").fillna(0)
-    return evals.loc[d > 0, cols].reset_index(drop=True)
+    return evals.loc[_diverged_column(evals).fillna(0) > 0, cols].reset_index(drop=True)
 
 
 def diverged_warning(diverged: pd.DataFrame) -> str | None:
-    """One paragraph for the top of the index, or None when no stored episode diverged."""
+    """One paragraph for the top of the index, or None when no episode the report reads diverged."""
     if diverged.empty:
         return None
     named = "; ".join(f"{r.task} {label(r.method)} under {r.attack} ({r.eta:g}, {r.kappa:g})"
@@ -161,8 +167,7 @@ def diverged_warning(diverged: pd.DataFrame) -> str | None:
 def _divergence_counts(evals: pd.DataFrame) -> dict:
     """Diverged episodes over the rows that counted them, and how many rows (stored before schema
     3) did not: 0 diverged of uncounted rows is not a clean bill."""
-    d = pd.to_numeric(evals["diverged"], errors="coerce") if "diverged" in evals.columns else pd.Series(dtype=float)
-    d = d.reindex(evals.index)
+    d = _diverged_column(evals)
     return {"diverged_episodes": int(d.fillna(0).sum()), "evaluations_divergence_not_counted": int(d.isna().sum())}
 
 
