@@ -311,8 +311,12 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
                 # is NaN from here, so it is neither checkpointed nor recorded again.
                 r = todo[i]
                 if r.run_id not in lost:
+                    # A resume restores the checkpoint's random key too, so it replays the same
+                    # batches: say what would change the outcome.
                     lost[r.run_id] = f"diverged: non-finite loss or parameter at iteration {it + 1}; " \
-                                     "the last good checkpoint is kept"
+                                     "the last good checkpoint is kept (a --resume replays the same random keys, " \
+                                     "so it would likely diverge again; a lower learning_rate or max_grad_norm, " \
+                                     "or another seed, is a new run)"
                     registry.fail_run(r.run_id, lost[r.run_id])
                     log(f"{r.run_id}: {lost[r.run_id]}")
             if len(lost) == len(todo):
