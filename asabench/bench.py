@@ -687,6 +687,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as e:  # bad input, found before any row ran
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # gpu_bench.sh's hard limit sends SIGINT; the table is rewritten after every row
+        print("stopped: interrupted mid-row; the results files hold every row finished before it", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -30,6 +30,8 @@ import jax
 import numpy as np
 
 DESCRIPTION = "description.json"
+REMEDY = "to train on from the run's previous checkpoint (if it has one), or retrain the run"
+"""What a corrupt-checkpoint message advises after 'remove <the checkpoint>'."""
 CHECKSUMS = "checksums.json"
 TREES = ("state", "policy")
 
@@ -134,8 +136,7 @@ def _verify(tree_path: Path) -> None:
         if not isinstance(want, dict):
             raise ValueError
     except (ValueError, UnicodeDecodeError):  # JSONDecodeError is a ValueError
-        raise CheckpointError(f"checkpoint {root} is corrupt ({CHECKSUMS} is not a JSON object); remove {root} to train "
-                              "on from the run's previous checkpoint (if it has one), or retrain the run") from None
+        raise CheckpointError(f"checkpoint {root} is corrupt ({CHECKSUMS} is not a JSON object); remove {root} {REMEDY}") from None
     prefix = tree_path.name + "/"
     for rel, digest in sorted(want.items()):
         if not rel.startswith(prefix):
@@ -147,8 +148,7 @@ def _verify(tree_path: Path) -> None:
             problem = "does not match its checksum"
         else:
             continue
-        raise CheckpointError(f"checkpoint {tree_path} is corrupt ({rel} {problem}); remove {root} to train on "
-                              "from the run's previous checkpoint (if it has one), or retrain the run")
+        raise CheckpointError(f"checkpoint {tree_path} is corrupt ({rel} {problem}); remove {root} {REMEDY}")
 
 
 def _restore_tree(path: Path, template):
@@ -166,8 +166,7 @@ def _restore_tree(path: Path, template):
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         reason = reason if len(reason) <= 160 else reason[:160] + "..."
         raise CheckpointError(f"checkpoint {path} is unreadable or does not match this config ({reason}); "
-                              f"remove {path.parent} to train on from the run's previous checkpoint (if it has one), "
-                              "or retrain the run") from None
+                              f"remove {path.parent} {REMEDY}") from None
     leaves = [np.asarray(got[n]) if n in got else np.zeros(np.shape(x), x.dtype) for n, x in zip(names, flat)]
     for leaf, x in zip(leaves, flat):
         if leaf.shape != tuple(np.shape(x)):
@@ -230,10 +229,11 @@ def read_description(path: Path) -> dict:
     except FileNotFoundError:
         raise CheckpointError(f"no checkpoint description at {f}") from None
     except (json.JSONDecodeError, UnicodeDecodeError):
-        raise CheckpointError(f"checkpoint description {f} is corrupt (not JSON)") from None
+        raise CheckpointError(f"checkpoint description {f} is corrupt (not JSON); remove {f.parent} {REMEDY}") from None
     missing = [k for k in DESCRIPTION_KEYS if not isinstance(desc, dict) or k not in desc]
     if missing:
-        raise CheckpointError(f"checkpoint description {f} is incomplete: it lacks {', '.join(missing)}")
+        raise CheckpointError(f"checkpoint description {f} is incomplete: it lacks {', '.join(missing)}; "
+                              f"remove {f.parent} {REMEDY}")
     return desc
 
 

@@ -22,7 +22,8 @@ app = typer.Typer(
 
   asabench sweep suites/smoke.toml                 (train, attack and evaluate a whole suite)
 
-  asabench report --results results/reference/quick-h200 --out /tmp/quick-report   (the shipped reference)
+  asabench report --results results/reference/quick-h200 --suite results/reference/quick-h200/suite.toml --out /tmp/quick-report
+  (the shipped reference, with its suite's title and protocol)
 
   asabench train --env PendulumSwingup --method asa --eta 0.05 --kappa 0.05 --seeds 0-2
 """,
@@ -33,6 +34,21 @@ if not console.is_terminal:  # a log file or a pipe: whole lines, not cut and wr
 err = Console(stderr=True)
 
 RESULTS_HELP = "Results registry directory (default: $ASABENCH_RESULTS or ./results)."
+
+
+def _print_version(value: bool):
+    if value:
+        from asabench import __version__
+        from asabench.provenance import code_version
+
+        console.print(f"asabench {__version__} (code {code_version()})", highlight=False)
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                       help="Print the package and code version (the commit results record) and exit.")):
+    pass
 
 
 def _known_errors():
@@ -664,7 +680,8 @@ def sweep(
 
   asabench report --results results/smoke --suite suites/smoke.toml --out results/smoke/report
 
-  asabench report --results results/reference/quick-h200 --out /tmp/quick-report   (the shipped reference)
+  asabench report --results results/reference/quick-h200 --suite results/reference/quick-h200/suite.toml --out /tmp/quick-report
+  (the shipped reference, with its suite's title and protocol)
 """)
 @command
 def report(

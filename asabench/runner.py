@@ -81,7 +81,7 @@ def _eval_keys(seeds, iteration):
 
 
 class Progress:
-    """The rich progress bar: steps, steps/s (excluding the compiling first iteration), return."""
+    """The rich progress bar: one seed's steps and steps/s (excluding the compiling first iteration), return."""
 
     def __init__(self, label: str, total_steps: int, start_steps: int, enabled: bool = True):
         self.enabled = enabled
@@ -122,7 +122,7 @@ class Progress:
             rate = "…"
         else:
             t0, s0 = self._rate_start
-            rate = f"{(steps - s0) / max(now - t0, 1e-9):,.0f} steps/s"
+            rate = f"{(steps - s0) / max(now - t0, 1e-9):,.0f} steps/s per seed"  # the counter is one seed's too
         text = "-" if not np.isfinite(ret) else f"{ret:.1f}"
         if eval_ret is not None:
             text += f" (eval {eval_ret:.1f})"
@@ -354,7 +354,7 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
                     rate = bar.rate(len(todo))
                     log(f"  iteration {it + 1}/{cfg.num_iterations}: train return {train_return:.1f}"
                         + (f", eval {last_eval:.1f}" if last_eval is not None else "")
-                        + (f", {rate:,.0f} steps/s" if rate else ""))
+                        + (f", {rate:,.0f} env steps/s over all seeds" if rate else ""))
     finally:
         bar.close()
     rate = bar.rate(len(todo))  # every seed was computed, the lost ones too

@@ -351,3 +351,16 @@ def test_cli_and_gpu_script_defaults_name_every_bench_part_task_and_method():
         assert params[name].default.default == ",".join(want), name
         m = re.search(rf'^DEFAULT_{name.upper()}="([^"]*)"', script, re.M)
         assert m is not None and set(m.group(1).split(",")) == set(want), name
+
+
+def test_bench_stopped_mid_row_says_so_in_one_line_and_exits_130(monkeypatch, capsys):
+    # gpu_bench.sh stops the bench with SIGINT at its hard limit: a line, not a traceback.
+    import asabench.bench as bench
+
+    def interrupted(**_):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(bench, "bench_command", interrupted)
+    assert bench.main(["run", "--tasks", "CartpoleBalance", "--scale", "cpu"]) == 130
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "every row finished before it" in err and "Traceback" not in err

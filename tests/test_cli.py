@@ -42,6 +42,18 @@ def test_top_level_help_has_examples_and_names_every_command():
     assert all(c in result.output for c in COMMANDS)
 
 
+def test_version_names_the_package_and_the_code_version_results_record(monkeypatch):
+    from asabench import __version__, provenance
+
+    monkeypatch.setenv("ASABENCH_COMMIT", "abc1234")
+    provenance.code_version.cache_clear()
+    try:
+        result = runner.invoke(app, ["--version"])
+    finally:
+        provenance.code_version.cache_clear()
+    assert result.exit_code == 0 and result.output.strip() == f"asabench {__version__} (code abc1234)"
+
+
 @pytest.mark.parametrize("args,expect", [
     (["train", "--env", "PendulumSwingUp"], "unknown task 'PendulumSwingUp' (did you mean PendulumSwingup?)"),
     (["train", "--method", "rarl"], "unknown method 'rarl'"),

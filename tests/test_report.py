@@ -674,3 +674,14 @@ def test_figure5_change_is_one_agents_own(tmp_path):
     src, rows, cols, vals = cross_type_grid(cells, PEND, "nr")
     assert (src, rows, cols) == ("co-trained", [0.05], [0.05])
     np.testing.assert_allclose(vals, [[-50.0]])
+
+
+def test_report_csvs_keep_values_and_drop_subtraction_noise(tmp_path):
+    from asabench.report.render import write_csv
+
+    delta = 839.05 - 932.5  # -93.45000000000005 in binary floating point
+    assert repr(delta) != "-93.45"
+    write_csv(pd.DataFrame({"delta": [delta, np.nan], "steps": [2e8, 123456789.0], "mean": [765.75, 0.1 + 0.2]}),
+              tmp_path / "t.csv")
+    lines = (tmp_path / "t.csv").read_text().splitlines()
+    assert lines == ["delta,steps,mean", "-93.45,200000000,765.75", ",123456789,0.3"]

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 
 import jax
 import jax.numpy as jnp
@@ -427,6 +428,13 @@ def test_a_description_without_what_loading_needs_is_a_checkpoint_error(tmp_path
         checkpoint.read_description(tmp_path)
     (tmp_path / checkpoint.DESCRIPTION).write_text("[1, 2]")
     with pytest.raises(checkpoint.CheckpointError, match="lacks config, obs_size, action_size"):
+        checkpoint.read_description(tmp_path)
+    # Both say what to remove, as a corrupt checksum does: the checkpoint, not the run.
+    (tmp_path / checkpoint.DESCRIPTION).write_text('{"config": {')
+    with pytest.raises(checkpoint.CheckpointError, match=r"corrupt \(not JSON\); remove .* previous checkpoint"):
+        checkpoint.read_description(tmp_path)
+    with pytest.raises(checkpoint.CheckpointError, match=f"remove {re.escape(str(tmp_path))} to train on"):
+        (tmp_path / checkpoint.DESCRIPTION).write_text("{}")
         checkpoint.read_description(tmp_path)
 
 

@@ -15,7 +15,7 @@ from asabench.report import stability as stab
 from asabench.report import tables as tab
 from asabench.report.common import (MISSING, PAPER_TASKS, CellIndex, budget_for, inferred_table_budget,
                                     order_tasks, resolve_table_budget)
-from asabench.report.render import Doc
+from asabench.report.render import Doc, write_csv
 from asabench.report.sources import (add_provenance, config_table, diverged_evaluations, diverged_warning, figure_stamp,
                                      mixed_configs, mixed_configs_warning, provenance, suite_label)
 from asabench.report.style import relpath
@@ -138,11 +138,11 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
         table_files += tab.write_table(long, n, out)
         missing += tab.missing_cells(long)
     cells_csv = out / "cells.csv"
-    cells.summary_frame().to_csv(cells_csv, index=False)
+    write_csv(cells.summary_frame(), cells_csv)
     config_csv = out / "configs.csv"
-    config_table(runs).to_csv(config_csv, index=False)
+    write_csv(config_table(runs), config_csv)
     diverged_csv = out / "diverged.csv"
-    diverged_evaluations(cells.rows).to_csv(diverged_csv, index=False)
+    write_csv(diverged_evaluations(cells.rows), diverged_csv)
 
     # statistics
     iqms = agg.iqm_frame(cells, tasks, tbud)
@@ -158,7 +158,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     stat_files = [stats_md]
     for name, df in (("stats_iqm.csv", iqms), ("stats_worst.csv", worst), ("stats_poi.csv", pois),
                      ("stats_stability.csv", stability)):
-        df.to_csv(out / name, index=False)
+        write_csv(df, out / name)
         stat_files.append(out / name)
 
     # figures

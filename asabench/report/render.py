@@ -29,6 +29,12 @@ code{background:#f4f4f4;padding:0 .2em}
 """
 
 
+def write_csv(df: pd.DataFrame, path) -> None:
+    """A report CSV. Twelve significant digits: a difference of two means keeps its value (-93.45) and
+    loses the float noise of the subtraction (-93.45000000000005)."""
+    df.to_csv(path, index=False, float_format="%.12g")
+
+
 def _md_cell(x) -> str:
     return str(x).replace("|", "\\|").replace("\n", " ")
 

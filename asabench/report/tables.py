@@ -19,7 +19,7 @@ import pandas as pd
 
 from asabench.report.common import (MISSING, CellIndex, attack_budget, budget_for, fmt_budget, fmt_ms, label,
                                     train_budget)
-from asabench.report.render import latex_table, md_table
+from asabench.report.render import latex_table, md_table, write_csv
 
 # Our attack kind -> the attack label of published_tables.csv
 PAPER_ATTACK = {"none": "none", "naive-hybrid": "naive-hybrid", "hybrid": "asa-hybrid",
@@ -161,7 +161,7 @@ def write_table(long: pd.DataFrame, number: int, out_dir: Path) -> list[Path]:
     tex.write_text(latex_table(tex_cols, f"{spec.caption} {notes}", f"tab:asabench-table{number}", groups),
                    encoding="utf-8")
     csv = out_dir / f"table{number}.csv"
-    long.to_csv(csv, index=False)
+    write_csv(long, csv)
     return [md, tex, csv]
 
 
