@@ -543,7 +543,8 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
     console.print_json(json.dumps(cfg))
     for seg in reg.segments(run["run_id"]):  # who trained which steps, when the run was resumed elsewhere
         console.print(f"trained from step {seg['from_step']:,}: code {seg['code_version']}, {seg['device']}, "
-                      f"host {seg['host']}")
+                      f"host {seg['host']}, " + (f"in one program with seeds {seg['seeds']}" if seg.get("seeds")
+                                                 else "seed group not recorded"))
     for kind in ("train", "eval"):
         pts = reg.get_curve(run["run_id"], kind)
         if pts:

@@ -65,7 +65,8 @@ __all__ = [
 
 # 2: run_segments (which code version and device trained which part of a resumed run).
 # 3: evaluations.diverged (how many of a cell's episodes ended in a diverged simulation).
-SCHEMA_VERSION = 3
+# 4: run_segments.seeds (the seeds one vmapped program trained together in that stretch).
+SCHEMA_VERSION = 4
 DB_NAME = "registry.sqlite"
 REGISTRY_TABLES = ("runs", "curves", "evaluations", "run_segments")
 RUNS_DIR = "runs"
@@ -195,7 +196,8 @@ CREATE TABLE IF NOT EXISTS run_segments (
     code_version TEXT,
     device       TEXT,
     host         TEXT,
-    started      REAL NOT NULL
+    started      REAL NOT NULL,
+    seeds        TEXT
 );
 CREATE INDEX IF NOT EXISTS run_segments_by_run ON run_segments (run_id);
 CREATE INDEX IF NOT EXISTS evaluations_by_cell ON evaluations (task, method, attack);
@@ -506,6 +508,10 @@ class Registry:
                         # Before schema 3 nobody counted diverged episodes: NULL says "not counted",
                         # which is not the same as 0.
                         conn.execute("ALTER TABLE evaluations ADD COLUMN diverged INTEGER")
+                    columns = {r[1] for r in conn.execute("PRAGMA table_info(run_segments)")}
+                    if "seeds" not in columns:
+                        # Before schema 4 the seed group went unrecorded: NULL says "not recorded".
+                        conn.execute("ALTER TABLE run_segments ADD COLUMN seeds TEXT")
                     conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             except BaseException:
                 conn.execute("ROLLBACK")
@@ -679,7 +685,8 @@ class Registry:
         if last is not None and int(last["from_step"]) == int(from_step):
             # The last claim got no further (refused for want of --resume, a busy seed, a crash
             # before its first checkpoint): nothing it trained survives, so this claim replaces it.
-            conn.execute("UPDATE run_segments SET code_version = ?, device = ?, host = ?, started = ? WHERE rowid = ?",
+            conn.execute("UPDATE run_segments SET code_version = ?, device = ?, host = ?, started = ?, seeds = NULL "
+                         "WHERE rowid = ?",
                          (fields["code_version"], fields["device"], fields["host"], fields["heartbeat"], last["rowid"]))
             return
         conn.execute("INSERT INTO run_segments (run_id, from_step, code_version, device, host, started) "
@@ -688,25 +695,31 @@ class Registry:
                       fields["heartbeat"]))
 
     def segments(self, run_id: str) -> list[dict]:
-        """Each stretch of the run's training, oldest first: from_step, code_version, device, host, started.
+        """Each stretch of the run's training, oldest first: from_step, code_version, device, host,
+        started, seeds.
 
         A run trained in one go has one segment; each resume adds one that starts where it
-        resumed. A run from before schema 2 starts with one segment from its runs row.
+        resumed. A run from before schema 2 starts with one segment from its runs row. `seeds`
+        ("0,1,2") are the seeds trained in one program with it, which its numbers depend on
+        bit for bit; None where not recorded (before schema 4, or a claim that never trained).
         """
         with self._connect() as conn:
-            rows = conn.execute("SELECT from_step, code_version, device, host, started FROM run_segments "
+            rows = conn.execute("SELECT from_step, code_version, device, host, started, seeds FROM run_segments "
                                 "WHERE run_id = ? ORDER BY rowid", (run_id,)).fetchall()
         return [dict(r) for r in rows]
 
-    def restart_segment(self, run_id: str, from_step: int) -> None:
+    def restart_segment(self, run_id: str, from_step: int, seeds: list[int] | None = None) -> None:
         """Say where the latest claim really resumed training (the checkpoint all seeds share,
-        which may be earlier than the steps recorded); stretches it overwrote are dropped."""
+        which may be earlier than the steps recorded) and which seeds train with it; stretches it
+        overwrote are dropped."""
+        group = None if seeds is None else ",".join(str(int(x)) for x in seeds)
         with self._write() as conn:
             last = conn.execute("SELECT rowid FROM run_segments WHERE run_id = ? ORDER BY rowid DESC LIMIT 1",
                                 (run_id,)).fetchone()
             if last is None:
                 return
-            conn.execute("UPDATE run_segments SET from_step = ? WHERE rowid = ?", (int(from_step), last["rowid"]))
+            conn.execute("UPDATE run_segments SET from_step = ?, seeds = ? WHERE rowid = ?",
+                         (int(from_step), group, last["rowid"]))
             conn.execute("DELETE FROM run_segments WHERE run_id = ? AND rowid < ? AND from_step >= ?",
                          (run_id, last["rowid"], int(from_step)))
 
@@ -1044,8 +1057,8 @@ class Registry:
         return self._frame(f"SELECT {', '.join(_RUN_COLUMNS)} FROM runs ORDER BY created, run_id")
 
     def segments_frame(self) -> "pd.DataFrame":
-        """Every run segment (see :meth:`segments`): run_id, from_step, code_version, device, host, started."""
-        return self._frame("SELECT run_id, from_step, code_version, device, host, started FROM run_segments "
+        """Every run segment (see :meth:`segments`): run_id, from_step, code_version, device, host, started, seeds."""
+        return self._frame("SELECT run_id, from_step, code_version, device, host, started, seeds FROM run_segments "
                            "ORDER BY run_id, rowid")
 
     def curves_frame(self) -> "pd.DataFrame":

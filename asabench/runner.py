@@ -275,7 +275,7 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
     seeds = [r.seed for r in todo]
     state, start = _initial_state(trainer, todo, registry, victim_policy)
     for r in todo:  # all seeds restart from the iteration they share, maybe before a seed's own steps
-        registry.restart_segment(r.run_id, start * cfg.env_steps_per_iteration)
+        registry.restart_segment(r.run_id, start * cfg.env_steps_per_iteration, seeds)
     state = sharding.place(state)  # every visible device: environments split, gradients all-reduced
     if len(jax.devices()) > 1:
         log(sharding.describe(state))

@@ -487,6 +487,7 @@ def test_show_lists_who_trained_which_steps_and_the_last_diagnostics(tmp_path):
     kw = dict(kind="train", task="T", method="asa", eta=0.1, kappa=0.1, seed=0, config={}, packages=None,
               num_timesteps=100)
     reg.claim_run("t-asa-aaaa-s0", code_version="v1", device="gpu:NVIDIA H100 x1", **kw)
+    reg.restart_segment("t-asa-aaaa-s0", 0, [0, 1, 2])
     reg.heartbeat("t-asa-aaaa-s0", 40)
     reg.fail_run("t-asa-aaaa-s0", "paused")
     reg.claim_run("t-asa-aaaa-s0", code_version="v2", device="gpu:NVIDIA H200 x1", **kw)
@@ -494,8 +495,10 @@ def test_show_lists_who_trained_which_steps_and_the_last_diagnostics(tmp_path):
     result = runner.invoke(app, ["show", "t-asa-aaaa-s0", "--results", str(tmp_path)], env={"COLUMNS": "300"})
     assert result.exit_code == 0, result.output
     text = " ".join(result.output.split())
-    assert "trained from step 0: code v1, gpu:NVIDIA H100 x1" in text
-    assert "trained from step 40: code v2, gpu:NVIDIA H200 x1" in text
+    assert "trained from step 0: code v1, gpu:NVIDIA H100 x1, host " in text
+    assert "in one program with seeds 0,1,2" in text
+    # the second claim has not trained yet, so it has no group to name
+    assert re.search(r"trained from step 40: code v2, gpu:NVIDIA H200 x1, host \S+ seed group not recorded", text), text
     assert "adversary/entropy 1.25" in text
 
 

@@ -254,6 +254,16 @@ def test_schema_2_registry_gains_diverged_counts_as_not_counted(tmp_path):
     assert list(r2.evaluations_frame().sort_values("created")["diverged"].fillna(-1)) == [-1, 2]
 
 
+def test_schema_3_registry_gains_seed_groups_as_not_recorded(tmp_path):
+    r = Registry(tmp_path)
+    _claim(r, "run-a")
+    r2 = _reopen_as_schema(r, 3, "ALTER TABLE run_segments DROP COLUMN seeds")
+    assert [s["seeds"] for s in r2.segments("run-a")] == [None]  # the old stretch: not recorded
+    r2.restart_segment("run-a", 0, [2, 0])
+    assert [s["seeds"] for s in r2.segments("run-a")] == ["2,0"]
+    assert list(r2.segments_frame()["seeds"]) == ["2,0"]
+
+
 def test_put_evaluation_refuses_more_diverged_episodes_than_returns(tmp_path):
     r = Registry(tmp_path)
     _claim(r, "run-a")

@@ -123,6 +123,7 @@ def test_resume_equals_unbroken_run(tmp_path):
     # The resumed run says where it was resumed; the unbroken one has one stretch.
     assert [s["from_step"] for s in split.segments(ids[0])] == [0, 2 * per_iter]
     assert [s["from_step"] for s in whole.segments(ids[0])] == [0]
+    assert [s["seeds"] for s in split.segments(ids[0])] == ["0", "0"]
     # Asking again reuses the completed run.
     assert runner.train(cfg, [0], whole, progress=False, log=lambda *_: None) == ids
 
@@ -509,4 +510,7 @@ def test_a_seed_that_diverges_fails_alone_and_resumes_from_its_last_good_checkpo
     monkeypatch.setattr(trainer.Trainer, "iterate", real)
     assert runner.train(cfg, [0, 1], reg, resume=True, progress=False, log=lambda *_: None) == ids
     assert reg.get_run(ids[1])["status"] == "completed"
+    # seed 0, completed, is reused; seed 1 trains on alone, and its second stretch says so
+    assert [s["seeds"] for s in reg.segments(ids[0])] == ["0,1"]
+    assert [s["seeds"] for s in reg.segments(ids[1])] == ["0,1", "1"]
     assert int(checkpoint.latest(reg.run_dir(ids[1])).name) == 4
