@@ -434,8 +434,8 @@ def test_a_description_without_what_loading_needs_is_a_checkpoint_error(tmp_path
     (tmp_path / checkpoint.DESCRIPTION).write_text('{"config": {')
     with pytest.raises(checkpoint.CheckpointError, match=r"corrupt \(not JSON\); remove .* previous checkpoint"):
         checkpoint.read_description(tmp_path)
-    with pytest.raises(checkpoint.CheckpointError, match=f"remove {re.escape(str(tmp_path))} to train on"):
-        (tmp_path / checkpoint.DESCRIPTION).write_text("{}")
+    (tmp_path / checkpoint.DESCRIPTION).write_text("{}")
+    with pytest.raises(checkpoint.CheckpointError, match=f"lacks .*; remove {re.escape(str(tmp_path))} to train on"):
         checkpoint.read_description(tmp_path)
 
 
