@@ -655,6 +655,25 @@ def test_configs_csv_names_protagonists_by_method_and_attackers_by_attack():
     table = config_table(runs)
     assert list(table["method"]) == ["hybrid attacker", "action attacker", "ASA-PPO"]
     assert table.iloc[-1]["seeds"] == "0,1" and table.iloc[-1]["status"] == "completed 1, paused 1"
+    assert set(table["seed_groups"]) == {"not recorded"}  # no segments: nothing says how they trained
+
+
+def test_configs_csv_says_which_seeds_trained_in_one_program():
+    from asabench.report.sources import config_table
+
+    runs = pd.DataFrame({"run_id": ["r0", "r1", "r2", "q0"], "kind": ["train"] * 4, "task": ["T"] * 4,
+                         "method": ["ppo", "ppo", "ppo", "asa"], "eta": [0.0, 0.0, 0.0, 0.1], "kappa": [0.0, 0.0, 0.0, 0.1],
+                         "config_hash": ["a", "a", "a", "b"], "seed": [0, 1, 2, 0], "num_timesteps": [100] * 4,
+                         "status": ["completed"] * 4})
+    # r0 and r1 in one program; r1 resumed with r2 in another (r1 also appears in both); q0 from an old registry
+    segments = pd.DataFrame({"run_id": ["r0", "r1", "r1", "r2", "q0"], "from_step": [0, 0, 50, 50, 0],
+                             "seeds": ["0,1", "0,1", "1,2", "1,2", None]})
+    table = config_table(runs, segments).set_index("method")
+    assert table.loc["PPO", "seed_groups"] == "0,1 | 1,2"
+    assert table.loc["ASA-PPO", "seed_groups"] == "not recorded"
+    segments.loc[3, "seeds"] = None  # r2's only stretch unrecorded
+    assert config_table(runs, segments).set_index("method").loc["PPO", "seed_groups"] == \
+        "0,1 | 1,2 | not recorded for 1 run(s)"
 
 
 def test_figure5_change_is_one_agents_own(tmp_path):

@@ -140,7 +140,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     cells_csv = out / "cells.csv"
     write_csv(cells.summary_frame(), cells_csv)
     config_csv = out / "configs.csv"
-    write_csv(config_table(runs), config_csv)
+    write_csv(config_table(runs, segments), config_csv)
     diverged_csv = out / "diverged.csv"
     write_csv(diverged_evaluations(cells.rows), diverged_csv)
 

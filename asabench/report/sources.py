@@ -83,9 +83,24 @@ def _attacker_label(method: str) -> str:
     return f"{kinds[0]} attacker" if kinds else str(method)
 
 
-def config_table(runs: pd.DataFrame) -> pd.DataFrame:
-    """One row per (kind, task, method, budget, config hash): seeds, timesteps, statuses."""
-    cols = ["kind", "task", "method", "eta", "kappa", "config_hash", "runs", "seeds", "num_timesteps", "status"]
+def _seed_groups(run_ids, segments: pd.DataFrame | None) -> str:
+    """The seed groups (seeds trained in one program) of these runs' stretches: '0,1,2', '0,1 | 2',
+    or 'not recorded' (registries before schema 4, claims that never trained)."""
+    if segments is None or segments.empty or "seeds" not in segments.columns:
+        return "not recorded"
+    recorded = segments[segments["run_id"].isin(set(run_ids)) & segments["seeds"].notna()]
+    groups = sorted(set(recorded["seeds"]), key=lambda g: [int(x) for x in g.split(",")])
+    unrecorded = len(set(run_ids) - set(recorded["run_id"]))
+    if groups and unrecorded:
+        groups.append(f"not recorded for {unrecorded} run(s)")
+    return " | ".join(groups) if groups else "not recorded"
+
+
+def config_table(runs: pd.DataFrame, segments: pd.DataFrame | None = None) -> pd.DataFrame:
+    """One row per (kind, task, method, budget, config hash): seeds, the seed groups they trained
+    in (a seed's numbers repeat bit for bit only in its group), timesteps, statuses."""
+    cols = ["kind", "task", "method", "eta", "kappa", "config_hash", "runs", "seeds", "seed_groups", "num_timesteps",
+            "status"]
     if runs.empty:
         return pd.DataFrame(columns=cols)
     df = runs.copy()
@@ -97,6 +112,7 @@ def config_table(runs: pd.DataFrame) -> pd.DataFrame:
         rows.append({"kind": kind, "task": task, "method": label(method) if kind == "train" else _attacker_label(method),
                      "eta": f"{eta:g}", "kappa": f"{kappa:g}", "config_hash": chash, "runs": len(g),
                      "seeds": ",".join(str(int(s)) for s in sorted(g["seed"].dropna().unique())),
+                     "seed_groups": _seed_groups(g["run_id"], segments) if "run_id" in g else "not recorded",
                      "num_timesteps": ",".join(str(int(t)) for t in sorted(g["num_timesteps"].dropna().unique())),
                      "status": ", ".join(f"{k} {v}" for k, v in statuses.items())})
     return pd.DataFrame(rows, columns=cols)
@@ -263,6 +279,6 @@ def add_provenance(doc: Doc, prov: dict, runs: pd.DataFrame, evals: pd.DataFrame
     if not runs.empty:
         status = runs.groupby(["kind", "status"]).size().rename("runs").reset_index()
         doc.table(status, "Runs by kind and status.")
-        table = config_table(runs[runs["kind"] == "train"])
+        table = config_table(runs[runs["kind"] == "train"], segments)
         doc.table(table, "Protagonist configurations: one row per cell and config hash (runs differing only by "
                          "seed share a hash).")
