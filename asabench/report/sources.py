@@ -112,7 +112,7 @@ def config_table(runs: pd.DataFrame, segments: pd.DataFrame | None = None) -> pd
         rows.append({"kind": kind, "task": task, "method": label(method) if kind == "train" else _attacker_label(method),
                      "eta": f"{eta:g}", "kappa": f"{kappa:g}", "config_hash": chash, "runs": len(g),
                      "seeds": ",".join(str(int(s)) for s in sorted(g["seed"].dropna().unique())),
-                     "seed_groups": _seed_groups(g["run_id"], segments) if "run_id" in g else "not recorded",
+                     "seed_groups": _seed_groups(g.get("run_id", ()), segments),
                      "num_timesteps": ",".join(str(int(t)) for t in sorted(g["num_timesteps"].dropna().unique())),
                      "status": ", ".join(f"{k} {v}" for k, v in statuses.items())})
     return pd.DataFrame(rows, columns=cols)
