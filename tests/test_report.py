@@ -704,3 +704,38 @@ def test_report_csvs_keep_values_and_drop_subtraction_noise(tmp_path):
               tmp_path / "t.csv")
     lines = (tmp_path / "t.csv").read_text().splitlines()
     assert lines == ["delta,steps,mean", "-93.45,200000000,765.75", ",123456789,0.3"]
+
+
+def test_std_bars_stop_at_the_return_range():
+    from asabench.report.figures import dodge, std_bars
+
+    # (mean, std) -> (down, up), worked by hand for a return range [0, 1000]
+    bars = std_bars([800.0, 100.0, 500.0, 0.0], [300.0, 250.0, 100.0, 0.0], 1000.0)
+    assert bars.tolist() == [[300.0, 100.0, 100.0, 0.0], [200.0, 250.0, 100.0, 0.0]]
+    # three series over budgets 0.05 apart take half of the gap, centred on the budget
+    assert np.allclose(dodge([0.05, 0.10, 0.20], 3, 0, share=0.5),
+                       [0.05 - 0.025 / 3, 0.10 - 0.025 / 3, 0.20 - 0.025 / 3])
+    assert np.allclose(dodge([0.05, 0.10], 3, 1), [0.05, 0.10])
+
+
+def test_figures_6_and_8_draw_no_bar_outside_the_return_range(built, tmp_path, monkeypatch):
+    from matplotlib.axes import Axes
+
+    from asabench.report import figures
+
+    root, _, _ = built
+    reg = Registry(root)
+    runs, evals = reg.runs_frame(), reg.evaluations_frame()
+    evals["std"] = 700.0  # wider than any mean's distance to 0 or to 1000
+    drawn, errorbar = [], Axes.errorbar
+
+    def record(self, x, y, yerr=None, **kw):
+        drawn.append((np.asarray(y, float), np.asarray(yerr, float)))
+        return errorbar(self, x, y, yerr=yerr, **kw)
+
+    monkeypatch.setattr(Axes, "errorbar", record)
+    figures.fig6_vulnerability(evals, tmp_path, runs=runs)
+    figures.fig8_model_change(evals, tmp_path, tasks=[PEND], runs=runs)
+    assert drawn
+    for y, (down, up) in drawn:
+        assert (y - down >= -1e-9).all() and (y + up <= 1000.0 + 1e-9).all()

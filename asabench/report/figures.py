@@ -72,6 +72,24 @@ def _per_task(prefix: str, out_dir: Path, tasks: list[str], draw, stamp: str = "
     return files
 
 
+def std_bars(means, stds, top: float) -> np.ndarray:
+    """Error bars of mean ± std cut at the return range [0, top]: a DM Control return cannot leave it,
+    and a symmetric std bar of a bimodal seed (balanced in some episodes, fallen in others) does."""
+    means, stds = np.asarray(means, float), np.asarray(stds, float)
+    low = means - np.clip(means - stds, 0.0, top)
+    high = np.clip(means + stds, 0.0, top) - means
+    return np.vstack([np.maximum(low, 0.0), np.maximum(high, 0.0)])
+
+
+def dodge(xs, n: int, i: int, share: float = 0.35) -> np.ndarray:
+    """Series i of n shifted along x so that their markers and bars sit side by side: together they
+    take `share` of the smallest gap between x values."""
+    xs = np.asarray(xs, float)
+    gaps = np.diff(np.unique(xs))
+    step = share * (gaps.min() if gaps.size else 0.1) / max(n, 1)
+    return xs + step * (i - (n - 1) / 2)
+
+
 # -- Figures 3 and 7: learning curves ----------------------------------------------------------
 
 def _draw_runs(ax, x, y, color, ls, label):
@@ -257,26 +275,30 @@ def fig6_vulnerability(evaluations, out_dir, tasks=None, runs=None, stamp="") ->
         if not series:
             return None
         fig, (ax,) = new_figure(1, width=6.2, height=3.4)
+        top = max_return(runs, task)
         clean = cells.get(task, "ppo", (0.0, 0.0), "none", (0.0, 0.0))
         if clean:
             ax.axhline(clean["mean"], color="black", ls="--", lw=1, label="no attack")
-            ax.axhspan(clean["mean"] - clean["std"], clean["mean"] + clean["std"], color="black", alpha=0.07, lw=0,
-                       label="no attack ± std")
+            ax.axhspan(max(clean["mean"] - clean["std"], 0.0), min(clean["mean"] + clean["std"], top),
+                       color="black", alpha=0.07, lw=0, label="no attack ± std")
+        ticks = sorted({p[0] for pts in series.values() for p in pts})
         n = len(series)
         for i, (attack, pts) in enumerate(series.items()):
             color, ls, marker = ATTACK_STYLE.get(attack, ("#7f7f7f", "-", "o"))
-            x = np.array([p[0] for p in pts]) + 0.0015 * (i - (n - 1) / 2)
-            ax.errorbar(x, [p[1]["mean"] for p in pts], yerr=[p[1]["std"] for p in pts], color=color, ls=ls,
-                        marker=marker, ms=4, lw=1.3, capsize=2, label=attack)
-        ticks = sorted({p[0] for pts in series.values() for p in pts})
+            x = dodge([p[0] for p in pts], n, i) if len(ticks) > 1 else np.array([p[0] for p in pts])
+            means = [p[1]["mean"] for p in pts]
+            # Dotted (random-noise) lines last and on top: they often run on a learned attack's line.
+            ax.errorbar(x, means, yerr=std_bars(means, [p[1]["std"] for p in pts], top), color=color, ls=ls,
+                        marker=marker, ms=4, lw=1.3, capsize=2, label=attack, zorder=3 if ls == ":" else 2)
         ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
         ax.set_xlabel("attack budget (η for action, κ for observation, η = κ for hybrid attacks)")
         ax.set_ylabel("episode return")
         ax.set_title(f"Non-robust PPO under attack — {task}")
         ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
         caption = (f"Figure 6, {task}: return of non-robust PPO against each attack type vs. the attack budget "
-                   f"({PROTOCOL}; lower means a stronger attacker). Points are dodged slightly along x for "
-                   "readability; the dashed line and band are the clean return.")
+                   f"({PROTOCOL}; lower means a stronger attacker). Points are dodged along x for "
+                   f"readability; bars are ± std cut at the return range [0, {top:g}]; the dashed line and band are the "
+                   "clean return.")
         return save(fig, path, "fig6", task, caption, stamp)
 
     return _per_task("fig6", out_dir, _tasks(cells.rows, tasks), draw, stamp)
@@ -297,6 +319,7 @@ def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
         if not any(p for d in data.values() for p in d.values()):
             return None
         fig, axes = new_figure(2, width=3.5, height=3.0)
+        top = max_return(runs, task)
         flat = []
         for ax, (scale, per) in zip(axes, data.items()):
             name = scale.split("_")[0]
@@ -309,11 +332,13 @@ def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
                 ax.text(0.5, 0.98, f"no return changes by 0.1% with the {name} scale", transform=ax.transAxes,
                         ha="center", va="top", fontsize=7, color="#a00000",
                         bbox=dict(facecolor="white", alpha=0.85, lw=0, pad=1.5))
-            for method, pts in per.items():
-                if pts:
-                    ax.errorbar([p[0] for p in pts], [p[1]["mean"] for p in pts], yerr=[p[1]["std"] for p in pts],
-                                color=method_color(method), marker="o", ms=3.5, lw=1.3, capsize=2,
-                                label=label(method))
+            drawn = [m for m, pts in per.items() if pts]
+            for i, method in enumerate(drawn):
+                pts = per[method]
+                means = [p[1]["mean"] for p in pts]
+                ax.errorbar(dodge([p[0] for p in pts], len(drawn), i), means,
+                            yerr=std_bars(means, [p[1]["std"] for p in pts], top),
+                            color=method_color(method), marker="o", ms=3.5, lw=1.3, capsize=2, label=label(method))
             ax.axvline(1.0, color="#999999", lw=0.8, ls=":")
             ax.set_xlabel(f"{name} scale (× nominal)")
             ax.set_ylabel("episode return")
@@ -325,7 +350,8 @@ def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
         fig.legend(handles, labels_, loc="outside right center", frameon=False)
         fig.suptitle(f"Model changes, no attack — {task}")
         caption = (f"Figure 8, {task}: return of each method (trained at the table budget) when body masses "
-                   f"(left) or joint damping (right) are scaled, no attack; {PROTOCOL}.")
+                   f"(left) or joint damping (right) are scaled, no attack; {PROTOCOL}; bars cut at the return range "
+                   f"[0, {top:g}], methods dodged along x.")
         if flat:
             caption += (f" Scaling the {' and '.join(flat)} changed no method's return by 0.1%: the model may have "
                         "(almost) none of it to scale (CartpoleBalance's joints have almost no damping), or no policy "
