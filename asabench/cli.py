@@ -420,6 +420,7 @@ def ls(
     from rich import box
     from rich.table import Table
 
+    from asabench.attacks import LEARNED_BY_METHOD
     from asabench.config import ConfigError
     from asabench.methods import get_method
     from asabench.registry import RUN_KINDS, RUN_STATUSES, SHOWN_STATUSES, RegistryError
@@ -463,10 +464,12 @@ def ls(
             r["shown"] = reg.shown_status(r)
         if status is not None:  # as shown: 'running' leaves out the stale, 'failed' the paused
             rows = [r for r in rows if r["shown"] == status]
-        cols = ("run id", "kind", "task", "method", "eta", "kappa", "seed", "status", "steps", "parent") if wide else \
+        cols = ("run id", "kind", "attack", "task", "method", "eta", "kappa", "seed", "status", "steps", "parent") \
+            if wide else \
             ("run id", "kind", "method", "eta/kappa", "status", "done")
         title = f"runs in {reg.root} ({len(rows)})"
         cells = [{"run id": r["run_id"], "kind": r["kind"], "task": r["task"], "method": r["method"],
+                  "attack": LEARNED_BY_METHOD.get(r["method"], "?") if r["kind"] == "attack" else "-",
                   "eta": f"{r['eta']:g}", "kappa": f"{r['kappa']:g}", "eta/kappa": f"{r['eta']:g}/{r['kappa']:g}",
                   "seed": str(r["seed"]), "status": r["shown"],
                   "steps": f"{r['steps_done'] or 0:,}/{r['num_timesteps'] or 0:,}",
@@ -533,6 +536,11 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
         if run.get(key) is not None:
             run[key] = _utc(run[key])
     console.print_json(json.dumps(run, default=str))
+    if run["kind"] == "attack":  # its method names only the adversary's architecture
+        from asabench.attacks import LEARNED_BY_METHOD
+
+        console.print(f"[bold]attacker[/bold]: the learned '{LEARNED_BY_METHOD.get(run['method'], '?')}' attack "
+                      f"({run['method']} architecture) against {run['parent']}")
     if shown in SHOWN_STATUSES:  # what to do next; a failed run's message already says why
         why = "its process is gone" if shown == "stale" else "it was stopped"
         how = ("rerun its `asabench train` command with --resume" if run["kind"] == "train"

@@ -245,6 +245,31 @@ def test_ls_keeps_run_ids_whole_on_a_narrow_terminal(tmp_path):
     assert run_id in out and "attack" in out and "nhybrid" in out and max(map(len, out.splitlines())) <= 80
 
 
+def test_ls_and_show_name_an_attackers_attack(tmp_path):
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path)
+    common = dict(task="PendulumSwingup", seed=0, config={}, code_version=None, packages=None, device=None,
+                  num_timesteps=100)
+    reg.claim_run("pendulumswingup-asa-aaaa-s0", kind="train", method="asa", eta=0.1, kappa=0.1, **common)
+    reg.claim_run("pendulumswingup-asa-bbbb-s0", kind="attack", method="asa", eta=0.1, kappa=0.1,
+                  parent="pendulumswingup-ppo-cccc-s0", **common)
+    reg.claim_run("pendulumswingup-nhybrid-dddd-s0", kind="attack", method="nhybrid", eta=0.1, kappa=0.1,
+                  parent="pendulumswingup-ppo-cccc-s0", **common)
+    result = runner.invoke(app, ["ls", "--results", str(tmp_path)], env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    header = next(line for line in result.output.splitlines() if line.startswith("run id"))
+    col = header.index("attack")
+    shown = {line.split()[0]: line[col:].split()[0] for line in result.output.splitlines()
+             if line.startswith("pendulumswingup-")}
+    assert shown == {"pendulumswingup-asa-aaaa-s0": "-", "pendulumswingup-asa-bbbb-s0": "hybrid",
+                     "pendulumswingup-nhybrid-dddd-s0": "naive-hybrid"}, result.output
+    result = runner.invoke(app, ["show", "pendulumswingup-asa-bbbb-s0", "--results", str(tmp_path)],
+                           env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    assert "the learned 'hybrid' attack (asa architecture) against pendulumswingup-ppo-cccc-s0" in result.output
+
+
 def test_config_file_values_are_kept_unless_an_option_names_them(tmp_path):
     cfg = tmp_path / "nr.toml"
     cfg.write_text('env = "CartpoleBalance"\nmethod = "nr"\neta = 0.1\nnum_envs = 64\n')

@@ -50,6 +50,8 @@ ATTACKS: dict[str, AttackKind] = {a.name: a for a in (
 )}
 
 LEARNED = tuple(a for a, k in ATTACKS.items() if k.family == "learned")
+# An attacker run is stored under the method whose adversary architecture it uses.
+LEARNED_BY_METHOD = {k.method: a for a, k in ATTACKS.items() if k.family == "learned"}
 
 
 def get_attack(name: str, target: str | None = None) -> AttackKind:
