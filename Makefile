@@ -5,10 +5,11 @@ BIN := $(VENV)/bin
 RESULTS ?= results
 SUITE ?= suites/smoke.toml
 
-.PHONY: help install test test-fast smoke quick paper stability stability-tanh report wheelhouse bench-cpu clean
+.PHONY: help install lock test test-fast smoke quick paper stability stability-tanh report wheelhouse bench-cpu clean
 
 help:
-	@echo "make install     create $(VENV) and install asabench with its pinned dependencies"
+	@echo "make install     create $(VENV) and install asabench with its pinned dependencies (constraints.txt)"
+	@echo "make lock        rewrite constraints.txt from what $(VENV) holds (after changing pyproject.toml)"
 	@echo "make test        run the test suite (CPU, tiny configurations)"
 	@echo "make smoke       sweep + report on suites/smoke.toml (CPU, a few minutes)"
 	@echo "make quick       sweep + report on suites/quick.toml (one GPU, 15-30 min)"
@@ -24,8 +25,10 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 
+# constraints.txt pins every package, transitive ones included, so a fresh clone installs what CI
+# passed with; pyproject.toml keeps the ranges a user's own environment may resolve within.
 install: $(BIN)/python
-	$(BIN)/pip install -q -e '.[dev,ray]'
+	$(BIN)/pip install -q -c constraints.txt -e '.[dev,ray]'
 	$(BIN)/asabench --help > /dev/null && echo "installed: $(BIN)/asabench"
 
 # Test processes (pytest-xdist). Whole files go to one process, so a module's trained fixture is
@@ -61,6 +64,11 @@ stability-tanh:
 
 report:
 	$(BIN)/asabench report --results $(RESULTS) --out $(RESULTS)/report
+
+lock: $(BIN)/python
+	{ echo "# Every package \`make install\` installs, at the versions CI last passed with (pip freeze of its venv)."; \
+	  echo "# Regenerate with \`make lock\` after changing pyproject.toml; pyproject keeps the ranges, this file the exact set."; \
+	  $(BIN)/pip freeze --exclude-editable --disable-pip-version-check; } > constraints.txt
 
 wheelhouse:
 	bash tools/wheelhouse.sh
