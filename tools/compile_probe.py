@@ -1,0 +1,66 @@
+"""How a method's `iterate` program's compile time grows with the number of vmapped seeds.
+
+    python tools/compile_probe.py --task CheetahRun --scale cpu --seeds 1,2,5
+    XLA_FLAGS=--xla_gpu_autotune_level=0 python tools/compile_probe.py --task CheetahRun --scale paper
+
+For each K it lowers and compiles `Trainer._iterate` (the seed-vmapped training iteration) at K
+seeds with JAX's ahead-of-time API, so the times are tracing+lowering and XLA's compile alone: no
+execution, no persistent cache (it is never enabled here). It prints one line per K with the
+optimised program's instruction count, then a Markdown table. benchmarks/README.md quotes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import time
+
+
+def probe(task: str, method: str, scale: str, seeds: list[int]) -> list[dict]:
+    import jax
+    import jax.numpy as jnp
+
+    from asabench.bench import bench_config
+    from asabench.bench_measure import init_states
+    from asabench.trainer import make_train
+
+    cfg = bench_config(task, method, scale, {})
+    trainer = make_train(cfg)
+    rows = []
+    for k in seeds:
+        state = init_states(trainer, k)
+        args = (state, jnp.int32(0), jnp.float32(cfg.eta), jnp.float32(cfg.kappa))
+        t0 = time.perf_counter()
+        lowered = trainer._iterate.lower(*args)
+        t1 = time.perf_counter()
+        compiled = lowered.compile()
+        t2 = time.perf_counter()
+        ops = len(re.findall(r"^\s+\S+ = ", compiled.as_text(), re.M))
+        rows.append({"seeds": k, "lower_s": t1 - t0, "compile_s": t2 - t1, "hlo_instructions": ops,
+                     "device": jax.devices()[0].device_kind})
+        print(f"K={k}: lower {t1 - t0:.1f}s, XLA compile {t2 - t1:.1f}s, {ops} optimised HLO instructions",
+              flush=True)
+        del state, compiled
+    return rows
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", default="CheetahRun")
+    ap.add_argument("--method", default="asa")
+    ap.add_argument("--scale", default="cpu", choices=("cpu", "paper"))
+    ap.add_argument("--seeds", default="1,2,5", help="comma-separated K values")
+    a = ap.parse_args(argv)
+    import os
+
+    rows = probe(a.task, a.method, a.scale, [int(k) for k in a.seeds.split(",")])
+    print(f"\n{a.task} {a.method} iterate, scale {a.scale}, on {rows[0]['device']}; "
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}\n")
+    print("| seeds | lower_s | compile_s | vs K=first | optimised HLO instructions |\n|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['seeds']} | {r['lower_s']:.1f} | {r['compile_s']:.1f} | "
+              f"{r['compile_s'] / rows[0]['compile_s']:.2f}x | {r['hlo_instructions']:,} |")
+
+
+if __name__ == "__main__":
+    main()
