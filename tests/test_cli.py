@@ -210,8 +210,9 @@ def test_a_killed_run_reads_stale_and_times_read_as_dates(tmp_path):
     args = ["--results", str(tmp_path)]
     result = runner.invoke(app, ["ls", "--status", "stale"] + args, env={"COLUMNS": "300"})
     assert result.exit_code == 0, result.output
-    rows = [ln.split() for ln in result.output.splitlines() if ln.startswith("t-ppo-")]
-    assert [(r[0], r[7]) for r in rows] == [("t-ppo-aaaa-s1", "stale")], result.output  # run id, status
+    header = next(ln for ln in result.output.splitlines() if ln.startswith("run id")).split()[2:]  # after "run id"
+    rows = [dict(zip(["run id"] + header, ln.split())) for ln in result.output.splitlines() if ln.startswith("t-ppo-")]
+    assert [(r["run id"], r["status"]) for r in rows] == [("t-ppo-aaaa-s1", "stale")], result.output
     result = runner.invoke(app, ["ls", "--status", "running"] + args, env={"COLUMNS": "300"})
     assert "t-ppo-aaaa-s0" in result.output and "t-ppo-aaaa-s1" not in result.output
     result = runner.invoke(app, ["show", "t-ppo-aaaa-s1"] + args, env={"COLUMNS": "300"})
