@@ -713,9 +713,12 @@ def test_std_bars_stop_at_the_return_range():
     bars = std_bars([800.0, 100.0, 500.0, 0.0], [300.0, 250.0, 100.0, 0.0], 1000.0)
     assert bars.tolist() == [[300.0, 100.0, 100.0, 0.0], [200.0, 250.0, 100.0, 0.0]]
     # three series over budgets 0.05 apart take half of the gap, centred on the budget
-    assert np.allclose(dodge([0.05, 0.10, 0.20], 3, 0, share=0.5),
+    grid = [0.05, 0.10, 0.20]
+    assert np.allclose(dodge([0.05, 0.10, 0.20], 3, 0, grid, share=0.5),
                        [0.05 - 0.025 / 3, 0.10 - 0.025 / 3, 0.20 - 0.025 / 3])
-    assert np.allclose(dodge([0.05, 0.10], 3, 1), [0.05, 0.10])
+    assert np.allclose(dodge([0.05, 0.10], 3, 1, grid), [0.05, 0.10])
+    # a series with fewer budgets moves by the same step as the others
+    assert np.allclose(dodge([0.05, 0.20], 3, 2, grid, share=0.5), [0.05 + 0.025 / 3, 0.20 + 0.025 / 3])
 
 
 def test_figures_6_and_8_draw_no_bar_outside_the_return_range(built, tmp_path, monkeypatch):

@@ -81,13 +81,13 @@ def std_bars(means, stds, top: float) -> np.ndarray:
     return np.vstack([np.maximum(low, 0.0), np.maximum(high, 0.0)])
 
 
-def dodge(xs, n: int, i: int, share: float = 0.35) -> np.ndarray:
+def dodge(xs, n: int, i: int, grid, share: float = 0.35) -> np.ndarray:
     """Series i of n shifted along x so that their markers and bars sit side by side: together they
-    take `share` of the smallest gap between x values."""
-    xs = np.asarray(xs, float)
-    gaps = np.diff(np.unique(xs))
+    take `share` of the smallest gap between the panel's x values (`grid`, every series' x), so that
+    each series moves by the same step whichever x values it has."""
+    gaps = np.diff(np.unique(np.asarray(grid, float)))
     step = share * (gaps.min() if gaps.size else 0.1) / max(n, 1)
-    return xs + step * (i - (n - 1) / 2)
+    return np.asarray(xs, float) + step * (i - (n - 1) / 2)
 
 
 # -- Figures 3 and 7: learning curves ----------------------------------------------------------
@@ -285,9 +285,9 @@ def fig6_vulnerability(evaluations, out_dir, tasks=None, runs=None, stamp="") ->
         n = len(series)
         for i, (attack, pts) in enumerate(series.items()):
             color, ls, marker = ATTACK_STYLE.get(attack, ("#7f7f7f", "-", "o"))
-            x = dodge([p[0] for p in pts], n, i) if len(ticks) > 1 else np.array([p[0] for p in pts])
+            x = dodge([p[0] for p in pts], n, i, ticks)
             means = [p[1]["mean"] for p in pts]
-            # Dotted (random-noise) lines last and on top: they often run on a learned attack's line.
+            # Dotted (random-noise) lines on top: they often run along a learned attack's line.
             ax.errorbar(x, means, yerr=std_bars(means, [p[1]["std"] for p in pts], top), color=color, ls=ls,
                         marker=marker, ms=4, lw=1.3, capsize=2, label=attack, zorder=3 if ls == ":" else 2)
         ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
@@ -333,10 +333,11 @@ def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
                         ha="center", va="top", fontsize=7, color="#a00000",
                         bbox=dict(facecolor="white", alpha=0.85, lw=0, pad=1.5))
             drawn = [m for m, pts in per.items() if pts]
+            grid = [p[0] for m in drawn for p in per[m]]
             for i, method in enumerate(drawn):
                 pts = per[method]
                 means = [p[1]["mean"] for p in pts]
-                ax.errorbar(dodge([p[0] for p in pts], len(drawn), i), means,
+                ax.errorbar(dodge([p[0] for p in pts], len(drawn), i, grid), means,
                             yerr=std_bars(means, [p[1]["std"] for p in pts], top),
                             color=method_color(method), marker="o", ms=3.5, lw=1.3, capsize=2, label=label(method))
             ax.axvline(1.0, color="#999999", lw=0.8, ls=":")
