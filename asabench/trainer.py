@@ -76,7 +76,11 @@ class Trainer:
 
     def iterate(self, state: TrainState, phase: int):
         """One training iteration for every seed: -> (state, metrics). Donates `state`."""
-        return self._iterate(state, jnp.int32(phase), jnp.float32(self.cfg.eta), jnp.float32(self.cfg.kappa))
+        return self._iterate(*self.iterate_args(state, phase))
+
+    def iterate_args(self, state: TrainState, phase: int) -> tuple:
+        """The iteration program's arguments (`_iterate.lower(*args)` compiles it ahead of time)."""
+        return state, jnp.int32(phase), jnp.float32(self.cfg.eta), jnp.float32(self.cfg.kappa)
 
     def compiled_programs(self) -> int:
         """How many iteration programs have been compiled (1 after any number of iterations)."""

@@ -5,33 +5,33 @@
 
 For each K it lowers and compiles `Trainer._iterate` (the seed-vmapped training iteration) at K
 seeds with JAX's ahead-of-time API, so the times are tracing+lowering and XLA's compile alone: no
-execution, no persistent cache (it is never enabled here). It prints one line per K with the
+execution, and JAX's persistent compilation cache switched off. It prints one line per K with the
 optimised program's instruction count, then a Markdown table. benchmarks/README.md quotes it.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import time
 
 
 def probe(task: str, method: str, scale: str, seeds: list[int]) -> list[dict]:
     import jax
-    import jax.numpy as jnp
 
     from asabench.bench import bench_config
     from asabench.bench_measure import init_states
     from asabench.trainer import make_train
 
+    jax.config.update("jax_enable_compilation_cache", False)  # a cache hit would time a load, not a compile
     cfg = bench_config(task, method, scale, {})
     trainer = make_train(cfg)
     rows = []
     for k in seeds:
         state = init_states(trainer, k)
-        args = (state, jnp.int32(0), jnp.float32(cfg.eta), jnp.float32(cfg.kappa))
         t0 = time.perf_counter()
-        lowered = trainer._iterate.lower(*args)
+        lowered = trainer._iterate.lower(*trainer.iterate_args(state, 0))
         t1 = time.perf_counter()
         compiled = lowered.compile()
         t2 = time.perf_counter()
@@ -51,8 +51,6 @@ def main(argv=None) -> None:
     ap.add_argument("--scale", default="cpu", choices=("cpu", "paper"))
     ap.add_argument("--seeds", default="1,2,5", help="comma-separated K values")
     a = ap.parse_args(argv)
-    import os
-
     rows = probe(a.task, a.method, a.scale, [int(k) for k in a.seeds.split(",")])
     print(f"\n{a.task} {a.method} iterate, scale {a.scale}, on {rows[0]['device']}; "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}\n")
