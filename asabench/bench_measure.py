@@ -9,7 +9,6 @@ dict of the row's columns; none writes files.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import datetime as _dt
 import json
 import math
@@ -506,42 +505,45 @@ def measure_interleaved(programs: _Programs, cfgs: dict[str, Any], effort: dict[
 
 
 def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, seeds: int) -> dict[str, Any]:
-    """Figure-4-like grid: grid_size^2 (eta, kappa) cells x seeds x episodes in one program."""
+    """Figure-4-like grid: grid_size^2 (eta, kappa) cells x seeds x episodes, run by the programs
+    `asabench eval` runs (`evaluation.grid_executables`: the reset and the rollout, compiled
+    together)."""
     import jax
     import jax.numpy as jnp
 
     from asabench import evaluation
+    from asabench.ppo import PlayerState
 
     trainer = programs.trainer(cfg)
     states = init_states(trainer, seeds)
+    cells = grid_size**2 * seeds  # budget-major: cell b * seeds + s is seed s at budget b
+    per_cell = lambda x: jnp.tile(x, (grid_size**2,) + (1,) * (x.ndim - 1))  # noqa: E731
+    policy = lambda p: jax.tree_util.tree_map(per_cell, PlayerState(p.params, None, p.stats))  # noqa: E731
     values = jnp.linspace(0.05, 0.25, grid_size)
-    etas, kappas = (g.reshape(-1) for g in jnp.meshgrid(values, values, indexing="ij"))
-    keys = jax.random.split(jax.random.PRNGKey(7), seeds)
-
-    def cell(state, key, eta, kappa):
-        game = dataclasses.replace(trainer.game, eta=eta, kappa=kappa)
-        return evaluation.episode_returns(game, state.protagonist, state.adversary, key, episodes)
-
-    over_seeds = jax.vmap(cell, in_axes=(0, 0, None, None))
-    grid = jax.jit(jax.vmap(over_seeds, in_axes=(None, None, 0, 0)))
+    etas, kappas = (jnp.repeat(g.reshape(-1), seeds) for g in jnp.meshgrid(values, values, indexing="ij"))
+    ones = jnp.ones(cells, jnp.float32)
+    game = trainer.game
+    key = (cfg.env, cfg.impl, cfg.action_repeat, cfg.episode_length, game.protagonist, game.adversary, episodes, True)
+    rollout_args = (policy(states.protagonist), policy(states.adversary), etas, kappas, ones, ones)
+    reset_args = lambda k: (ones, ones, per_cell(jax.random.split(jax.random.PRNGKey(k), seeds)))  # noqa: E731
     with CompileMonitor() as mon:
         t0 = time.perf_counter()
-        compiled = grid.lower(states, keys, etas, kappas).compile()
+        [compiled] = evaluation.grid_executables([(key, reset_args(7), rollout_args)], log=lambda *_: None)
         t1 = time.perf_counter()
-    out = np.asarray(_block(compiled(states, keys, etas, kappas)))
+    out = np.asarray(_block(evaluation.run_grid(compiled, reset_args(7), rollout_args)[0]))
     t2 = time.perf_counter()
-    _block(compiled(states, jax.random.split(jax.random.PRNGKey(8), seeds), etas, kappas))
+    _block(evaluation.run_grid(compiled, reset_args(8), rollout_args))
     t3 = time.perf_counter()
-    if out.shape != (grid_size**2, seeds, episodes) or not np.all(np.isfinite(out)):
+    if out.shape != (cells, episodes) or not np.all(np.isfinite(out)):
         raise RuntimeError(f"grid returned shape {out.shape}, finite={np.all(np.isfinite(out))}")
-    steps = grid_size**2 * seeds * episodes * trainer.env.episode_steps * cfg.action_repeat
+    steps = cells * episodes * trainer.env.episode_steps * cfg.action_repeat
     return {"env_steps_per_s": steps / (t3 - t2), "compile_s": t1 - t0,
             "first_call_s": t2 - t0, "measured_s": t3 - t2, "iterations": 1, "env_steps": steps,
-            "peak_mem_mib": _peak_mib(), "program_mem_mib": _program_mib(compiled),
+            "peak_mem_mib": _peak_mib(), "program_mem_mib": _program_mib(compiled[1]),
             "cache": mon.cache,
             "notes": (f"{grid_size}x{grid_size} budgets x {seeds} seeds x {episodes} episodes x "
-                      f"{trainer.env.episode_steps} agent steps; wall incl. compile {t2 - t0:.1f}s, "
-                      f"excl. compile {t3 - t2:.1f}s")}
+                      f"{trainer.env.episode_steps} agent steps; reset and rollout programs compiled together; "
+                      f"wall incl. compile {t2 - t0:.1f}s, excl. compile {t3 - t2:.1f}s")}
 
 
 def probe_compile(task: str, method: str, scale: str, seeds: int, cache_dir: str | None,

@@ -1,8 +1,10 @@
-"""Batched evaluation: every episode of an evaluation runs in parallel in one compiled program.
+"""Batched evaluation: every episode of an evaluation runs in parallel, all cells of a grid at once.
 
 Episodes start from fresh resets and run the full length with no auto-reset; the return is the
 sum of true rewards until the episode ends. The protagonist acts with its mean action unless
 `deterministic=False`; an attacker always samples from its policy (a random attacker must).
+A grid runs as two compiled programs, the resets and then the rollouts, so that every attack
+kind of a task shares the reset and the programs compile side by side (`grid_executables`).
 """
 
 from __future__ import annotations
@@ -36,13 +38,21 @@ def whitebox_state(prot, kappa, obs_size: int):
                        opt_state=None, stats=init_stats(obs_size))
 
 
-def episode_outcomes(game: Game, prot, adv, key, num_episodes: int, deterministic: bool = True):
-    """-> ([num_episodes] returns, [num_episodes] diverged flags). Traceable: callers jit and vmap it.
+def initial_states(env, key, num_episodes: int):
+    """-> (reset states of `num_episodes` episodes, the key their rollout draws from).
+
+    How `key` is split is part of the stored results: common random numbers give every attack on
+    a run the same initial states (`_key_for`), and the dm_control backend replays these keys."""
+    keys = jax.random.split(key, num_episodes + 1)
+    return jax.vmap(env.reset)(keys[1:]), keys[0]
+
+
+def outcomes_from(game: Game, prot, adv, state, key, deterministic: bool = True):
+    """Run episodes from their reset `state` (batched) to the end. -> (returns, diverged flags).
 
     A diverged episode (its simulation turned NaN; TaskEnv ends it there, unpaid) keeps what it
     earned before, which is a return the policy did not finish: its flag says so."""
-    keys = jax.random.split(key, num_episodes + 1)
-    state = jax.vmap(game.env.reset)(keys[1:])
+    num_episodes = state.obs.shape[0]
     v_step = jax.vmap(game.env.step)
 
     def step(carry, k):
@@ -54,8 +64,16 @@ def episode_outcomes(game: Game, prot, adv, key, num_episodes: int, deterministi
         return (nxt, total, alive, diverged), None
 
     init = (state, jnp.zeros(num_episodes), jnp.ones(num_episodes), jnp.zeros(num_episodes, bool))
-    (_, total, _, diverged), _ = jax.lax.scan(step, init, jax.random.split(keys[0], game.env.episode_steps))
+    (_, total, _, diverged), _ = jax.lax.scan(step, init, jax.random.split(key, game.env.episode_steps))
     return total, diverged
+
+
+def episode_outcomes(game: Game, prot, adv, key, num_episodes: int, deterministic: bool = True):
+    """-> ([num_episodes] returns, [num_episodes] diverged flags), from fresh resets drawn from
+    `key`. Traceable: callers jit and vmap it. The grid below runs the same two steps as two
+    programs (`initial_states`, then `outcomes_from`)."""
+    state, key = initial_states(game.env, key, num_episodes)
+    return outcomes_from(game, prot, adv, state, key, deterministic)
 
 
 def episode_returns(game: Game, prot, adv, key, num_episodes: int, deterministic: bool = True):
@@ -121,21 +139,97 @@ def scaled_model(env: TaskEnv, mass_scale, damping_scale):
         raw._mjx_model = base
 
 
+@functools.lru_cache(maxsize=16)
+def _grid_env(task: str, impl: str, action_repeat: int, episode_length: int) -> TaskEnv:
+    return TaskEnv(tasks.load_env(task, impl), action_repeat, episode_length)
+
+
+@functools.lru_cache(maxsize=16)
+def _reset_program(task: str, impl: str, action_repeat: int, episode_length: int, num_episodes: int):
+    """jit(vmap over cells) of `initial_states` under each cell's model scales.
+
+    A program of its own, not part of the rollout's: every attack kind of a task shares it, so a
+    grid of several kinds compiles the reset once (CheetahRun's, which lets the body settle for
+    200 physics steps, took 32 s of a GPU compile), and it compiles beside the rollouts."""
+    env = _grid_env(task, impl, action_repeat, episode_length)
+
+    def cell(mass, damping, key):
+        with scaled_model(env, mass, damping):
+            return initial_states(env, key, num_episodes)
+
+    return jax.jit(jax.vmap(cell))
+
+
 @functools.lru_cache(maxsize=64)
-def _grid_program(task: str, impl: str, action_repeat: int, episode_length: int, protagonist: Protagonist,
-                  adversary, num_episodes: int, deterministic: bool):
-    """jit(vmap over cells) of episode_outcomes; cached so a grid compiles once per shape."""
-    env = TaskEnv(tasks.load_env(task, impl), action_repeat, episode_length)
+def _rollout_program(task: str, impl: str, action_repeat: int, episode_length: int, protagonist: Protagonist,
+                     adversary, deterministic: bool):
+    """jit(vmap over cells) of `outcomes_from`: one attack kind's episodes from their resets."""
+    env = _grid_env(task, impl, action_repeat, episode_length)
     whitebox = isinstance(adversary, WhiteBoxAdversary)
 
-    def cell(prot, adv, eta, kappa, mass, damping, key):
+    def cell(prot, adv, eta, kappa, mass, damping, state, key):
         if whitebox:
             adv = whitebox_state(prot, kappa, env.obs_size)
         game = Game(env, protagonist, adversary, eta, kappa)
         with scaled_model(env, mass, damping):
-            return episode_outcomes(game, prot, adv, key, num_episodes, deterministic)
+            return outcomes_from(game, prot, adv, state, key, deterministic)
 
     return jax.jit(jax.vmap(cell))
+
+
+_EXECUTABLES: dict[tuple, object] = {}  # (program, argument signature) -> compiled; per process
+
+
+def _signature(args) -> tuple:
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    # arrays or their shapes; a weak type is part of what a compiled executable accepts
+    return (tree,) + tuple((tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False)))
+                                for x in leaves)
+
+
+def _shapes(info):
+    """A lowered or compiled program's outputs as plain shapes (no sharding or layout to impose)."""
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type), info)
+
+
+def grid_executables(batches: list[tuple[tuple, tuple, tuple]], log=print) -> list[tuple]:
+    """[(group key, reset arguments, rollout arguments)] -> [(reset, rollout) executables].
+
+    A group key is (task, impl, action_repeat, episode_length, protagonist network, adversary
+    network, episodes, deterministic). The rollout's arguments are those before the reset's
+    outputs (its state and key), which come last. Every program not yet compiled in this process
+    is compiled now, all of them together (`compiling.compile_together`); the same reset serves
+    all groups of a task and shape.
+    """
+    from asabench.compiling import compile_together
+
+    names, todo = [], {}
+    for key, reset_args, rollout_args in batches:
+        task, impl, repeat, length, prot_net, adv_net, episodes, deterministic = key
+        reset = _reset_program(task, impl, repeat, length, episodes)
+        rollout = _rollout_program(task, impl, repeat, length, prot_net, adv_net, deterministic)
+        r_name = (reset, _signature(reset_args))
+        if r_name not in _EXECUTABLES and r_name not in todo:
+            todo[r_name] = reset.lower(*reset_args)
+        state = _shapes((todo[r_name] if r_name in todo else _EXECUTABLES[r_name]).out_info)
+        o_name = (rollout, _signature((rollout_args, state)))
+        if o_name not in _EXECUTABLES and o_name not in todo:
+            todo[o_name] = rollout.lower(*rollout_args, *state)
+        names.append((r_name, o_name))
+    if todo:
+        t0 = time.time()
+        if len(_EXECUTABLES) + len(todo) > 256:  # a long-lived process (a sweep) keeps its newest
+            _EXECUTABLES.clear()
+        _EXECUTABLES.update(zip(todo, compile_together(list(todo.values()))))
+        log(f"compiled {len(todo)} evaluation program(s) in {time.time() - t0:.1f}s")
+    return [(_EXECUTABLES[r], _EXECUTABLES[o]) for r, o in names]
+
+
+def run_grid(executables: tuple, reset_args: tuple, rollout_args: tuple):
+    """-> (returns [cells, episodes], diverged [cells, episodes]) of one batch of cells."""
+    reset, rollout = executables
+    state, key = reset(*reset_args)
+    return rollout(*rollout_args, state, key)
 
 
 def _key_for(run_id: str, episodes: int):
@@ -269,27 +363,43 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
         if adv_state is None:  # white-box: filled inside the program from the victim
             adv_state = PlayerState({}, None, init_stats(d_s))
         groups.setdefault(key, []).append((cell, prot_state, adv_state, cfg))
+    # One batch size per task and episode count, however many cells each attack kind has: every
+    # batch has one shape (no recompiles), and all the groups of a task share one reset program;
+    # padding a small group costs less than compiling a second reset.
+    largest: dict[tuple, int] = {}
     for key, members in groups.items():
-        program = _grid_program(*key)
-        for start in range(0, len(members), chunk):
-            interrupt.check()
-            part = members[start:start + chunk]
-            size = min(chunk, len(members))
-            padded = part + [part[-1]] * (size - len(part))  # one shape per group: no recompiles
-            t0 = time.time()
-            returns, diverged = program(
-                _stack([m[1] for m in padded]), _stack([m[2] for m in padded]),
-                jnp.asarray([m[0].eta for m in padded], jnp.float32),
-                jnp.asarray([m[0].kappa for m in padded], jnp.float32),
-                jnp.asarray([m[0].mass_scale for m in padded], jnp.float32),
-                jnp.asarray([m[0].damping_scale for m in padded], jnp.float32),
-                jnp.stack([_key_for(m[0].run_id, m[0].episodes) for m in padded]))
-            returns, diverged = map(np.asarray, jax.device_get((returns, diverged)))
-            for (cell, _, _, cfg), r, d in zip(part, returns, diverged):
-                registry.put_evaluation({**cell.spec(), "returns": [float(x) for x in r],
-                                         "diverged": int(d.sum()), "code_version": provenance.code_version(),
-                                         "device": provenance.device_description()})
-            lost = int(diverged[:len(part)].sum())
-            note = f"; {lost} episode(s) diverged (their returns stop there)" if lost else ""
-            log(f"evaluated {len(part)} cell(s) of {key[0]} / {part[0][0].attack} in {time.time() - t0:.1f}s{note}")
+        largest[key[:4] + key[6:7]] = max(largest.get(key[:4] + key[6:7], 0), len(members))
+    plan = []  # (group key, its cells, the batch size of its group)
+    for key, members in groups.items():
+        size = min(chunk, largest[key[:4] + key[6:7]])
+        plan += [(key, members[start:start + chunk], size) for start in range(0, len(members), chunk)]
+    firsts = {key: _batch_args(part, size) for key, part, size in reversed(plan)}
+    interrupt.check()  # a stop request swallowed earlier: before minutes of compiling
+    grid_executables([(k, *args) for k, args in firsts.items()], log)  # every program, compiled together
+    del firsts
+    for key, part, size in plan:
+        interrupt.check()
+        t0 = time.time()
+        args = _batch_args(part, size)
+        returns, diverged = run_grid(grid_executables([(key, *args)], log)[0], *args)
+        returns, diverged = map(np.asarray, jax.device_get((returns, diverged)))
+        for (cell, _, _, cfg), r, d in zip(part, returns, diverged):
+            registry.put_evaluation({**cell.spec(), "returns": [float(x) for x in r],
+                                     "diverged": int(d.sum()), "code_version": provenance.code_version(),
+                                     "device": provenance.device_description()})
+        lost = int(diverged[:len(part)].sum())
+        note = f"; {lost} episode(s) diverged (their returns stop there)" if lost else ""
+        log(f"evaluated {len(part)} cell(s) of {key[0]} / {part[0][0].attack} in {time.time() - t0:.1f}s{note}")
     return ids
+
+
+def _batch_args(part: list, size: int) -> tuple[tuple, tuple]:
+    """(reset arguments, rollout arguments) of a batch of cells, padded to `size` with its last."""
+    padded = part + [part[-1]] * (size - len(part))
+    cells = [m[0] for m in padded]
+    f32 = lambda xs: jnp.asarray(xs, jnp.float32)  # noqa: E731
+    mass, damping = f32([c.mass_scale for c in cells]), f32([c.damping_scale for c in cells])
+    keys = jnp.stack([_key_for(c.run_id, c.episodes) for c in cells])
+    return ((mass, damping, keys),
+            (_stack([m[1] for m in padded]), _stack([m[2] for m in padded]),
+             f32([c.eta for c in cells]), f32([c.kappa for c in cells]), mass, damping))

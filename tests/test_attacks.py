@@ -112,7 +112,7 @@ def test_attack_names_and_budgets_are_validated():
     check_budgets(get_attack("co-trained"), 0.0, 0.1)
 
 
-def test_grid_is_idempotent_and_scales_change_dynamics(registry):
+def test_grid_is_idempotent_and_scales_change_dynamics(registry, monkeypatch):
     from asabench import runner
     from conftest import tiny_config
 
@@ -128,8 +128,23 @@ def test_grid_is_idempotent_and_scales_change_dynamics(registry):
     finally:
         interrupt.clear()  # process-wide: a request left set would stop pytest itself later
     assert registry.find_evaluations() == []
-    ids = evaluation.evaluate_cells(registry, cells, log=lambda *_: None)
+    monkeypatch.setattr(evaluation, "_EXECUTABLES", {})  # count this grid's compiles alone
+    logs = []
+    ids = evaluation.evaluate_cells(registry, cells, log=logs.append)
     assert len(set(ids)) == 3 and len(registry.find_evaluations()) == 3
+    # Two attack kinds (two rollout programs) share one reset program, all compiled in one go.
+    assert [line for line in logs if line.startswith("compiled")][0].startswith("compiled 3 evaluation program(s)")
+    assert sum(line.startswith("compiled") for line in logs) == 1
+    # The grid's two programs (reset, then rollout) return what the one traceable function does.
+    cfg, policy, desc = evaluation.PolicyCache(registry).get(run_id)
+    prot_net = Protagonist(desc["obs_size"], desc["action_size"], cfg.policy_hidden_layer_sizes,
+                           cfg.value_hidden_layer_sizes)
+    game = Game(TaskEnv(tasks.load_env(cfg.env, cfg.impl), cfg.action_repeat, cfg.episode_length), prot_net,
+                Adversary("none", desc["obs_size"], desc["action_size"]), 0.0, 0.0)
+    prot = PlayerState(policy["protagonist"]["params"], None, policy["protagonist"]["stats"])
+    none = PlayerState({}, None, init_stats(desc["obs_size"]))
+    direct = jax.jit(lambda k: evaluation.episode_returns(game, prot, none, k, 3))(evaluation._key_for(run_id, 3))
+    np.testing.assert_allclose(registry.get_evaluation(ids[0])["returns"], np.asarray(direct), rtol=1e-5, atol=1e-4)
     rows = {r["eval_id"]: r for r in registry.find_evaluations()}
     first = [rows[i]["created"] for i in ids]
     assert evaluation.evaluate_cells(registry, cells, log=lambda *_: None) == ids  # reused, not recomputed

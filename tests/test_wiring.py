@@ -249,3 +249,17 @@ def test_a_training_iteration_with_diverging_environments_carries_on_and_counts_
         assert int(m["diverged"][0]) == int(m["episodes"][0]) > 0
     for leaf in jax.tree_util.tree_leaves(jax.device_get((state.protagonist.params, state.adversary.params))):
         assert np.all(np.isfinite(leaf))
+
+
+def test_compile_together_returns_each_program_compiled_in_order(monkeypatch):
+    from asabench import compiling
+
+    fns = [jax.jit(lambda x, k=k: jnp.sin(x) * k + k) for k in range(5)]
+    x = jnp.linspace(0.0, 1.0, 7)
+    for threads in (1, 3):  # fewer threads than programs: a pool that queues them
+        monkeypatch.setattr(compiling, "MAX_THREADS", threads)
+        compiled = compiling.compile_together([f.lower(jax.ShapeDtypeStruct(x.shape, x.dtype)) for f in fns])
+        assert len(compiled) == 5
+        for k, c in enumerate(compiled):
+            np.testing.assert_allclose(np.asarray(c(x)), np.sin(np.asarray(x)) * k + k, rtol=1e-6)
+    assert compiling.compile_together([]) == []
