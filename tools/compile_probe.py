@@ -51,7 +51,18 @@ def main(argv=None) -> None:
     ap.add_argument("--scale", default="cpu", choices=("cpu", "paper"))
     ap.add_argument("--seeds", default="1,2,5", help="comma-separated K values")
     a = ap.parse_args(argv)
-    rows = probe(a.task, a.method, a.scale, [int(k) for k in a.seeds.split(",")])
+    from asabench.config import ConfigError
+
+    try:
+        seeds = [int(k) for k in a.seeds.split(",")]
+        if min(seeds) < 1:
+            raise ValueError
+    except ValueError:
+        ap.error(f"--seeds takes positive integers separated by commas (got {a.seeds!r})")
+    try:
+        rows = probe(a.task, a.method, a.scale, seeds)
+    except ConfigError as e:  # an unknown task or method: say which names are valid
+        ap.exit(2, f"compile_probe: {e}\n")
     print(f"\n{a.task} {a.method} iterate, scale {a.scale}, on {rows[0]['device']}; "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}\n")
     print("| seeds | lower_s | compile_s | vs K=first | optimised HLO instructions |\n|---|---|---|---|---|")
