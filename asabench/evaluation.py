@@ -178,13 +178,13 @@ def _rollout_program(task: str, impl: str, action_repeat: int, episode_length: i
 
 
 _EXECUTABLES: dict[tuple, object] = {}  # (program, argument signature) -> compiled; per process
+_MAX_EXECUTABLES = 256  # a long-lived process (a sweep) drops what it no longer uses past this
 
 
 def _signature(args) -> tuple:
     leaves, tree = jax.tree_util.tree_flatten(args)
     # arrays or their shapes; a weak type is part of what a compiled executable accepts
-    return (tree,) + tuple((tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False)))
-                                for x in leaves)
+    return (tree,) + tuple((tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False))) for x in leaves)
 
 
 def _shapes(info):
@@ -218,8 +218,10 @@ def grid_executables(batches: list[tuple[tuple, tuple, tuple]], log=print) -> li
         names.append((r_name, o_name))
     if todo:
         t0 = time.time()
-        if len(_EXECUTABLES) + len(todo) > 256:  # a long-lived process (a sweep) keeps its newest
+        if len(_EXECUTABLES) + len(todo) > _MAX_EXECUTABLES:  # keep what this call uses
+            keep = {name: _EXECUTABLES[name] for pair in names for name in pair if name in _EXECUTABLES}
             _EXECUTABLES.clear()
+            _EXECUTABLES.update(keep)
         _EXECUTABLES.update(zip(todo, compile_together(list(todo.values()))))
         log(f"compiled {len(todo)} evaluation program(s) in {time.time() - t0:.1f}s")
     return [(_EXECUTABLES[r], _EXECUTABLES[o]) for r, o in names]
@@ -366,12 +368,13 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
     # One batch size per task and episode count, however many cells each attack kind has: every
     # batch has one shape (no recompiles), and all the groups of a task share one reset program;
     # padding a small group costs less than compiling a second reset.
+    reset_of = lambda key: key[:4] + key[6:7]  # noqa: E731  (task, impl, repeat, length, episodes)
     largest: dict[tuple, int] = {}
     for key, members in groups.items():
-        largest[key[:4] + key[6:7]] = max(largest.get(key[:4] + key[6:7], 0), len(members))
+        largest[reset_of(key)] = max(largest.get(reset_of(key), 0), len(members))
     plan = []  # (group key, its cells, the batch size of its group)
     for key, members in groups.items():
-        size = min(chunk, largest[key[:4] + key[6:7]])
+        size = min(chunk, largest[reset_of(key)])
         plan += [(key, members[start:start + chunk], size) for start in range(0, len(members), chunk)]
     firsts = {key: _batch_args(part, size) for key, part, size in reversed(plan)}
     interrupt.check()  # a stop request swallowed earlier: before minutes of compiling

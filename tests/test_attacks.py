@@ -145,6 +145,13 @@ def test_grid_is_idempotent_and_scales_change_dynamics(registry, monkeypatch):
     none = PlayerState({}, None, init_stats(desc["obs_size"]))
     direct = jax.jit(lambda k: evaluation.episode_returns(game, prot, none, k, 3))(evaluation._key_for(run_id, 3))
     np.testing.assert_allclose(registry.get_evaluation(ids[0])["returns"], np.asarray(direct), rtol=1e-5, atol=1e-4)
+    # Past the cap on kept executables, the ones a call still needs survive the clear-out.
+    before = registry.get_evaluation(ids[0])["returns"]
+    monkeypatch.setattr(evaluation, "_MAX_EXECUTABLES", 3)
+    again = evaluation.evaluate_cells(registry, cells[:2] + [evaluation.EvalCell(run_id, "none", episodes=2)],
+                                      force=True, log=lambda *_: None)  # 2 programs kept, 2 new
+    assert again[0] == ids[0] and registry.get_evaluation(ids[0])["returns"] == before
+    assert len(evaluation._EXECUTABLES) == 4
     rows = {r["eval_id"]: r for r in registry.find_evaluations()}
     first = [rows[i]["created"] for i in ids]
     assert evaluation.evaluate_cells(registry, cells, log=lambda *_: None) == ids  # reused, not recomputed
