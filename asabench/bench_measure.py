@@ -523,7 +523,8 @@ def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, s
     etas, kappas = (jnp.repeat(g.reshape(-1), seeds) for g in jnp.meshgrid(values, values, indexing="ij"))
     ones = jnp.ones(cells, jnp.float32)
     game = trainer.game
-    key = (cfg.env, cfg.impl, cfg.action_repeat, cfg.episode_length, game.protagonist, game.adversary, episodes, True)
+    key = evaluation.GridKey(cfg.env, cfg.impl, cfg.action_repeat, cfg.episode_length, game.protagonist,
+                             game.adversary, episodes, True)
     rollout_args = (policy(states.protagonist), policy(states.adversary), etas, kappas, ones, ones)
     reset_args = lambda k: (ones, ones, per_cell(jax.random.split(jax.random.PRNGKey(k), seeds)))  # noqa: E731
     with CompileMonitor() as mon:

@@ -88,6 +88,7 @@ import functools  # noqa: E402
 import hashlib  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, replace  # noqa: E402
+from typing import NamedTuple  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -99,6 +100,23 @@ from asabench.methods import get_method  # noqa: E402
 from asabench.networks import Adversary, Protagonist  # noqa: E402
 
 MASS_RANGE = (0.25, 2.0)
+
+
+class GridKey(NamedTuple):
+    """What the programs of a group of cells depend on: cells with one key share its programs."""
+
+    task: str
+    impl: str
+    action_repeat: int
+    episode_length: int
+    protagonist: Protagonist
+    adversary: object  # an Adversary or a WhiteBoxAdversary network
+    episodes: int
+    deterministic: bool
+
+    def reset(self) -> tuple:
+        """What the reset program depends on: all attack kinds of a task share it."""
+        return self.task, self.impl, self.action_repeat, self.episode_length, self.episodes
 
 
 @dataclass(frozen=True)
@@ -192,22 +210,20 @@ def _shapes(info):
     return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type), info)
 
 
-def grid_executables(batches: list[tuple[tuple, tuple, tuple]], log=print) -> list[tuple]:
+def grid_executables(batches: list[tuple[GridKey, tuple, tuple]], log=print) -> list[tuple]:
     """[(group key, reset arguments, rollout arguments)] -> [(reset, rollout) executables].
 
-    A group key is (task, impl, action_repeat, episode_length, protagonist network, adversary
-    network, episodes, deterministic). The rollout's arguments are those before the reset's
-    outputs (its state and key), which come last. Every program not yet compiled in this process
-    is compiled now, all of them together (`compiling.compile_together`); the same reset serves
-    all groups of a task and shape.
+    The rollout's arguments are those before the reset's outputs (its state and key), which come
+    last. Every program not yet compiled in this process is compiled now, all of them together
+    (`compiling.compile_together`); the same reset serves all groups of a task and shape.
     """
     from asabench.compiling import compile_together
 
     names, todo = [], {}
     for key, reset_args, rollout_args in batches:
-        task, impl, repeat, length, prot_net, adv_net, episodes, deterministic = key
-        reset = _reset_program(task, impl, repeat, length, episodes)
-        rollout = _rollout_program(task, impl, repeat, length, prot_net, adv_net, deterministic)
+        reset = _reset_program(*key.reset())
+        rollout = _rollout_program(key.task, key.impl, key.action_repeat, key.episode_length, key.protagonist,
+                                   key.adversary, key.deterministic)
         r_name = (reset, _signature(reset_args))
         if r_name not in _EXECUTABLES and r_name not in todo:
             todo[r_name] = reset.lower(*reset_args)
@@ -359,8 +375,8 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
         d_s, d_a = desc["obs_size"], desc["action_size"]
         protagonist = Protagonist(d_s, d_a, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
         adv_net, adv_state = _adversary_for(cell, cfg, policies, d_s, d_a, protagonist)
-        key = (cfg.env, cfg.impl, cfg.action_repeat, cfg.episode_length, protagonist, adv_net, cell.episodes,
-               cell.deterministic)
+        key = GridKey(cfg.env, cfg.impl, cfg.action_repeat, cfg.episode_length, protagonist, adv_net, cell.episodes,
+                      cell.deterministic)
         prot_state = PlayerState(policy["protagonist"]["params"], None, policy["protagonist"]["stats"])
         if adv_state is None:  # white-box: filled inside the program from the victim
             adv_state = PlayerState({}, None, init_stats(d_s))
@@ -368,22 +384,20 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
     # One batch size per task and episode count, however many cells each attack kind has: every
     # batch has one shape (no recompiles), and all the groups of a task share one reset program;
     # padding a small group costs less than compiling a second reset.
-    reset_of = lambda key: key[:4] + key[6:7]  # noqa: E731  (task, impl, repeat, length, episodes)
     largest: dict[tuple, int] = {}
     for key, members in groups.items():
-        largest[reset_of(key)] = max(largest.get(reset_of(key), 0), len(members))
+        largest[key.reset()] = max(largest.get(key.reset(), 0), len(members))
     plan = []  # (group key, its cells, the batch size of its group)
     for key, members in groups.items():
-        size = min(chunk, largest[reset_of(key)])
+        size = min(chunk, largest[key.reset()])
         plan += [(key, members[start:start + chunk], size) for start in range(0, len(members), chunk)]
     firsts = {key: _batch_args(part, size) for key, part, size in reversed(plan)}
     interrupt.check()  # a stop request swallowed earlier: before minutes of compiling
     grid_executables([(k, *args) for k, args in firsts.items()], log)  # every program, compiled together
-    del firsts
     for key, part, size in plan:
         interrupt.check()
         t0 = time.time()
-        args = _batch_args(part, size)
+        args = firsts.pop(key) if key in firsts else _batch_args(part, size)  # a group's chunks are consecutive
         returns, diverged = run_grid(grid_executables([(key, *args)], log)[0], *args)
         returns, diverged = map(np.asarray, jax.device_get((returns, diverged)))
         for (cell, _, _, cfg), r, d in zip(part, returns, diverged):
@@ -392,7 +406,7 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
                                      "device": provenance.device_description()})
         lost = int(diverged[:len(part)].sum())
         note = f"; {lost} episode(s) diverged (their returns stop there)" if lost else ""
-        log(f"evaluated {len(part)} cell(s) of {key[0]} / {part[0][0].attack} in {time.time() - t0:.1f}s{note}")
+        log(f"evaluated {len(part)} cell(s) of {key.task} / {part[0][0].attack} in {time.time() - t0:.1f}s{note}")
     return ids
 
 
