@@ -118,6 +118,11 @@ class GridKey(NamedTuple):
         """What the reset program depends on: all attack kinds of a task share it."""
         return self.task, self.impl, self.action_repeat, self.episode_length, self.episodes
 
+    def rollout(self) -> tuple:
+        """What the rollout program depends on (the episode count comes with the reset's state)."""
+        return (self.task, self.impl, self.action_repeat, self.episode_length, self.protagonist, self.adversary,
+                self.deterministic)
+
 
 @dataclass(frozen=True)
 class EvalCell:
@@ -222,8 +227,7 @@ def grid_executables(batches: list[tuple[GridKey, tuple, tuple]], log=print) -> 
     names, todo = [], {}
     for key, reset_args, rollout_args in batches:
         reset = _reset_program(*key.reset())
-        rollout = _rollout_program(key.task, key.impl, key.action_repeat, key.episode_length, key.protagonist,
-                                   key.adversary, key.deterministic)
+        rollout = _rollout_program(*key.rollout())
         r_name = (reset, _signature(reset_args))
         if r_name not in _EXECUTABLES and r_name not in todo:
             todo[r_name] = reset.lower(*reset_args)
@@ -400,7 +404,7 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
         args = firsts.pop(key) if key in firsts else _batch_args(part, size)  # a group's chunks are consecutive
         returns, diverged = run_grid(grid_executables([(key, *args)], log)[0], *args)
         returns, diverged = map(np.asarray, jax.device_get((returns, diverged)))
-        for (cell, _, _, cfg), r, d in zip(part, returns, diverged):
+        for (cell, *_), r, d in zip(part, returns, diverged):
             registry.put_evaluation({**cell.spec(), "returns": [float(x) for x in r],
                                      "diverged": int(d.sum()), "code_version": provenance.code_version(),
                                      "device": provenance.device_description()})
