@@ -514,8 +514,12 @@ def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, s
     from asabench import evaluation
     from asabench.ppo import PlayerState
 
+    from asabench.trainer import seed_keys
+
     trainer = programs.trainer(cfg)
-    states = init_states(trainer, seeds)
+    # The players alone: the training init would compile the environment's reset once more
+    # before the grid's own reset program (CheetahRun's settles for 200 physics steps).
+    protagonist, adversary = _block(jax.jit(jax.vmap(trainer.init_players))(seed_keys(range(seeds))))
     cells = grid_size**2 * seeds  # budget-major: cell b * seeds + s is seed s at budget b
     per_cell = lambda x: jnp.tile(x, (grid_size**2,) + (1,) * (x.ndim - 1))  # noqa: E731
     policy = lambda p: jax.tree_util.tree_map(per_cell, PlayerState(p.params, None, p.stats))  # noqa: E731
@@ -525,7 +529,7 @@ def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, s
     game = trainer.game
     key = evaluation.GridKey(cfg.env, cfg.impl, cfg.action_repeat, cfg.episode_length, game.protagonist,
                              game.adversary, episodes, True)
-    rollout_args = (policy(states.protagonist), policy(states.adversary), etas, kappas, ones, ones)
+    rollout_args = (policy(protagonist), policy(adversary), etas, kappas, ones, ones)
     reset_args = lambda k: (ones, ones, per_cell(jax.random.split(jax.random.PRNGKey(k), seeds)))  # noqa: E731
     with CompileMonitor() as mon:
         t0 = time.perf_counter()

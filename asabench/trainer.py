@@ -101,8 +101,15 @@ class Trainer:
         return PlayerState(params=params, opt_state=self.optimizer.init(params),
                            stats=init_stats(self.env.obs_size))
 
+    def init_players(self, key) -> tuple[PlayerState, PlayerState]:
+        """The players `init(key)` starts from, without the environment's reset: an evaluation
+        of untrained players (the bench's eval row) then skips compiling the reset twice."""
+        k_p, k_a, _, _ = jax.random.split(key, 4)
+        return self._player(self.protagonist.init(k_p)), self._player(self.adversary.init(k_a))
+
     def init(self, key) -> TrainState:
-        k_p, k_a, k_env, key = jax.random.split(key, 4)
+        protagonist, adversary = self.init_players(key)
+        _, _, k_env, key = jax.random.split(key, 4)
         k_env, k_pool = jax.random.split(k_env)
         n = self.cfg.num_envs
         # One reset program looped twice, not two call sites: a reset can be long (CheetahRun's
@@ -112,9 +119,8 @@ class Trainer:
         both = jax.lax.map(jax.vmap(self.env.reset), keys)
         env_state = jax.tree.map(lambda x: x[0], both)
         reset_pool = jax.tree.map(lambda x: x[1], both)
-        return TrainState(protagonist=self._player(self.protagonist.init(k_p)),
-                          adversary=self._player(self.adversary.init(k_a)),
-                          env_state=env_state, reset_pool=reset_pool, key=key, iteration=jnp.zeros((), jnp.int32),
+        return TrainState(protagonist=protagonist, adversary=adversary, env_state=env_state,
+                          reset_pool=reset_pool, key=key, iteration=jnp.zeros((), jnp.int32),
                           last_return=jnp.full((), jnp.nan, jnp.float32))
 
     # -- one iteration -----------------------------------------------------------------------

@@ -46,6 +46,22 @@ def test_vmapped_seed_equals_seed_alone():
         np.testing.assert_allclose(a[1], b[0], rtol=2e-5, atol=2e-6)
 
 
+def test_init_players_are_the_players_init_starts_from():
+    # The bench's eval row builds its players with init_players to skip the reset; they must be
+    # the ones a training run of the same seeds starts from, optimiser state and statistics too.
+    cfg = tiny_config(method="asa", eta=0.05, kappa=0.05)
+    tr = trainer.make_train(cfg)
+    keys = trainer.seed_keys([0, 3])
+    state = tr.init_seeds(keys)
+    protagonist, adversary = jax.jit(jax.vmap(tr.init_players))(keys)
+    for got, want in ((protagonist, state.protagonist), (adversary, state.adversary)):
+        g, w = jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)
+        assert len(g) == len(w) > 0
+        for a, b in zip(g, w):
+            np.testing.assert_array_equal(a, b)
+    assert params_differ(*(jax.tree_util.tree_map(lambda x, i=i: x[i], protagonist.params) for i in (0, 1)))
+
+
 def test_no_recompilation_across_iterations_and_budgets():
     cfg = tiny_config(method="asa", eta=0.05, kappa=0.05)
     tr, state, _ = _run(cfg, [0, 1], 1)
