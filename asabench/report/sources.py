@@ -88,9 +88,10 @@ def _seed_groups(run_ids, segments: pd.DataFrame | None) -> str:
     or 'not recorded' (registries before schema 4, claims that never trained)."""
     if segments is None or segments.empty or "seeds" not in segments.columns:
         return "not recorded"
-    recorded = segments[segments["run_id"].isin(set(run_ids)) & segments["seeds"].notna()]
+    run_ids = set(run_ids)
+    recorded = segments[segments["run_id"].isin(run_ids) & segments["seeds"].notna()]
     groups = sorted(set(recorded["seeds"]), key=lambda g: [int(x) for x in g.split(",")])
-    unrecorded = len(set(run_ids) - set(recorded["run_id"]))
+    unrecorded = len(run_ids - set(recorded["run_id"]))
     if groups and unrecorded:
         groups.append(f"not recorded for {unrecorded} run(s)")
     return " | ".join(groups) if groups else "not recorded"
