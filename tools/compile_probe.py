@@ -2,11 +2,16 @@
 
     python tools/compile_probe.py --task CheetahRun --scale cpu --seeds 1,2,5
     XLA_FLAGS=--xla_gpu_autotune_level=0 python tools/compile_probe.py --task CheetahRun --scale paper
+    python tools/compile_probe.py --task PendulumSwingup --scale paper --seeds 1,2 --iterations 3
 
 For each K it lowers and compiles `Trainer._iterate` (the seed-vmapped training iteration) at K
 seeds with JAX's ahead-of-time API, so the times are tracing+lowering and XLA's compile alone: no
 execution, and JAX's persistent compilation cache switched off. It prints one line per K with the
 optimised program's instruction count, then a Markdown table. benchmarks/README.md quotes it.
+
+With --iterations N it also runs each compiled program once untimed and then N times, and reports
+training env steps/s (all K seeds together), so that a compiler flag's cost in speed is measured
+beside what it saves in compile time, in the same process.
 """
 
 from __future__ import annotations
@@ -17,7 +22,18 @@ import re
 import time
 
 
-def probe(task: str, method: str, scale: str, seeds: list[int]) -> list[dict]:
+def _steps_per_s(trainer, compiled, state, iterations: int, k: int) -> float:
+    import jax
+
+    state, _ = jax.block_until_ready(compiled(*trainer.iterate_args(state, 0)))  # the allocator grows here
+    t0 = time.perf_counter()
+    for _ in range(iterations):
+        state, _ = compiled(*trainer.iterate_args(state, 0))
+    jax.block_until_ready(state)
+    return k * trainer.cfg.env_steps_per_iteration * iterations / (time.perf_counter() - t0)
+
+
+def probe(task: str, method: str, scale: str, seeds: list[int], iterations: int = 0) -> list[dict]:
     import jax
 
     from asabench.bench import bench_config
@@ -36,10 +52,11 @@ def probe(task: str, method: str, scale: str, seeds: list[int]) -> list[dict]:
         compiled = lowered.compile()
         t2 = time.perf_counter()
         ops = len(re.findall(r"^\s+\S+ = ", compiled.as_text(), re.M))
+        sps = _steps_per_s(trainer, compiled, state, iterations, k) if iterations else float("nan")
         rows.append({"seeds": k, "lower_s": t1 - t0, "compile_s": t2 - t1, "hlo_instructions": ops,
-                     "device": jax.devices()[0].device_kind})
-        print(f"K={k}: lower {t1 - t0:.1f}s, XLA compile {t2 - t1:.1f}s, {ops} optimised HLO instructions",
-              flush=True)
+                     "env_steps_per_s": sps, "device": jax.devices()[0].device_kind})
+        print(f"K={k}: lower {t1 - t0:.1f}s, XLA compile {t2 - t1:.1f}s, {ops} optimised HLO instructions"
+              + (f", {sps:,.0f} env steps/s over {iterations} iteration(s)" if iterations else ""), flush=True)
         del state, compiled
     return rows
 
@@ -50,6 +67,8 @@ def main(argv=None) -> None:
     ap.add_argument("--method", default="asa")
     ap.add_argument("--scale", default="cpu", choices=("cpu", "paper"))
     ap.add_argument("--seeds", default="1,2,5", help="comma-separated K values")
+    ap.add_argument("--iterations", type=int, default=0,
+                    help="also time this many iterations of each program (after one untimed), in env steps/s")
     a = ap.parse_args(argv)
     from asabench.config import ConfigError
 
@@ -59,16 +78,20 @@ def main(argv=None) -> None:
             raise ValueError
     except ValueError:
         ap.error(f"--seeds takes positive integers separated by commas (got {a.seeds!r})")
+    if a.iterations < 0:
+        ap.error(f"--iterations takes a count of 0 or more (got {a.iterations})")
     try:
-        rows = probe(a.task, a.method, a.scale, seeds)
+        rows = probe(a.task, a.method, a.scale, seeds, a.iterations)
     except ConfigError as e:  # an unknown task or method: say which names are valid
         ap.exit(2, f"compile_probe: {e}\n")
     print(f"\n{a.task} {a.method} iterate, scale {a.scale}, on {rows[0]['device']}; "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}\n")
-    print("| seeds | lower_s | compile_s | vs K=first | optimised HLO instructions |\n|---|---|---|---|---|")
+    print("| seeds | lower_s | compile_s | vs K=first | optimised HLO instructions | env steps/s |\n"
+          "|---|---|---|---|---|---|")
     for r in rows:
+        sps = f"{r['env_steps_per_s']:,.0f}" if r["env_steps_per_s"] == r["env_steps_per_s"] else "not timed"
         print(f"| {r['seeds']} | {r['lower_s']:.1f} | {r['compile_s']:.1f} | "
-              f"{r['compile_s'] / rows[0]['compile_s']:.2f}x | {r['hlo_instructions']:,} |")
+              f"{r['compile_s'] / rows[0]['compile_s']:.2f}x | {r['hlo_instructions']:,} | {sps} |")
 
 
 if __name__ == "__main__":
