@@ -513,7 +513,6 @@ def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, s
 
     from asabench import evaluation
     from asabench.ppo import PlayerState
-
     from asabench.trainer import seed_keys
 
     trainer = programs.trainer(cfg)

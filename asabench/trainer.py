@@ -101,15 +101,18 @@ class Trainer:
         return PlayerState(params=params, opt_state=self.optimizer.init(params),
                            stats=init_stats(self.env.obs_size))
 
+    def _players(self, k_p, k_a) -> tuple[PlayerState, PlayerState]:
+        return self._player(self.protagonist.init(k_p)), self._player(self.adversary.init(k_a))
+
     def init_players(self, key) -> tuple[PlayerState, PlayerState]:
         """The players `init(key)` starts from, without the environment's reset: an evaluation
         of untrained players (the bench's eval row) then skips compiling the reset twice."""
         k_p, k_a, _, _ = jax.random.split(key, 4)
-        return self._player(self.protagonist.init(k_p)), self._player(self.adversary.init(k_a))
+        return self._players(k_p, k_a)
 
     def init(self, key) -> TrainState:
-        protagonist, adversary = self.init_players(key)
-        _, _, k_env, key = jax.random.split(key, 4)
+        k_p, k_a, k_env, key = jax.random.split(key, 4)
+        protagonist, adversary = self._players(k_p, k_a)
         k_env, k_pool = jax.random.split(k_env)
         n = self.cfg.num_envs
         # One reset program looped twice, not two call sites: a reset can be long (CheetahRun's

@@ -17,6 +17,7 @@ beside what it saves in compile time, in the same process.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import time
@@ -89,7 +90,7 @@ def main(argv=None) -> None:
     print("| seeds | lower_s | compile_s | vs K=first | optimised HLO instructions | env steps/s |\n"
           "|---|---|---|---|---|---|")
     for r in rows:
-        sps = f"{r['env_steps_per_s']:,.0f}" if r["env_steps_per_s"] == r["env_steps_per_s"] else "not timed"
+        sps = "not timed" if math.isnan(r["env_steps_per_s"]) else f"{r['env_steps_per_s']:,.0f}"
         print(f"| {r['seeds']} | {r['lower_s']:.1f} | {r['compile_s']:.1f} | "
               f"{r['compile_s'] / rows[0]['compile_s']:.2f}x | {r['hlo_instructions']:,} | {sps} |")
 
