@@ -518,7 +518,7 @@ def measure_eval_grid(programs: _Programs, cfg, grid_size: int, episodes: int, s
     trainer = programs.trainer(cfg)
     # The players alone: the training init would compile the environment's reset once more
     # before the grid's own reset program (CheetahRun's settles for 200 physics steps).
-    protagonist, adversary = _block(jax.jit(jax.vmap(trainer.init_players))(seed_keys(range(seeds))))
+    protagonist, adversary = _block(trainer.init_players_seeds(seed_keys(range(seeds))))
     cells = grid_size**2 * seeds  # budget-major: cell b * seeds + s is seed s at budget b
     per_cell = lambda x: jnp.tile(x, (grid_size**2,) + (1,) * (x.ndim - 1))  # noqa: E731
     policy = lambda p: jax.tree_util.tree_map(per_cell, PlayerState(p.params, None, p.stats))  # noqa: E731

@@ -73,6 +73,7 @@ class Trainer:
         self._iterate = jax.jit(jax.vmap(self._iteration, in_axes=(0, None, None, None)), donate_argnums=0)
         self.evaluate = jax.jit(jax.vmap(self._evaluate))
         self.init_seeds = jax.jit(jax.vmap(self.init))
+        self.init_players_seeds = jax.jit(jax.vmap(self.init_players))
 
     def iterate(self, state: TrainState, phase: int):
         """One training iteration for every seed: -> (state, metrics). Donates `state`."""

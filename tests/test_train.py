@@ -53,7 +53,7 @@ def test_init_players_are_the_players_init_starts_from():
     tr = trainer.make_train(cfg)
     keys = trainer.seed_keys([0, 3])
     state = tr.init_seeds(keys)
-    protagonist, adversary = jax.jit(jax.vmap(tr.init_players))(keys)
+    protagonist, adversary = tr.init_players_seeds(keys)
     for got, want in ((protagonist, state.protagonist), (adversary, state.adversary)):
         g, w = jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)
         assert len(g) == len(w) > 0
