@@ -1,5 +1,6 @@
 """The benchmark's helpers: the compile table (cold vs cache hit) and the trace summary."""
 
+import os
 from pathlib import Path
 
 import pandas as pd
@@ -364,3 +365,17 @@ def test_bench_stopped_mid_row_says_so_in_one_line_and_exits_130(monkeypatch, ca
     assert bench.main(["run", "--tasks", "CartpoleBalance", "--scale", "cpu"]) == 130
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "every row finished before it" in err and "Traceback" not in err
+
+
+def test_train_start_probe_refuses_bad_input_in_one_line_before_it_compiles():
+    import subprocess
+    import sys
+
+    tool = Path(__file__).parents[1] / "tools" / "train_start_probe.py"
+    for args, expect in ((["--task", "NoSuchTask"], "NoSuchTask"), (["--repeats", "0"], "--repeats")):
+        out = subprocess.run([sys.executable, str(tool), *args], capture_output=True, text=True,
+                             env={**os.environ, "PYTHONPATH": str(tool.parents[1])})
+        assert out.returncode == 2, out
+        # argparse's usage lines may come first; the error is the one line naming the tool
+        lines = [line for line in out.stderr.strip().splitlines() if line.startswith("train_start_probe")]
+        assert len(lines) == 1 and expect in lines[0] and "Traceback" not in out.stderr, out.stderr
