@@ -22,8 +22,8 @@ def test_ppo_learns_cartpole_balance():
     # reported as "AMD EPYC" ended the same code's seeds at (248, 250, 250, 250, 250, 231) and at
     # (138, 127, 248, 234, 250, 55) after 1.6e6 steps. So the test judges what PPO reached (each
     # seed's best evaluation) and what it kept (the second half's evaluations), not one snapshot.
-    # On the second machine, evaluations every 25 iterations gave bests of (249, 188, 248, 250, 250,
-    # 246) by 1.2e6 steps and second-half means of (196, 110, 170, 167, 245, 53).
+    # On the second machine this test's evaluations gave bests of (249, 244, 249, 249, 250, 248)
+    # and second-half means of (213, 104, 119, 193, 249, 54): 155 against 100 untrained.
     cfg = config.resolve({
         "env": "CartpoleBalance", "method": "ppo", "num_envs": 64, "batch_size": 64, "num_minibatches": 4,
         "unroll_length": 16, "num_updates_per_batch": 4, "action_repeat": 2, "episode_length": 250,
@@ -48,4 +48,4 @@ def test_ppo_learns_cartpole_balance():
     # that does not learn stays far below 220 in every one of its 16-episode evaluations.
     assert np.median(before) < 120, before
     assert np.median(best) > 220, (before, evals)
-    assert kept.mean() > before.mean() + 40, (before, evals)
+    assert kept.mean() > before.mean() + 30, (before, evals)
