@@ -7,8 +7,6 @@ import pytest
 from asabench import config, trainer
 
 SEEDS = 6
-
-
 EVAL_EVERY = 10  # iterations between clean evaluations
 
 

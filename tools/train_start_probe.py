@@ -5,10 +5,10 @@
 
 A `train` command compiles three programs before its first iteration: init (with the reset, which
 is long for CheetahRun), the clean evaluation and the iteration. jit compiles each at its first
-call, one after another. This lowers the three once (the tracing is the same either way, and is
-reported apart), then compiles them one after another and side by side
+call, one after another. This compiles them one after another and side by side
 (`compiling.compile_together`), alternating the order `--repeats` times, in one process, with
-JAX's persistent compilation cache off. The ratio says whether `Trainer.precompile` (branch
+JAX's persistent compilation cache off. Each pass traces and lowers them afresh (timed apart: the
+tracing is the same either way). The ratio says whether `Trainer.precompile` (branch
 `precompile`, not merged) is worth having on this machine.
 """
 
@@ -24,14 +24,14 @@ def _lowered(task: str, method: str, scale: str, seeds: int):
 
     from asabench import runner
     from asabench.bench import bench_config
+    from asabench.evaluation import _shapes
     from asabench.trainer import make_train, seed_keys
 
     cfg = bench_config(task, method, scale, {})
     trainer = make_train(cfg)
     keys = seed_keys(range(seeds))
     init = trainer.init_seeds.lower(keys)
-    state = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type),
-                                   init.out_info)
+    state = _shapes(init.out_info)
     return [("init", init), ("evaluate", trainer.evaluate.lower(state, runner._eval_keys(range(seeds), 0))),
             ("iterate", trainer._iterate.lower(*trainer.iterate_args(state, 0)))], jax.devices()[0].device_kind
 
