@@ -1,31 +1,88 @@
-"""Clean return of PPO on the CPU learning test's configuration under each entropy estimator.
+"""What the entropy bonus does to PPO on the CPU learning test's configuration.
 
-    .venv/bin/python tools/entropy_estimators.py          # about 2.5 minutes per estimator on 2 cores
+    python tools/entropy_estimators.py                       # 3 variants x 6 seeds, ~8 min on 2 cores
+    python tools/entropy_estimators.py --seeds 6-11 --variants gaussian,no-bonus
 
-The README's design notes quote its output (CartpoleBalance, 8e5 steps, seed 0, 16 evaluation
-episodes); tests/test_learning.py asserts the default ('gaussian') learns.
+Each variant trains the seeds in one vmapped program (CartpoleBalance, tests/test_learning.py's
+configuration, 1.2e6 steps) and evaluates every seed every 10 iterations (16 deterministic
+episodes). A final snapshot lands anywhere in the swings PPO makes at this batch, so it reports
+each seed's best evaluation, the mean over the second half of the evaluations ("kept"), the last
+one, and the protagonist's entropy bonus term at the last iteration. The README's design notes
+quote its output.
+
+Variants: 'gaussian' (the default: the unsquashed Gaussian's entropy), 'tanh' (brax's estimate for
+the squashed policy) and 'no-bonus' (entropy_cost 0, which tells whether the bonus is the cause).
 """
 
+from __future__ import annotations
+
+import argparse
 import sys
 from pathlib import Path
 
-import jax
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from asabench import config, provenance, trainer  # noqa: E402
 
 LEARNING_TEST = {"env": "CartpoleBalance", "method": "ppo", "num_envs": 64, "batch_size": 64, "num_minibatches": 4,
                  "unroll_length": 16, "num_updates_per_batch": 4, "action_repeat": 2, "episode_length": 250,
-                 "num_timesteps": 800_000, "num_eval_envs": 16}
+                 "num_timesteps": 1_200_000, "num_eval_envs": 16}
+VARIANTS = {"gaussian": {}, "tanh": {"entropy_estimator": "tanh"}, "no-bonus": {"entropy_cost": 0.0}}
+EVAL_EVERY = 10
 
-print(f"code {provenance.code_version()}, {jax.devices()[0].platform}")
-for estimator in config.ENTROPY_ESTIMATORS:
-    cfg = config.resolve({**LEARNING_TEST, "entropy_estimator": estimator})
+
+def run(overrides: dict, seeds: list[int]) -> dict:
+    import jax
+    import numpy as np
+
+    from asabench import config, trainer
+
+    cfg = config.resolve({**LEARNING_TEST, **overrides})
     tr = trainer.make_train(cfg)
-    state = tr.init_seeds(trainer.seed_keys([0]))
+    state = tr.init_seeds(trainer.seed_keys(seeds))
+    keys = trainer.seed_keys(range(123, 123 + len(seeds)))  # the learning test's evaluation keys
+
+    def per_seed(state):
+        return np.asarray(jax.device_get(tr.evaluate(state, keys))).reshape(len(seeds), -1).mean(axis=1)
+
+    before, evals = per_seed(state), []
     for i in range(cfg.num_iterations):
         state, metrics = tr.iterate(state, tr.phase(i))
-    ret = float(np.mean(jax.device_get(tr.evaluate(state, trainer.seed_keys([123])))))
-    print(f"{estimator:9s} clean return {ret:6.1f} (max 250), final protagonist entropy "
-          f"{float(metrics['protagonist/entropy'][0]):.3f}")
+        if (i + 1) % EVAL_EVERY == 0:
+            evals.append(per_seed(state))
+    evals = np.stack(evals)
+    entropy = np.asarray(jax.device_get(metrics["protagonist/entropy"])).reshape(len(seeds), -1).mean(axis=1)
+    return {"before": before, "best": evals.max(axis=0), "kept": evals[len(evals) // 2:].mean(axis=0),
+            "last": evals[-1], "entropy": entropy}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", default="0-5", help="seeds vmapped in one program: a range 0-5 or a list 0,2,5")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
+    a = ap.parse_args(argv)
+    from asabench import config, provenance
+
+    try:
+        seeds = config.parse_seeds(a.seeds)
+    except config.ConfigError as e:
+        ap.exit(2, f"entropy_estimators: {e}\n")
+    variants = [v.strip() for v in a.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown or not variants:
+        ap.exit(2, f"entropy_estimators: unknown variant(s) {', '.join(unknown) or '(none given)'}; "
+                   f"valid: {', '.join(VARIANTS)}\n")
+    import jax
+    import numpy as np
+
+    print(f"CartpoleBalance PPO, {LEARNING_TEST['num_timesteps']:.1e} steps, seeds {a.seeds}, code "
+          f"{provenance.code_version()}, on {jax.devices()[0].device_kind}\n")
+    print("| variant | untrained (mean) | best (median) | kept (mean) | last, per seed | entropy at the end, per seed |")
+    print("|---|---|---|---|---|---|")
+    for name in variants:
+        r = run(VARIANTS[name], seeds)
+        fmt = lambda xs, p=0: ", ".join(f"{x:.{p}f}" for x in xs)  # noqa: E731
+        print(f"| {name} | {r['before'].mean():.0f} | {np.median(r['best']):.0f} | {r['kept'].mean():.0f} | "
+              f"{fmt(r['last'])} | {fmt(r['entropy'], 2)} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
