@@ -21,7 +21,9 @@ def test_ppo_learns_cartpole_balance():
     # (138, 127, 248, 234, 250, 55) after 1.6e6 steps. So the test judges what PPO reached (each
     # seed's best evaluation) and what it kept (the second half's evaluations), not one snapshot.
     # On the second machine this test's evaluations gave bests of (249, 244, 249, 249, 250, 248)
-    # and second-half means of (213, 104, 119, 193, 249, 54): 155 against 100 untrained.
+    # and second-half means of (213, 104, 119, 193, 249, 54): 155 against 100 untrained. The
+    # collapses happen with every entropy bonus and are deepest with the default Gaussian one
+    # (README design notes; tools/entropy_estimators.py).
     cfg = config.resolve({
         "env": "CartpoleBalance", "method": "ppo", "num_envs": 64, "batch_size": 64, "num_minibatches": 4,
         "unroll_length": 16, "num_updates_per_batch": 4, "action_repeat": 2, "episode_length": 250,
