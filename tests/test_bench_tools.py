@@ -379,3 +379,16 @@ def test_train_start_probe_refuses_bad_input_in_one_line_before_it_compiles():
         # argparse's usage lines may come first; the error is the one line naming the tool
         lines = [line for line in out.stderr.strip().splitlines() if line.startswith("train_start_probe")]
         assert len(lines) == 1 and expect in lines[0] and "Traceback" not in out.stderr, out.stderr
+
+
+def test_entropy_estimators_refuses_bad_input_in_one_line_before_it_trains():
+    import subprocess
+    import sys
+
+    tool = Path(__file__).parents[1] / "tools" / "entropy_estimators.py"
+    for args, expect in ((["--variants", "gaussian,nope"], "nope"), (["--seeds", "3-1x"], "--seeds")):
+        out = subprocess.run([sys.executable, str(tool), *args], capture_output=True, text=True,
+                             env={**os.environ, "PYTHONPATH": str(tool.parents[1])})
+        assert out.returncode == 2, out
+        assert out.stderr.strip().count("\n") == 0 and expect in out.stderr and "Traceback" not in out.stderr, out.stderr
+        assert out.stdout == "", out.stdout  # refused before it printed a table header or trained
