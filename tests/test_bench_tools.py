@@ -367,28 +367,21 @@ def test_bench_stopped_mid_row_says_so_in_one_line_and_exits_130(monkeypatch, ca
     assert err.count("\n") == 0 and "every row finished before it" in err and "Traceback" not in err
 
 
-def test_train_start_probe_refuses_bad_input_in_one_line_before_it_compiles():
+@pytest.mark.parametrize("tool, args, expect", [
+    ("train_start_probe", ["--task", "NoSuchTask"], "NoSuchTask"),
+    ("train_start_probe", ["--repeats", "0"], "--repeats"),
+    ("entropy_estimators", ["--variants", "gaussian,nope"], "nope"),
+    ("entropy_estimators", ["--seeds", "3-1x"], "--seeds"),
+])
+def test_probe_tools_refuse_bad_input_in_one_line_before_they_compile(tool, args, expect):
     import subprocess
     import sys
 
-    tool = Path(__file__).parents[1] / "tools" / "train_start_probe.py"
-    for args, expect in ((["--task", "NoSuchTask"], "NoSuchTask"), (["--repeats", "0"], "--repeats")):
-        out = subprocess.run([sys.executable, str(tool), *args], capture_output=True, text=True,
-                             env={**os.environ, "PYTHONPATH": str(tool.parents[1])})
-        assert out.returncode == 2, out
-        # argparse's usage lines may come first; the error is the one line naming the tool
-        lines = [line for line in out.stderr.strip().splitlines() if line.startswith("train_start_probe")]
-        assert len(lines) == 1 and expect in lines[0] and "Traceback" not in out.stderr, out.stderr
-
-
-def test_entropy_estimators_refuses_bad_input_in_one_line_before_it_trains():
-    import subprocess
-    import sys
-
-    tool = Path(__file__).parents[1] / "tools" / "entropy_estimators.py"
-    for args, expect in ((["--variants", "gaussian,nope"], "nope"), (["--seeds", "3-1x"], "--seeds")):
-        out = subprocess.run([sys.executable, str(tool), *args], capture_output=True, text=True,
-                             env={**os.environ, "PYTHONPATH": str(tool.parents[1])})
-        assert out.returncode == 2, out
-        assert out.stderr.strip().count("\n") == 0 and expect in out.stderr and "Traceback" not in out.stderr, out.stderr
-        assert out.stdout == "", out.stdout  # refused before it printed a table header or trained
+    path = Path(__file__).parents[1] / "tools" / f"{tool}.py"
+    out = subprocess.run([sys.executable, str(path), *args], capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": str(path.parents[1])})
+    assert out.returncode == 2, out
+    # argparse's usage lines may come first; the error is the one line naming the tool
+    lines = [line for line in out.stderr.strip().splitlines() if line.startswith(tool)]
+    assert len(lines) == 1 and expect in lines[0] and "Traceback" not in out.stderr, out.stderr
+    assert out.stdout == "", out.stdout  # refused before it printed a table or compiled anything
