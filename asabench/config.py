@@ -71,7 +71,8 @@ class TrainConfig:
     normalize_advantage: bool = True
     """Normalise advantages per minibatch (brax's default)."""
     reward_scaling: float = 1.0
-    """Multiplier on rewards for learning. The paper keeps rewards in [-1, 1], so 1.0."""
+    """Multiplier on rewards for learning. DM Control's lie in [0, 1] per physics step, as the paper
+    asks, so 1.0; an agent step sums its action_repeat physics steps' rewards (as brax does)."""
     policy_hidden_layer_sizes: tuple[int, ...] = (256, 256)
     """Protagonist policy MLP (tanh activations)."""
     value_hidden_layer_sizes: tuple[int, ...] = (256, 256)
