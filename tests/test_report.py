@@ -571,6 +571,58 @@ def test_evaluations_made_before_a_run_trained_further_are_left_out(tmp_path):
     assert "2 made before their run or attacker trained further" in (tmp_path / "report" / "index.md").read_text()
 
 
+def test_a_transfer_attacker_stays_out_of_the_cells_and_is_counted(tmp_path):
+    # The tables read "an attacker trained afresh against each protagonist at the evaluation
+    # budget"; `eval --attacker` may name another victim's attacker, or one of another budget,
+    # and the strongest row would otherwise win the cell.
+    from asabench.report.common import CellIndex
+
+    reg = Registry(tmp_path)
+    v0, v1 = _train(reg, PEND, "ppo", 0.0, 0.0, 0), _train(reg, PEND, "ppo", 0.0, 0.0, 1)
+    own0 = _attacker(reg, v0, "hybrid", 0.05, 0.05, 0, "own")
+    own1 = _attacker(reg, v1, "hybrid", 0.05, 0.05, 1, "own")
+    wider = _attacker(reg, v0, "hybrid", 0.1, 0.1, 0, "wider")
+    _eval(reg, v0, PEND, "ppo", 0, "hybrid", 0.05, 0.05, attacker=own0, value=(300.0, 5.0))
+    _eval(reg, v1, PEND, "ppo", 1, "hybrid", 0.05, 0.05, attacker=own1, value=(400.0, 5.0))
+    _eval(reg, v0, PEND, "ppo", 0, "hybrid", 0.05, 0.05, attacker=own1, value=(50.0, 5.0))  # another victim's
+    _eval(reg, v0, PEND, "ppo", 0, "hybrid", 0.05, 0.05, attacker=wider, value=(60.0, 5.0))  # another budget
+    runs, evals = reg.runs_frame(), reg.evaluations_frame()
+    cells = CellIndex.from_frames(evals, runs)
+    assert cells.notes["transfer_attacker"] == 2
+    assert cells.seed_means(PEND, "ppo", (0.0, 0.0), "hybrid", (0.05, 0.05)) == {v0: 300.0, v1: 400.0}
+    # Without the runs frame nothing says whom an attacker was trained against: the strongest row wins.
+    assert CellIndex.from_frames(evals).seed_means(PEND, "ppo", (0.0, 0.0), "hybrid", (0.05, 0.05))[v0] == 50.0
+    from asabench.report import build_report
+
+    build_report(tmp_path, tmp_path / "report")
+    assert "2 with an attacker trained against another victim or budget" in (tmp_path / "report" / "index.md").read_text()
+
+
+def test_runs_of_two_configs_sharing_a_seed_number_are_both_members_of_a_cell(tmp_path):
+    # The mixed-config warning says the cell pools such runs; it must, not keep one row per seed
+    # number (which took a table's "seed 0" from one config and another table's from the other).
+    from asabench.report.common import CellIndex
+
+    reg = Registry(tmp_path)
+    ids = []
+    for extra, clean, attacked in (({}, 900.0, 100.0), ({"entropy_estimator": "tanh"}, 800.0, 300.0)):
+        cfg = {"env": PEND, "method": "ppo", "eta": 0.0, "kappa": 0.0, "seed": 0, **extra}
+        rid = make_run_id("train", cfg, 0)
+        reg.claim_run(rid, kind="train", task=PEND, method="ppo", eta=0.0, kappa=0.0, seed=0, config=cfg,
+                      code_version="v", packages={}, device="cpu:test", num_timesteps=10)
+        reg.complete_run(rid, 10)
+        atk = _attacker(reg, rid, "hybrid", 0.05, 0.05, 0, rid)
+        _eval(reg, rid, PEND, "ppo", 0, "none", value=(clean, 5.0))
+        _eval(reg, rid, PEND, "ppo", 0, "hybrid", 0.05, 0.05, attacker=atk, value=(attacked, 5.0))
+        ids.append(rid)
+    cells = CellIndex.from_frames(reg.evaluations_frame(), reg.runs_frame())
+    clean = cells.get(PEND, "ppo", (0.0, 0.0), "none", (0.0, 0.0))
+    attacked = cells.get(PEND, "ppo", (0.0, 0.0), "hybrid", (0.05, 0.05))
+    assert clean["n_seeds"] == attacked["n_seeds"] == 2 and cells.notes["duplicates"] == 0
+    # The lower-middle of two members is the lower one, in each cell.
+    assert (clean["mean"], clean["run_id"]) == (800.0, ids[1]) and (attacked["mean"], attacked["run_id"]) == (100.0, ids[0])
+
+
 def test_a_cell_pooling_runs_of_two_configs_is_a_warning(tmp_path):
     # A cell is keyed by task, method and budget: seeds trained under another config (here the
     # entropy estimator) would be pooled as replicas without a word, so the report says so first.

@@ -30,7 +30,7 @@ ALL_TASKS = "all tasks (return / 1000)"
 REPS = 2000
 
 
-def seed_scores(cells: CellIndex, task: str, method: str, attack: str, tb: float) -> dict[int, float]:
+def seed_scores(cells: CellIndex, task: str, method: str, attack: str, tb: float) -> dict[str, float]:
     train = train_budget(method, tb)
     return cells.seed_means(task, method, train, attack, attack_budget(attack, tb, train))
 
@@ -40,8 +40,8 @@ def attack_kinds(cells: CellIndex, task: str, method: str, tb: float) -> list[st
     return [a for a in ATTACKS if seed_scores(cells, task, method, a, tb)]
 
 
-def _matrix(per_task: list[dict[int, float]], scale: float = 1.0) -> np.ndarray:
-    """(seeds, tasks) scores, NaN-padded (tasks may have different seed counts)."""
+def _matrix(per_task: list[dict[str, float]], scale: float = 1.0) -> np.ndarray:
+    """(seeds, tasks) scores from {run id: score} per task, NaN-padded (tasks may have different seed counts)."""
     n = max([len(d) for d in per_task] + [1])
     m = np.full((n, len(per_task)), np.nan)
     for j, d in enumerate(per_task):
@@ -75,7 +75,7 @@ def iqm_frame(cells: CellIndex, tasks: list[str], table_budget: Mapping[str, flo
                                        "normalised"])
 
 
-def per_seed_worst(cells: CellIndex, task: str, method: str, tb: float, attacks: list[str]) -> dict[int, float]:
+def per_seed_worst(cells: CellIndex, task: str, method: str, tb: float, attacks: list[str]) -> dict[str, float]:
     by_attack = {a: seed_scores(cells, task, method, a, tb) for a in attacks}
     seeds = sorted({s for d in by_attack.values() for s in d})
     out = {}

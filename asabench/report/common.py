@@ -15,9 +15,14 @@ Rows that enter a cell (see :func:`prepare_evaluations`):
   afterwards. Today only completed runs are evaluated and a (re)start drops the run's
   evaluations, so this catches rows that versions before 933a724 left in registries with
   segments (schema 2): an older registry's one backfilled segment cannot show a resume;
-* a seed with several rows for one cell keeps one: deterministic-policy rows before stochastic
+* so are rows whose learned attacker was trained against another victim or at another budget
+  than the row's (a transfer attack, which `eval --attacker` allows): the tables and figures
+  read "an attacker trained afresh against each protagonist at the evaluation budget";
+* a run with several rows for one cell keeps one: deterministic-policy rows before stochastic
   ones, the 'mjx' backend before others, the most episodes, then the *strongest* attacker (the
-  lowest mean return; a victim is as robust as the best attacker found against it).
+  lowest mean return; a victim is as robust as the best attacker found against it). Rows are
+  kept per run, not per seed number: runs of two configs that share a seed number are two
+  members of the cell (the report warns that it pools them).
 
 Missing data stays missing: a cell without rows is ``None`` and is shown as "—", never 0.
 Budgets are rounded to 6 decimals so that 0.1 and 0.1000000001 name the same cell; an absent
@@ -169,12 +174,34 @@ def last_training_start(segments: pd.DataFrame | None) -> dict[str, float]:
     return {str(k): float(v) for k, v in segments.groupby("run_id")["started"].max().items()}
 
 
+def transfer_attacks(evals: pd.DataFrame, runs: pd.DataFrame | None) -> pd.Series:
+    """Rows whose attacker is an attack run of the registry trained against another victim than
+    the row's run, or at other budgets than the row's. Rows without an attacker run (clean, random,
+    white-box, co-trained) are never transfers."""
+    out = pd.Series(False, index=evals.index)
+    if runs is None or runs.empty or evals.empty or not {"kind", "parent"} <= set(runs.columns):
+        return out
+    attackers = runs[runs["kind"] == "attack"].drop_duplicates("run_id").set_index("run_id")
+    who = evals["attacker"].astype(str)
+    known = who.isin(attackers.index.astype(str))
+    if not known.any():
+        return out
+    attackers.index = attackers.index.astype(str)
+    victim = who[known].map(attackers["parent"].astype(str))
+    other = victim != evals.loc[known, "run_id"].astype(str)
+    for col in ("eta", "kappa"):
+        trained = who[known].map(attackers[col].fillna(0.0).astype(float).round(DECIMALS) + 0.0)
+        other |= trained != evals.loc[known, col]
+    out[known] = other
+    return out
+
+
 def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = None,
                         segments: pd.DataFrame | None = None) -> tuple[pd.DataFrame, dict]:
     """One row per cell and seed (see the module docstring); returns (rows, counts of what was left out)."""
     df = evaluations.copy()
-    notes = {"evaluations": int(len(df)), "incomplete_run": 0, "before_last_training": 0, "no_returns": 0,
-             "duplicates": 0}
+    notes = {"evaluations": int(len(df)), "incomplete_run": 0, "before_last_training": 0, "transfer_attacker": 0,
+             "no_returns": 0, "duplicates": 0}
     if df.empty:
         return df, notes
     for col in _BUDGETS:
@@ -193,6 +220,9 @@ def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = N
             stale |= created < df[col].astype(str).map(started).astype(float).fillna(-np.inf) - CLOCK_SLACK_S
         notes["before_last_training"] = int(stale.sum())
         df = df[~stale]
+    transfer = transfer_attacks(df, runs)
+    notes["transfer_attacker"] = int(transfer.sum())
+    df = df[~transfer]
     ok = df["mean"].notna() & np.isfinite(df["mean"].astype(float))
     notes["no_returns"] = int((~ok).sum())
     df = df[ok].copy()
@@ -202,7 +232,7 @@ def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = N
     df["_eps"] = -df["episodes"].astype(int)
     df = df.sort_values(["_det", "_mjx", "_eps", "mean", "created"], ascending=[True, True, True, True, False])
     before = len(df)
-    df = df.drop_duplicates(list(CELL) + ["seed"], keep="first").drop(columns=["_det", "_mjx", "_eps"])
+    df = df.drop_duplicates(list(CELL) + ["run_id"], keep="first").drop(columns=["_det", "_mjx", "_eps"])
     notes["duplicates"] = before - len(df)
     return df.reset_index(drop=True), notes
 
@@ -244,20 +274,22 @@ class CellIndex:
     def group(self, *args, **kw) -> pd.DataFrame | None:
         return self._groups.get(self.key(*args, **kw))
 
-    def seed_means(self, *args, **kw) -> dict[int, float]:
-        """{seed: mean return} of one cell (empty if the cell has no rows)."""
+    def seed_means(self, *args, **kw) -> dict[str, float]:
+        """{run id: mean return} of one cell's seeds (empty if the cell has no rows)."""
         sub = self.group(*args, **kw)
-        return {} if sub is None else {int(s): float(m) for s, m in zip(sub["seed"], sub["mean"])}
+        return {} if sub is None else {str(r): float(m) for r, m in zip(sub["run_id"], sub["mean"])}
 
     def get(self, *args, **kw) -> dict | None:
         """The cell's median-seed summary: mean, std, seed, n_seeds, episodes; None if no rows."""
         sub = self.group(*args, **kw)
         if sub is None or sub.empty:
             return None
-        by_seed = {int(s): np.asarray(r, dtype=float) for s, r in zip(sub["seed"], sub["returns"])}
-        seed = median_seed(by_seed)
-        row = sub[sub["seed"] == seed].iloc[0]
-        return {"mean": float(row["mean"]), "std": float(row["std"]), "seed": seed,
+        # One member per run (two configs' runs may share a seed number), ordered by seed and run
+        # id, so that median_seed's tie-break by the smaller key is the smaller seed.
+        sub = sub.sort_values(["seed", "run_id"])
+        by_member = {i: np.asarray(r, dtype=float) for i, r in enumerate(sub["returns"])}
+        row = sub.iloc[median_seed(by_member)]
+        return {"mean": float(row["mean"]), "std": float(row["std"]), "seed": int(row["seed"]),
                 "n_seeds": int(len(sub)), "episodes": int(row["episodes"]), "run_id": str(row["run_id"])}
 
     def values(self, column: str, **filters) -> list:

@@ -96,8 +96,8 @@ def cross_type_grid(cells: CellIndex, task: str, method: str):
         for j, c in enumerate(cols):
             ref = cells.get(task, method, _pair(method, r), src, _pair(method, c))
             got = cells.seed_means(task, method, _pair(method, r), attack, _pair(method, c, cross=True))
-            if ref and ref["seed"] in got:
-                vals[i, j] = relative_change(got[ref["seed"]], ref["mean"])
+            if ref and ref["run_id"] in got:
+                vals[i, j] = relative_change(got[ref["run_id"]], ref["mean"])
     return src, rows, cols, vals
 
 
