@@ -572,9 +572,10 @@ def test_evaluations_made_before_a_run_trained_further_are_left_out(tmp_path):
 
 
 def test_a_transfer_attacker_stays_out_of_the_cells_and_is_counted(tmp_path):
-    # The tables read "an attacker trained afresh against each protagonist at the evaluation
-    # budget"; `eval --attacker` may name another victim's attacker, or one of another budget,
-    # and the strongest row would otherwise win the cell.
+    # The tables read "an attacker trained afresh against each protagonist"; `eval --attacker` may
+    # name another victim's attacker, and the strongest row would otherwise win the cell. An
+    # attacker of the same victim trained at another budget is bounded by the cell's budget all
+    # the same (Figure 5's grid relies on it) and competes as any other.
     from asabench.report.common import CellIndex
 
     reg = Registry(tmp_path)
@@ -585,17 +586,17 @@ def test_a_transfer_attacker_stays_out_of_the_cells_and_is_counted(tmp_path):
     _eval(reg, v0, PEND, "ppo", 0, "hybrid", 0.05, 0.05, attacker=own0, value=(300.0, 5.0))
     _eval(reg, v1, PEND, "ppo", 1, "hybrid", 0.05, 0.05, attacker=own1, value=(400.0, 5.0))
     _eval(reg, v0, PEND, "ppo", 0, "hybrid", 0.05, 0.05, attacker=own1, value=(50.0, 5.0))  # another victim's
-    _eval(reg, v0, PEND, "ppo", 0, "hybrid", 0.05, 0.05, attacker=wider, value=(60.0, 5.0))  # another budget
+    _eval(reg, v0, PEND, "ppo", 0, "hybrid", 0.05, 0.05, attacker=wider, value=(250.0, 5.0))  # another budget
     runs, evals = reg.runs_frame(), reg.evaluations_frame()
     cells = CellIndex.from_frames(evals, runs)
-    assert cells.notes["transfer_attacker"] == 2
-    assert cells.seed_means(PEND, "ppo", (0.0, 0.0), "hybrid", (0.05, 0.05)) == {v0: 300.0, v1: 400.0}
+    assert cells.notes["transfer_attacker"] == 1
+    assert cells.seed_means(PEND, "ppo", (0.0, 0.0), "hybrid", (0.05, 0.05)) == {v0: 250.0, v1: 400.0}
     # Without the runs frame nothing says whom an attacker was trained against: the strongest row wins.
     assert CellIndex.from_frames(evals).seed_means(PEND, "ppo", (0.0, 0.0), "hybrid", (0.05, 0.05))[v0] == 50.0
     from asabench.report import build_report
 
     build_report(tmp_path, tmp_path / "report")
-    assert "2 with an attacker trained against another victim or budget" in (tmp_path / "report" / "index.md").read_text()
+    assert "1 with an attacker trained against another victim" in (tmp_path / "report" / "index.md").read_text()
 
 
 def test_runs_of_two_configs_sharing_a_seed_number_are_both_members_of_a_cell(tmp_path):

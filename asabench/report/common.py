@@ -15,9 +15,12 @@ Rows that enter a cell (see :func:`prepare_evaluations`):
   afterwards. Today only completed runs are evaluated and a (re)start drops the run's
   evaluations, so this catches rows that versions before 933a724 left in registries with
   segments (schema 2): an older registry's one backfilled segment cannot show a resume;
-* so are rows whose learned attacker was trained against another victim or at another budget
-  than the row's (a transfer attack, which `eval --attacker` allows): the tables and figures
-  read "an attacker trained afresh against each protagonist at the evaluation budget";
+* so are rows whose learned attacker was trained against another victim than the row's run (a
+  transfer attack, which `eval --attacker` allows): the tables and figures read "an attacker
+  trained afresh against each protagonist", and a cell that took one for some methods only would
+  not compare like with like. An attacker of the same victim trained at another budget stays:
+  the evaluation budget bounds it all the same, and Figure 5's grid evaluates the cross-type
+  attacker trained at the victim's own budget at every budget;
 * a run with several rows for one cell keeps one: deterministic-policy rows before stochastic
   ones, the 'mjx' backend before others, the most episodes, then the *strongest* attacker (the
   lowest mean return; a victim is as robust as the best attacker found against it). Rows are
@@ -176,8 +179,7 @@ def last_training_start(segments: pd.DataFrame | None) -> dict[str, float]:
 
 def transfer_attacks(evals: pd.DataFrame, runs: pd.DataFrame | None) -> pd.Series:
     """Rows whose attacker is an attack run of the registry trained against another victim than
-    the row's run, or at other budgets than the row's. Rows without an attacker run (clean, random,
-    white-box, co-trained) are never transfers."""
+    the row's run. Rows without an attacker run (clean, random, white-box, co-trained) never are."""
     out = pd.Series(False, index=evals.index)
     if runs is None or runs.empty or evals.empty or not {"kind", "parent"} <= set(runs.columns):
         return out
@@ -187,12 +189,7 @@ def transfer_attacks(evals: pd.DataFrame, runs: pd.DataFrame | None) -> pd.Serie
     if not known.any():
         return out
     attackers.index = attackers.index.astype(str)
-    victim = who[known].map(attackers["parent"].astype(str))
-    other = victim != evals.loc[known, "run_id"].astype(str)
-    for col in ("eta", "kappa"):
-        trained = who[known].map(attackers[col].fillna(0.0).astype(float).round(DECIMALS) + 0.0)
-        other |= trained != evals.loc[known, col]
-    out[known] = other
+    out[known] = who[known].map(attackers["parent"].astype(str)) != evals.loc[known, "run_id"].astype(str)
     return out
 
 

@@ -256,7 +256,7 @@ def add_provenance(doc: Doc, prov: dict, runs: pd.DataFrame, evals: pd.DataFrame
         f"{prov['curve_points']} curve points, {prov['evaluations']} evaluation rows.",
         f"Evaluation rows left out: {left.get('incomplete_run', 0)} of runs or attackers not completed, "
         f"{left.get('before_last_training', 0)} made before their run or attacker trained further, "
-        f"{left.get('transfer_attacker', 0)} with an attacker trained against another victim or budget, "
+        f"{left.get('transfer_attacker', 0)} with an attacker trained against another victim, "
         f"{left.get('no_returns', 0)} without returns, {left.get('duplicates', 0)} superseded by another row "
         "of the same cell and run (selection rule above).",
         f"Diverged simulations: {prov['diverged_episodes']} episode(s) in the evaluation rows the report reads"
