@@ -195,7 +195,7 @@ def transfer_attacks(evals: pd.DataFrame, runs: pd.DataFrame | None) -> pd.Serie
 
 def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = None,
                         segments: pd.DataFrame | None = None) -> tuple[pd.DataFrame, dict]:
-    """One row per cell and seed (see the module docstring); returns (rows, counts of what was left out)."""
+    """One row per cell and run (see the module docstring); returns (rows, counts of what was left out)."""
     df = evaluations.copy()
     notes = {"evaluations": int(len(df)), "incomplete_run": 0, "before_last_training": 0, "transfer_attacker": 0,
              "no_returns": 0, "duplicates": 0}
