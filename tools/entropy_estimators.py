@@ -77,9 +77,9 @@ def main(argv=None) -> None:
           f"{provenance.code_version()}, on {jax.devices()[0].device_kind}\n")
     print("| variant | untrained (mean) | best (median) | kept (mean) | last, per seed | entropy at the end, per seed |")
     print("|---|---|---|---|---|---|")
+    fmt = lambda xs, p=0: ", ".join(f"{x:.{p}f}" for x in xs)  # noqa: E731
     for name in variants:
         r = run(VARIANTS[name], seeds)
-        fmt = lambda xs, p=0: ", ".join(f"{x:.{p}f}" for x in xs)  # noqa: E731
         print(f"| {name} | {r['before'].mean():.0f} | {np.median(r['best']):.0f} | {r['kept'].mean():.0f} | "
               f"{fmt(r['last'])} | {fmt(r['entropy'], 2)} |", flush=True)
 
