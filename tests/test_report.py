@@ -795,3 +795,49 @@ def test_figures_6_and_8_draw_no_bar_outside_the_return_range(built, tmp_path, m
     assert drawn
     for y, (down, up) in drawn:
         assert (y - down >= -1e-9).all() and (y + up <= 1000.0 + 1e-9).all()
+
+
+def test_a_cell_short_of_its_trained_seeds_says_so_in_the_table_and_the_warnings(tmp_path):
+    # A seed that failed or was never evaluated drops out of the median, which then flatters the
+    # method: "n=2" alone would read as if two seeds had been trained.
+    from asabench.report import build_report
+    from asabench.report.common import CellIndex
+
+    reg = Registry(tmp_path)
+    v0, v1, _ = (_train(reg, PEND, "ppo", 0.0, 0.0, s) for s in (0, 1, 2))
+    cfg = {"env": PEND, "method": "ppo", "eta": 0.0, "kappa": 0.0, "seed": 3, "num_timesteps": 4000}
+    failed = make_run_id("train", cfg, 3)
+    reg.claim_run(failed, kind="train", task=PEND, method="ppo", eta=0.0, kappa=0.0, seed=3, config=cfg,
+                  code_version="test-abc", packages={}, device="cpu:test", num_timesteps=4000)
+    reg.fail_run(failed, "synthetic divergence")
+    _eval(reg, v0, PEND, "ppo", 0, "none", value=(300.0, 5.0))
+    reg.put_evaluation(dict(run_id=v1, attack="none", eta=0.0, kappa=0.0, attacker=None, mass_scale=1.0,
+                            damping_scale=1.0, episodes=10, deterministic=True, backend="mjx",
+                            returns=returns(400.0, 5.0, n=10), code_version="test-def", device="cpu:test"))
+    cell = CellIndex.from_frames(reg.evaluations_frame(), reg.runs_frame()).get(PEND, "ppo", (0.0, 0.0), "none",
+                                                                              (0.0, 0.0))
+    assert (cell["n_seeds"], cell["n_trained"], cell["episodes_min"]) == (2, 4, 10)
+    assert cell["seed"] == 0 and cell["code_version"] == "test-abc"  # median of two: the smaller
+
+    out = tmp_path / "report"
+    build_report(tmp_path, out)
+    table2 = (out / "table2.md").read_text()
+    assert "300.0 ± 5.0 (n=2 of 4)" in table2 and "\"n=k of K\": K seeds were trained" in table2
+    index = (out / "index.md").read_text()
+    assert "1 cell(s) hold fewer seeds than were trained" in index and "2 of 4" in index
+    assert "1 cell(s) score their seeds on different numbers of episodes" in index
+    cells_csv = pd.read_csv(out / "cells.csv")
+    assert cells_csv[["n_seeds", "n_trained", "episodes", "episodes_min"]].values.tolist() == [[2, 4, 20, 10]]
+    assert cells_csv["code_version"].tolist() == ["test-abc"]
+
+
+def test_a_cell_with_every_trained_seed_reads_n_alone_and_raises_no_warning(tmp_path):
+    from asabench.report import build_report
+
+    reg = Registry(tmp_path)
+    for s in (0, 1):
+        _eval(reg, _train(reg, PEND, "ppo", 0.0, 0.0, s), PEND, "ppo", s, "none", value=(300.0 + s, 5.0))
+    build_report(tmp_path, tmp_path / "report")
+    assert "300.0 ± 5.0 (n=2)" in (tmp_path / "report" / "table2.md").read_text()
+    assert "n=k of K" not in (tmp_path / "report" / "table2.md").read_text()
+    assert "fewer seeds than were trained" not in (tmp_path / "report" / "index.md").read_text()

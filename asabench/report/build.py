@@ -17,7 +17,8 @@ from asabench.report.common import (MISSING, PAPER_TASKS, CellIndex, budget_for,
                                     order_tasks, resolve_table_budget)
 from asabench.report.render import Doc, write_csv
 from asabench.report.sources import (add_provenance, config_table, diverged_evaluations, diverged_warning, figure_stamp,
-                                     mixed_configs, mixed_configs_warning, provenance, suite_label)
+                                     mixed_configs, mixed_configs_warning, provenance, suite_label,
+                                     uneven_cells_warning)
 from asabench.report.style import relpath
 
 PROTOCOL_TEXT = (
@@ -175,7 +176,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
                 f"{figs.NEEDS.get(f.figure, 'see its caption')}" for f in empty]
     diag_files = figs.diagnostics_figures(curves, out, ftasks, runs, stamp)  # beyond the paper: never "missing"
 
-    warnings = _warnings(runs, cells.rows)
+    warnings = _warnings(runs, cells)
     doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois,
                  stability_table, missing, runs, evals, segments, suite_description, stamp, warnings, inferred)
     index_md, index_html = out / "index.md", out / "index.html"
@@ -194,11 +195,10 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     return manifest
 
 
-def _warnings(runs, read) -> list[str]:
-    """What a reader must know before trusting any number of the report (also printed by the CLI);
-    `read`: the evaluation rows the report's cells are made of."""
-    return [w for w in (mixed_configs_warning(mixed_configs(runs)), diverged_warning(diverged_evaluations(read)))
-            if w]
+def _warnings(runs, cells: CellIndex) -> list[str]:
+    """What a reader must know before trusting any number of the report (also printed by the CLI)."""
+    return [w for w in (mixed_configs_warning(mixed_configs(runs)), diverged_warning(diverged_evaluations(cells.rows)),
+                        uneven_cells_warning(cells.summary_frame())) if w]
 
 
 def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, stability_table, missing,

@@ -193,6 +193,21 @@ def transfer_attacks(evals: pd.DataFrame, runs: pd.DataFrame | None) -> pd.Serie
     return out
 
 
+def trained_seeds(runs: pd.DataFrame | None) -> dict[tuple, int]:
+    """{(task, method, train eta, train kappa): protagonist runs the registry holds}, whatever
+    their status: the seeds a cell of that protagonist should have. A seed that failed, diverged
+    or was never evaluated is missing from the cell, and the median of the rest flatters it."""
+    if runs is None or runs.empty or not {"kind", "task", "method", "eta", "kappa"} <= set(runs.columns):
+        return {}
+    train = runs[runs["kind"] == "train"].drop_duplicates("run_id")
+    out: dict[tuple, int] = {}
+    for r in train.itertuples(index=False):
+        key = (str(r.task), str(r.method), rnd(0.0 if pd.isna(r.eta) else r.eta),
+               rnd(0.0 if pd.isna(r.kappa) else r.kappa))
+        out[key] = out.get(key, 0) + 1
+    return out
+
+
 def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = None,
                         segments: pd.DataFrame | None = None) -> tuple[pd.DataFrame, dict]:
     """One row per cell and run (see the module docstring); returns (rows, counts of what was left out)."""
@@ -251,9 +266,10 @@ def prepare_curves(curves: pd.DataFrame, runs: pd.DataFrame | None = None) -> pd
 class CellIndex:
     """Evaluation rows grouped by cell; ``get`` applies the median-seed protocol."""
 
-    def __init__(self, rows: pd.DataFrame, notes: dict | None = None):
+    def __init__(self, rows: pd.DataFrame, notes: dict | None = None, trained: Mapping[tuple, int] | None = None):
         self.rows = rows
         self.notes = notes or {}
+        self.trained = dict(trained or {})  # see trained_seeds; empty: every cell reads as complete
         self._groups: dict[tuple, pd.DataFrame] = {}
         if not rows.empty:
             for key, sub in rows.groupby(list(CELL), sort=False):
@@ -262,7 +278,7 @@ class CellIndex:
     @classmethod
     def from_frames(cls, evaluations: pd.DataFrame, runs: pd.DataFrame | None = None,
                     segments: pd.DataFrame | None = None) -> "CellIndex":
-        return cls(*prepare_evaluations(evaluations, runs, segments))
+        return cls(*prepare_evaluations(evaluations, runs, segments), trained=trained_seeds(runs))
 
     @staticmethod
     def key(task, method, train, attack, ev, mass=1.0, damping=1.0) -> tuple:
@@ -277,7 +293,11 @@ class CellIndex:
         return {} if sub is None else {str(r): float(m) for r, m in zip(sub["run_id"], sub["mean"])}
 
     def get(self, *args, **kw) -> dict | None:
-        """The cell's median-seed summary: mean, std, seed, n_seeds, episodes; None if no rows."""
+        """The cell's median-seed summary; None if no rows.
+
+        mean, std, seed, episodes, run_id and code_version are the median seed's; n_seeds counts the
+        cell's members and n_trained the protagonist runs of its config (at least n_seeds);
+        episodes_min is the fewest episodes any member was scored on."""
         sub = self.group(*args, **kw)
         if sub is None or sub.empty:
             return None
@@ -286,8 +306,12 @@ class CellIndex:
         sub = sub.sort_values(["seed", "run_id"])
         by_member = {i: np.asarray(r, dtype=float) for i, r in enumerate(sub["returns"])}
         row = sub.iloc[median_seed(by_member)]
+        key = self.key(*args, **kw)
+        version = row.get("code_version")
         return {"mean": float(row["mean"]), "std": float(row["std"]), "seed": int(row["seed"]),
-                "n_seeds": int(len(sub)), "episodes": int(row["episodes"]), "run_id": str(row["run_id"])}
+                "n_seeds": int(len(sub)), "n_trained": max(int(len(sub)), self.trained.get(key[:4], 0)),
+                "episodes": int(row["episodes"]), "episodes_min": int(sub["episodes"].astype(int).min()),
+                "run_id": str(row["run_id"]), "code_version": None if pd.isna(version) else str(version)}
 
     def values(self, column: str, **filters) -> list:
         """Sorted distinct values of ``column`` among rows matching ``filters`` (column=value)."""
@@ -305,7 +329,8 @@ class CellIndex:
         for key in self._groups:
             s = self.get(*key[:2], key[2:4], key[4], key[5:7], key[7], key[8])
             out.append({**dict(zip(CELL, key)), **s})
-        cols = list(CELL) + ["n_seeds", "seed", "episodes", "mean", "std", "run_id"]
+        cols = list(CELL) + ["n_seeds", "n_trained", "seed", "episodes", "episodes_min", "mean", "std", "run_id",
+                             "code_version"]
         df = pd.DataFrame(out, columns=cols)
         return df.sort_values(list(CELL)).reset_index(drop=True) if not df.empty else df
 

@@ -151,6 +151,29 @@ def mixed_configs_warning(mixed: pd.DataFrame) -> str | None:
             "lists every config hash.")
 
 
+def uneven_cells_warning(summary: pd.DataFrame) -> str | None:
+    """One paragraph for the top of the index, or None when every cell holds every trained seed
+    and its seeds were scored on equally many episodes. `summary`: CellIndex.summary_frame()."""
+    if summary.empty or not {"n_trained", "episodes_min"} <= set(summary.columns):
+        return None
+    short = summary[summary["n_trained"] > summary["n_seeds"]]
+    uneven = summary[summary["episodes_min"] < summary["episodes"]]
+    parts = []
+    if not short.empty:
+        named = "; ".join(f"{r.task} {label(r.method)} under {r.attack} ({r.eta:g}, {r.kappa:g}): "
+                          f"{int(r.n_seeds)} of {int(r.n_trained)}" for r in short.head(3).itertuples())
+        more = f"; and {len(short) - 3} more" if len(short) > 3 else ""
+        parts.append(f"{len(short)} cell(s) hold fewer seeds than were trained ({named}{more}): a seed that failed "
+                     "or was not evaluated is left out, and the median of the others may flatter the method.")
+    if not uneven.empty:
+        parts.append(f"{len(uneven)} cell(s) score their seeds on different numbers of episodes, so their "
+                     "seeds' means are not equally precise.")
+    if not parts:
+        return None
+    return ("Warning: " + " ".join(parts) + " cells.csv has n_seeds, n_trained, episodes and episodes_min "
+            "for every cell.")
+
+
 def _diverged_column(evals: pd.DataFrame) -> pd.Series:
     """Each row's count of diverged episodes; NaN where it was not counted (before schema 3)."""
     if "diverged" not in evals.columns:

@@ -53,7 +53,7 @@ TABLES: dict[int, TableSpec] = {t.number: t for t in (
 )}
 
 LONG_COLUMNS = ["table", "task", "method", "label", "beyond_paper", "attack", "train_eta", "train_kappa",
-                "eval_eta", "eval_kappa", "n_seeds", "median_seed", "episodes", "mean", "std", "ours",
+                "eval_eta", "eval_kappa", "n_seeds", "n_trained", "median_seed", "episodes", "mean", "std", "ours",
                 "paper_mean", "paper_std", "paper", "delta"]
 
 
@@ -90,7 +90,8 @@ def table_long(cells: CellIndex, number: int, tasks: list[str], table_budget: Ma
                     "table": number, "task": task, "method": method, "label": label(method),
                     "beyond_paper": method in spec.extra, "attack": attack,
                     "train_eta": train[0], "train_kappa": train[1], "eval_eta": ev[0], "eval_kappa": ev[1],
-                    "n_seeds": got["n_seeds"] if got else 0, "median_seed": got["seed"] if got else None,
+                    "n_seeds": got["n_seeds"] if got else 0, "n_trained": got["n_trained"] if got else 0,
+                    "median_seed": got["seed"] if got else None,
                     "episodes": got["episodes"] if got else None, "mean": mean,
                     "std": got["std"] if got else np.nan, "ours": fmt_ms(mean, got["std"] if got else None),
                     "paper_mean": pm, "paper_std": ps, "paper": fmt_ms(pm, ps),
@@ -128,18 +129,27 @@ def table_wide(long: pd.DataFrame, number: int) -> tuple[pd.DataFrame, list[tupl
                     row[f"{g}: ours"], row[f"{g}: paper"] = MISSING, MISSING
                     continue
                 r = sel.iloc[0]
-                ours = r["ours"] if r["ours"] == MISSING else f"{r['ours']} (n={int(r['n_seeds'])})"
+                ours = r["ours"] if r["ours"] == MISSING else f"{r['ours']} ({seed_count(r['n_seeds'], r['n_trained'])})"
                 row[f"{g}: ours"], row[f"{g}: paper"] = ours, r["paper"]
         out.append(row)
     return pd.DataFrame(out), groups
+
+
+def seed_count(n_seeds, n_trained) -> str:
+    """"n=5", or "n=4 of 5" when fewer seeds were evaluated than trained."""
+    n, k = int(n_seeds), int(n_trained)
+    return f"n={n}" if k <= n else f"n={n} of {k}"
 
 
 def table_notes(long: pd.DataFrame, number: int) -> str:
     spec = TABLES[number]
     tbs = long.groupby("task", sort=False)[["train_eta", "train_kappa", "eval_eta", "eval_kappa"]].max()
     budgets = "; ".join(f"{t}: tb = {b:g}" for t, b in tbs.max(axis=1).items())
+    short = bool((long["n_trained"] > long["n_seeds"]).any())
     text = ("Ours: mean ± std over the evaluation episodes of the median-performing seed (n = number of "
-            "seeds evaluated in the cell); paper: Erdem & Üre (2025). '—' means no result.")
+            "seeds evaluated in the cell" + ("; \"n=k of K\": K seeds were trained, K − k of them have no "
+                                             "evaluation here" if short else "")
+            + "); paper: Erdem & Üre (2025). '—' means no result.")
     if spec.extra:
         text += f" {BEYOND} not in the paper's table (beyond-paper row; no published value)."
     if budgets:
