@@ -841,3 +841,30 @@ def test_a_cell_with_every_trained_seed_reads_n_alone_and_raises_no_warning(tmp_
     assert "300.0 ± 5.0 (n=2)" in (tmp_path / "report" / "table2.md").read_text()
     assert "n=k of K" not in (tmp_path / "report" / "table2.md").read_text()
     assert "fewer seeds than were trained" not in (tmp_path / "report" / "index.md").read_text()
+
+
+def test_a_learning_curve_mean_goes_faint_where_a_seed_has_stopped_and_the_legend_says_so():
+    # nanmean over whoever is left jumps when a run ends (here the best seed), which reads as a
+    # learning step; the legend's n would count a seed the last points do not have.
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from asabench.report.figures import _draw_runs, seed_legend
+    from asabench.report.series import curve_runs
+
+    pts = pd.DataFrame([{"run_id": r, "step": s, "value": v}
+                        for r, top in (("a", 4), ("b", 4), ("c", 2)) for s in range(top + 1)
+                        for v in [{"a": 10.0, "b": 20.0, "c": 90.0}[r] + s]])
+    x, y = curve_runs(pts)
+    assert seed_legend("η = 0.05", y) == "η = 0.05 (n=3, 2 at the end)"
+    assert seed_legend("η = 0.05", y[:2], ", unfinished") == "η = 0.05 (n=2, unfinished)"
+    fig, ax = plt.subplots()
+    _draw_runs(ax, x, y, "k", "-", "mean")
+    full, faint = ax.lines[0].get_ydata(), ax.lines[1].get_ydata()
+    np.testing.assert_allclose(full[:3], [40.0, 41.0, 42.0])  # (10 + 20 + 90) / 3 + step
+    assert np.isnan(full[3:]).all()
+    np.testing.assert_allclose(faint[2:], [42.0, 18.0, 19.0])  # joins at step 2, then a and b only
+    assert np.isnan(faint[:2]).all() and ax.lines[1].get_alpha() < 1 and len(ax.lines) == 2 + 3
+    plt.close(fig)

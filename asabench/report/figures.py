@@ -92,10 +92,26 @@ def dodge(xs, n: int, i: int, grid, share: float = 0.35) -> np.ndarray:
 
 # -- Figures 3 and 7: learning curves ----------------------------------------------------------
 
+def seed_legend(name: str, y: np.ndarray, note: str = "") -> str:
+    """"η = 0.05 (n=3)", or "(n=3, 2 at the end)" when some runs stop before the last step."""
+    n, last = len(y), int(np.sum(~np.isnan(y[:, -1]))) if len(y) else 0
+    return f"{name} (n={n}{'' if last == n else f', {last} at the end'}{note})"
+
+
 def _draw_runs(ax, x, y, color, ls, label):
     """The mean over runs (thick) with each run thin, or with more than SEED_LINES_MAX runs the
-    interquartile band: a mean ± std band of 3 seeds spills outside the values a task can give."""
-    ax.plot(x, np.nanmean(y, axis=0), color=color, lw=1.6, ls=ls, label=label)
+    interquartile band: a mean ± std band of 3 seeds spills outside the values a task can give.
+    Where only some runs reach, the mean is drawn faint: it is the mean of those runs, and a
+    step in it there comes from who is left, not from learning."""
+    count = np.sum(~np.isnan(y), axis=0)
+    mean = np.full(len(x), np.nan)
+    np.divide(np.nansum(y, axis=0), count, out=mean, where=count > 0)
+    full = count == len(y)
+    ax.plot(x, np.where(full, mean, np.nan), color=color, lw=1.6, ls=ls, label=label)
+    if not full.all():
+        # One point of overlap each side, so the faint stretch joins the full one.
+        near = ~full | np.convolve(~full, np.ones(3), mode="same").astype(bool)
+        ax.plot(x, np.where(near, mean, np.nan), color=color, lw=1.6, ls=ls, alpha=0.35)
     if len(y) <= SEED_LINES_MAX:
         for row in y:
             ax.plot(x, row, color=color, lw=0.7, ls=ls, alpha=0.45)
@@ -134,7 +150,7 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title, stamp="") -> l
                 open_ = bool(unfinished & set(pts["run_id"].astype(str)))
                 dashed |= open_
                 _draw_runs(ax, x, y, color, "--" if open_ else "-",
-                           f"{fmt_budget(eta, kappa)} (n={len(y)}{', unfinished' if open_ else ''})")
+                           seed_legend(fmt_budget(eta, kappa), y, ", unfinished" if open_ else ""))
             ax.set_xlabel("environment steps (both players')" if method in LEARNED_ADVERSARY else "environment steps")
             ax.set_ylabel("episode return" + (" (clean eval)" if kind == "eval" else " (training, attacked)"))
             ax.yaxis.set_tick_params(labelleft=True)
@@ -150,7 +166,7 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title, stamp="") -> l
         caption = (f"{title}, {task}: one panel per method, one colour per training budget; the thick line is the "
                    f"mean over seeds (n in the legend) of clean deterministic evaluation returns, thin lines are "
                    f"the seeds themselves (with more than {SEED_LINES_MAX} seeds, a band from the 25th to the "
-                   "75th percentile instead)")
+                   "75th percentile instead); where only some seeds reach, the mean is drawn faint")
         caption += (f"; {', '.join(train_only)}: no evaluation points, so training-episode returns under the "
                     "training adversary are shown." if train_only else ".")
         learned = [m for m in methods if m in LEARNED_ADVERSARY and m in kinds]
@@ -417,7 +433,7 @@ def diagnostics_figures(curves, out_dir, tasks=None, runs=None, stamp="") -> lis
                             continue
                         x, y = curve_runs(pts)
                         _draw_runs(ax, x, y, color, ls,
-                                   f"{fmt_budget(eta, kappa)} (n={len(y)})" if kind == kinds[0][0] else None)
+                                   seed_legend(fmt_budget(eta, kappa), y) if kind == kinds[0][0] else None)
                 ax.set_ylabel(name, fontsize=8)
                 ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
                 if r == len(rows) - 1:
