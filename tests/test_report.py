@@ -868,3 +868,14 @@ def test_a_learning_curve_mean_goes_faint_where_a_seed_has_stopped_and_the_legen
     np.testing.assert_allclose(faint[2:], [42.0, 18.0, 19.0])  # joins at step 2, then a and b only
     assert np.isnan(faint[:2]).all() and ax.lines[1].get_alpha() < 1 and len(ax.lines) == 2 + 3
     plt.close(fig)
+
+
+def test_figure6_draws_every_attack_kind_that_can_be_evaluated_against_ppo():
+    # A kind missing from PPO_ATTACKS is evaluated, stored, and silently left out of Figure 6.
+    from asabench.attacks import ATTACKS
+    from asabench.report.series import PPO_ATTACKS
+    from asabench.report.style import ATTACK_STYLE
+
+    expected = set(ATTACKS) - {"none", "co-trained"}  # co-trained: PPO has no training adversary
+    assert set(PPO_ATTACKS) == expected and len(PPO_ATTACKS) == len(expected)
+    assert set(PPO_ATTACKS) <= set(ATTACK_STYLE)

@@ -17,8 +17,10 @@ from asabench.stats import relative_change
 
 SAME_TYPE = {"nr": ("action", "η"), "atla": ("obs", "κ")}
 CROSS_TYPE = {"nr": ("obs", "κ"), "atla": ("action", "η")}
-PPO_ATTACKS = ("random-hybrid", "action", "obs", "naive-hybrid", "hybrid", "mad", "critic", "mad-hybrid",
-               "critic-hybrid")
+# Figure 6 draws whichever of these the registry has against PPO (the suites' [attacks] fig6 list
+# says which are evaluated); one-sided random noise shows what a learned one-sided attack adds.
+PPO_ATTACKS = ("random-hybrid", "random-action", "random-obs", "action", "obs", "naive-hybrid", "hybrid", "mad",
+               "critic", "mad-hybrid", "critic-hybrid")
 
 
 # Up to this many seeds a learning-curve figure draws every seed; beyond it, the interquartile band.
