@@ -1,20 +1,18 @@
 """PPO actually learns: CartpoleBalance at a tiny configuration, well above the untrained policy."""
 
-import jax
 import numpy as np
 import pytest
 
-from asabench import config, trainer
+from asabench import learning_check
 
 SEEDS = 6
-EVAL_EVERY = 10  # iterations between clean evaluations
 
 
 @pytest.mark.slow
 def test_ppo_learns_cartpole_balance():
-    # Six seeds in one vmapped program, evaluated every EVAL_EVERY iterations. At this tiny batch
-    # and the paper's learning rate (1e-3) PPO reaches near the maximum within about 4e5 steps and
-    # then some seeds collapse and recover by 100+ between neighbouring evaluations; where in those
+    # Six seeds in one vmapped program, evaluated every 10 iterations (asabench.learning_check). At
+    # this tiny batch and the paper's learning rate (1e-3) PPO reaches near the maximum within about
+    # 4e5 steps and then some seeds collapse and recover by 100+ between neighbouring evaluations; where in those
     # swings a seed's last evaluation lands depends on the float path XLA takes (the CPU's
     # generation, the batch shape, so also how many seeds share the program). Two CI machines
     # reported as "AMD EPYC" ended the same code's seeds at (248, 250, 250, 250, 250, 231) and at
@@ -24,25 +22,8 @@ def test_ppo_learns_cartpole_balance():
     # and second-half means of (213, 104, 119, 193, 249, 54): 155 against 100 untrained. The
     # collapses happen with every entropy bonus and are deepest with the default Gaussian one
     # (README design notes; tools/entropy_estimators.py).
-    cfg = config.resolve({
-        "env": "CartpoleBalance", "method": "ppo", "num_envs": 64, "batch_size": 64, "num_minibatches": 4,
-        "unroll_length": 16, "num_updates_per_batch": 4, "action_repeat": 2, "episode_length": 250,
-        "num_timesteps": 1_200_000, "num_eval_envs": 16,
-    })
-    tr = trainer.make_train(cfg)
-    state = tr.init_seeds(trainer.seed_keys(range(SEEDS)))
-    keys = trainer.seed_keys(range(123, 123 + SEEDS))
-
-    def per_seed(state):
-        return np.asarray(jax.device_get(tr.evaluate(state, keys))).reshape(SEEDS, -1).mean(axis=1)
-
-    before = per_seed(state)
-    evals = []
-    for i in range(cfg.num_iterations):
-        state, metrics = tr.iterate(state, tr.phase(i))
-        if (i + 1) % EVAL_EVERY == 0:
-            evals.append(per_seed(state))
-    evals = np.stack(evals)  # [evaluations, seeds]
+    run = learning_check.track(range(SEEDS))
+    before, evals = run["before"], run["evals"]  # [seeds], [evaluations, seeds]
     best, kept = evals.max(axis=0), evals[len(evals) // 2:].mean(axis=0)
     # 250 is the maximum (reward <= 1 per env step); untrained, seeds 0-5 get 64-129, so a policy
     # that does not learn stays far below 220 in every one of its 16-episode evaluations.

@@ -879,3 +879,26 @@ def test_figure6_draws_every_attack_kind_that_can_be_evaluated_against_ppo():
     expected = set(ATTACKS) - {"none", "co-trained"}  # co-trained: PPO has no training adversary
     assert set(PPO_ATTACKS) == expected and len(PPO_ATTACKS) == len(expected)
     assert set(PPO_ATTACKS) <= set(ATTACK_STYLE)
+
+
+def test_the_all_tasks_iqm_divides_each_task_by_its_own_maximum_return(tmp_path):
+    # A fixed 1000 would score a task whose episodes are 500 steps long at half its real share.
+    from asabench.report import aggregates as agg
+    from asabench.report.common import CellIndex, max_return
+
+    reg = Registry(tmp_path)
+    for task, length, value in ((PEND, 500, 250.0), (CHEE, 1000, 500.0)):
+        for s in (0, 1, 2):
+            cfg = {"env": task, "method": "ppo", "seed": s, "num_timesteps": 4000, "episode_length": length}
+            rid = make_run_id("train", cfg, s)
+            reg.claim_run(rid, kind="train", task=task, method="ppo", eta=0.0, kappa=0.0, seed=s, config=cfg,
+                          code_version="test-abc", packages={}, device="cpu:test", num_timesteps=4000)
+            reg.complete_run(rid, 4000)
+            _eval(reg, rid, task, "ppo", s, "none", value=(value, 5.0))
+    runs = reg.runs_frame()
+    tops = {t: max_return(runs, t) for t in (PEND, CHEE)}
+    assert tops == {PEND: 500.0, CHEE: 1000.0}
+    cells = CellIndex.from_frames(reg.evaluations_frame(), runs)
+    iqms = agg.iqm_frame(cells, [PEND, CHEE], {PEND: 0.05, CHEE: 0.1}, reps=50, max_returns=tops)
+    both = iqms[iqms["scope"] == agg.ALL_TASKS].iloc[0]
+    assert both["normalised"] and both["iqm"] == pytest.approx(0.5) and both["n_seeds"] == 6

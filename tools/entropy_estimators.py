@@ -3,8 +3,8 @@
     python tools/entropy_estimators.py                       # 3 variants x 6 seeds, ~8 min on 2 cores
     python tools/entropy_estimators.py --seeds 6-11 --variants gaussian,no-bonus
 
-Each variant trains the seeds in one vmapped program (CartpoleBalance, tests/test_learning.py's
-configuration, 1.2e6 steps) and evaluates every seed every 10 iterations (16 deterministic
+Each variant trains the seeds in one vmapped program (CartpoleBalance, asabench.learning_check's
+configuration, the learning test's: 1.2e6 steps) and evaluates every seed every 10 iterations (16 deterministic
 episodes). A final snapshot lands anywhere in the swings PPO makes at this batch, so it reports
 each seed's best evaluation, the mean over the second half of the evaluations ("kept"), the last
 one, and the protagonist's entropy at the last iteration (as the variant's estimator measures it;
@@ -22,36 +22,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-LEARNING_TEST = {"env": "CartpoleBalance", "method": "ppo", "num_envs": 64, "batch_size": 64, "num_minibatches": 4,
-                 "unroll_length": 16, "num_updates_per_batch": 4, "action_repeat": 2, "episode_length": 250,
-                 "num_timesteps": 1_200_000, "num_eval_envs": 16}
 VARIANTS = {"gaussian": {}, "tanh": {"entropy_estimator": "tanh"}, "no-bonus": {"entropy_cost": 0.0}}
-EVAL_EVERY = 10
 
 
 def run(overrides: dict, seeds: list[int]) -> dict:
-    import jax
-    import numpy as np
+    from asabench import learning_check
 
-    from asabench import config, trainer
-
-    cfg = config.resolve({**LEARNING_TEST, **overrides})
-    tr = trainer.make_train(cfg)
-    state = tr.init_seeds(trainer.seed_keys(seeds))
-    keys = trainer.seed_keys(range(123, 123 + len(seeds)))  # the learning test's evaluation keys
-
-    def per_seed(state):
-        return np.asarray(jax.device_get(tr.evaluate(state, keys))).reshape(len(seeds), -1).mean(axis=1)
-
-    before, evals = per_seed(state), []
-    for i in range(cfg.num_iterations):
-        state, metrics = tr.iterate(state, tr.phase(i))
-        if (i + 1) % EVAL_EVERY == 0:
-            evals.append(per_seed(state))
-    evals = np.stack(evals)
-    entropy = np.asarray(jax.device_get(metrics["protagonist/entropy"])).reshape(len(seeds), -1).mean(axis=1)
-    return {"before": before, "best": evals.max(axis=0), "kept": evals[len(evals) // 2:].mean(axis=0),
-            "last": evals[-1], "entropy": entropy}
+    got = learning_check.track(seeds, overrides)
+    evals = got["evals"]
+    return {"before": got["before"], "best": evals.max(axis=0), "kept": evals[len(evals) // 2:].mean(axis=0),
+            "last": evals[-1], "entropy": got["entropy"]}
 
 
 def main(argv=None) -> None:
@@ -59,7 +39,7 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds", default="0-5", help="seeds vmapped in one program: a range 0-5 or a list 0,2,5")
     ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
     a = ap.parse_args(argv)
-    from asabench import config, provenance
+    from asabench import config, learning_check, provenance
 
     try:
         seeds = config.parse_seeds(a.seeds)
@@ -73,7 +53,7 @@ def main(argv=None) -> None:
     import jax
     import numpy as np
 
-    print(f"CartpoleBalance PPO, {LEARNING_TEST['num_timesteps']:.1e} steps, seeds {a.seeds}, code "
+    print(f"CartpoleBalance PPO, {learning_check.CONFIG['num_timesteps']:.1e} steps, seeds {a.seeds}, code "
           f"{provenance.code_version()}, on {jax.devices()[0].device_kind}\n")
     print("| variant | untrained (mean) | best (median) | kept (mean) | last, per seed | entropy at the end, per seed |")
     print("|---|---|---|---|---|---|")

@@ -5,7 +5,8 @@ table budget, each attack kind evaluated at its table budget (action-only (tb, 0
 observation-only (0, tb), hybrids (tb, tb), co-trained at the run's own training budget).
 
 * IQM over seeds with a 95% stratified-bootstrap CI, per task (raw returns) and over all tasks
-  (returns / 1000, the DM Control maximum; the bootstrap is stratified by task).
+  (each task's returns divided by its maximum, the episode length: DM Control rewards lie in
+  [0, 1] per env step; the bootstrap is stratified by task).
 * Worst case per method: per seed, the lowest mean over every attack kind evaluated for it
   (``worst_case``); IQM [CI] of those per-seed worst cases, and the attack whose IQM is lowest.
 * Probability of improvement P(ASA-PPO > baseline) with CI, on per-seed worst-case returns over
@@ -26,7 +27,7 @@ from asabench.report.common import (MAX_RETURN, MISSING, CellIndex, attack_budge
                                     order_methods, train_budget)
 from asabench.stats import iqm, poi_with_ci, stratified_bootstrap_ci, worst_case
 
-ALL_TASKS = "all tasks (return / 1000)"
+ALL_TASKS = "all tasks (return / task maximum)"
 REPS = 2000
 
 
@@ -40,14 +41,20 @@ def attack_kinds(cells: CellIndex, task: str, method: str, tb: float) -> list[st
     return [a for a in ATTACKS if seed_scores(cells, task, method, a, tb)]
 
 
-def _matrix(per_task: list[dict[str, float]], scale: float = 1.0) -> np.ndarray:
-    """(seeds, tasks) scores from {run id: score} per task, NaN-padded (tasks may have different seed counts)."""
+def _matrix(per_task: list[dict[str, float]], scales: list[float] | None = None) -> np.ndarray:
+    """(seeds, tasks) scores from {run id: score} per task, each task's divided by its scale,
+    NaN-padded (tasks may have different seed counts)."""
     n = max([len(d) for d in per_task] + [1])
     m = np.full((n, len(per_task)), np.nan)
     for j, d in enumerate(per_task):
         vals = [d[s] for s in sorted(d)]
-        m[: len(vals), j] = np.asarray(vals, dtype=float) / scale
+        m[: len(vals), j] = np.asarray(vals, dtype=float) / (scales[j] if scales else 1.0)
     return m
+
+
+def _scales(tasks: list[str], max_returns: Mapping[str, float] | None) -> list[float]:
+    """Each task's largest possible return (common.max_return), MAX_RETURN where not given."""
+    return [float((max_returns or {}).get(t, MAX_RETURN)) for t in tasks]
 
 
 def _ci(scores: np.ndarray, reps: int, seed: int) -> tuple[float, float, float]:
@@ -55,7 +62,7 @@ def _ci(scores: np.ndarray, reps: int, seed: int) -> tuple[float, float, float]:
 
 
 def iqm_frame(cells: CellIndex, tasks: list[str], table_budget: Mapping[str, float],
-              reps: int = REPS, seed: int = 0) -> pd.DataFrame:
+              reps: int = REPS, seed: int = 0, max_returns: Mapping[str, float] | None = None) -> pd.DataFrame:
     rows = []
     methods = order_methods(cells.values("method"))
     for method in methods:
@@ -68,7 +75,7 @@ def iqm_frame(cells: CellIndex, tasks: list[str], table_budget: Mapping[str, flo
                     rows.append(dict(scope=t, method=method, label=label(method), attack=attack,
                                      n_seeds=len(d), iqm=pt, lo=lo, hi=hi, normalised=False))
             if sum(bool(d) for d in per_task) > 1:
-                pt, lo, hi = _ci(_matrix(per_task, MAX_RETURN), reps, seed)
+                pt, lo, hi = _ci(_matrix(per_task, _scales(tasks, max_returns)), reps, seed)
                 rows.append(dict(scope=ALL_TASKS, method=method, label=label(method), attack=attack,
                                  n_seeds=sum(len(d) for d in per_task), iqm=pt, lo=lo, hi=hi, normalised=True))
     return pd.DataFrame(rows, columns=["scope", "method", "label", "attack", "n_seeds", "iqm", "lo", "hi",
@@ -87,7 +94,7 @@ def per_seed_worst(cells: CellIndex, task: str, method: str, tb: float, attacks:
 
 
 def worst_frame(cells: CellIndex, tasks: list[str], table_budget: Mapping[str, float], iqms: pd.DataFrame,
-                reps: int = REPS, seed: int = 0) -> pd.DataFrame:
+                reps: int = REPS, seed: int = 0, max_returns: Mapping[str, float] | None = None) -> pd.DataFrame:
     rows = []
     for method in order_methods(cells.values("method")):
         per_task = []
@@ -104,7 +111,7 @@ def worst_frame(cells: CellIndex, tasks: list[str], table_budget: Mapping[str, f
             rows.append(dict(scope=t, method=method, label=label(method), worst_attack=name, worst_attack_iqm=value,
                              n_attacks=len(kinds), n_seeds=len(d), iqm=pt, lo=lo, hi=hi, normalised=False))
         if sum(bool(d) for d in per_task) > 1:
-            pt, lo, hi = _ci(_matrix(per_task, MAX_RETURN), reps, seed)
+            pt, lo, hi = _ci(_matrix(per_task, _scales(tasks, max_returns)), reps, seed)
             rows.append(dict(scope=ALL_TASKS, method=method, label=label(method), worst_attack=None,
                              worst_attack_iqm=np.nan, n_attacks=None, n_seeds=sum(len(d) for d in per_task),
                              iqm=pt, lo=lo, hi=hi, normalised=True))
@@ -115,8 +122,9 @@ def worst_frame(cells: CellIndex, tasks: list[str], table_budget: Mapping[str, f
 
 
 def poi_frame(cells: CellIndex, tasks: list[str], table_budget: Mapping[str, float], target: str = "asa",
-              reps: int = REPS, seed: int = 0) -> pd.DataFrame:
+              reps: int = REPS, seed: int = 0, max_returns: Mapping[str, float] | None = None) -> pd.DataFrame:
     rows = []
+    scale = _scales(tasks, max_returns)
     for base in [m for m in order_methods(cells.values("method")) if m != target]:
         xs, ys, used = [], [], []
         for t in tasks:
@@ -131,7 +139,7 @@ def poi_frame(cells: CellIndex, tasks: list[str], table_budget: Mapping[str, flo
                 rows.append(dict(scope=t, target=target, baseline=base, label=label(base), poi=p, lo=lo, hi=hi,
                                  n_target=len(x), n_baseline=len(y), attacks=",".join(common)))
         if sum(bool(x and y) for x, y in zip(xs, ys)) > 1:
-            p, lo, hi = poi_with_ci(_matrix(xs, MAX_RETURN), _matrix(ys, MAX_RETURN), reps=reps, seed=seed)
+            p, lo, hi = poi_with_ci(_matrix(xs, scale), _matrix(ys, scale), reps=reps, seed=seed)
             rows.append(dict(scope=ALL_TASKS, target=target, baseline=base, label=label(base), poi=p, lo=lo, hi=hi,
                              n_target=sum(map(len, xs)), n_baseline=sum(map(len, ys)), attacks="per task"))
     return pd.DataFrame(rows, columns=["scope", "target", "baseline", "label", "poi", "lo", "hi", "n_target",

@@ -13,7 +13,7 @@ from asabench.report import aggregates as agg
 from asabench.report import figures as figs
 from asabench.report import stability as stab
 from asabench.report import tables as tab
-from asabench.report.common import (MISSING, PAPER_TASKS, CellIndex, budget_for, inferred_table_budget,
+from asabench.report.common import (MISSING, PAPER_TASKS, CellIndex, budget_for, inferred_table_budget, max_return,
                                     order_tasks, resolve_table_budget)
 from asabench.report.render import Doc, write_csv
 from asabench.report.sources import (add_provenance, config_table, diverged_evaluations, diverged_warning, figure_stamp,
@@ -44,7 +44,8 @@ STATS_TEXT = (
     "the table budget; each attack kind is evaluated at its table budget (action-only η = tb, κ = 0; "
     "observation-only η = 0, κ = tb; hybrids η = κ = tb; co-trained at the run's own training budget). "
     "IQM = interquartile mean over seeds, with a 95% percentile stratified-bootstrap CI (2000 resamples). "
-    "Across tasks, returns are divided by 1000 (the DM Control maximum) and the bootstrap is stratified by task. "
+    "Across tasks, each task's returns are divided by its maximum (the episode length: DM Control rewards lie in "
+    "[0, 1] per env step) and the bootstrap is stratified by task. "
     "With few seeds the IQM is close to the mean and CIs are wide.")
 WORST_TEXT = (
     "Worst case: for each seed, the lowest mean return over every attack kind evaluated for it (clean excluded, "
@@ -146,9 +147,10 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     write_csv(diverged_evaluations(cells.rows), diverged_csv)
 
     # statistics
-    iqms = agg.iqm_frame(cells, tasks, tbud)
-    worst = agg.worst_frame(cells, tasks, tbud, iqms)
-    pois = agg.poi_frame(cells, tasks, tbud)
+    tops = {t: max_return(runs, t) for t in tasks}
+    iqms = agg.iqm_frame(cells, tasks, tbud, max_returns=tops)
+    worst = agg.worst_frame(cells, tasks, tbud, iqms, max_returns=tops)
+    pois = agg.poi_frame(cells, tasks, tbud, max_returns=tops)
     stats_doc = Doc(_title(suite_name) + ": statistics")
     add_stats(stats_doc, iqms, worst, pois)
     stability = stab.stability_frame(curves, runs)
