@@ -902,3 +902,34 @@ def test_the_all_tasks_iqm_divides_each_task_by_its_own_maximum_return(tmp_path)
     iqms = agg.iqm_frame(cells, [PEND, CHEE], {PEND: 0.05, CHEE: 0.1}, reps=50, max_returns=tops)
     both = iqms[iqms["scope"] == agg.ALL_TASKS].iloc[0]
     assert both["normalised"] and both["iqm"] == pytest.approx(0.5) and both["n_seeds"] == 6
+
+
+def test_figures_4_and_5_put_the_training_budget_on_x_as_the_paper_does(tmp_path, monkeypatch):
+    # The paper: "the horizontal axis indicates the perturbation strength of the adversary used
+    # during the training of the protagonist, and the vertical axis ... during evaluation".
+    from asabench.report import figures
+
+    reg = Registry(tmp_path)
+    for train in (0.05, 0.1):
+        rid = _train(reg, PEND, "nr", train, 0.0, 0)
+        for ev in (0.05, 0.1, 0.2):
+            _eval(reg, rid, PEND, "nr", 0, "co-trained", ev, 0.0, value=(1000 * train + ev * 100, 1.0))
+            _eval(reg, rid, PEND, "nr", 0, "obs", 0.0, ev, value=(500.0 - ev * 100, 1.0))
+    drawn = {}
+
+    def keep(fig, path, figure, task, caption, stamp=""):
+        drawn[figure] = fig
+        return figures.FigureFile(path, figure, task, False, caption)
+
+    monkeypatch.setattr(figures, "save", keep)
+    runs, evals = reg.runs_frame(), reg.evaluations_frame()
+    figures.fig4_heatmaps(evals, tmp_path, runs=runs)
+    figures.fig5_transfer(evals, tmp_path, runs=runs)
+    for name in ("fig4", "fig5"):
+        ax = drawn[name].axes[0]  # NR-PPO's panel
+        assert ax.get_xlabel() == "training budget η" and ax.get_ylabel().startswith("evaluation budget")
+        assert [t.get_text() for t in ax.get_xticklabels()] == ["0.05", "0.1"]
+        assert [t.get_text() for t in ax.get_yticklabels()] == ["0.05", "0.1", "0.2"]
+    # fig4's cell at (x = training 0.1, y = evaluation 0.2): 1000 * 0.1 + 0.2 * 100
+    texts = {(round(t.get_position()[0]), round(t.get_position()[1])): t.get_text() for t in drawn["fig4"].axes[0].texts}
+    assert texts[(1, 2)] == "120" and texts[(0, 1)] == "60"

@@ -214,8 +214,9 @@ def fig7_hybrid_curves(curves, out_dir, tasks=None, runs=None, stamp="") -> list
 # -- Figures 4 and 5: train budget x eval budget heatmaps --------------------------------------
 
 def _grid_height(grids) -> float:
-    """Figure height for heatmaps of (source, rows, cols, values): one training budget is a strip."""
-    return min(3.0, 1.8 + 0.4 * max(len(g[1]) for g in grids.values()))
+    """Figure height for heatmaps of (source, rows, cols, values) drawn transposed, as the paper
+    does (x: training budget, y: evaluation budget): a few evaluation budgets make a strip."""
+    return min(3.4, 1.8 + 0.4 * max(len(g[2]) for g in grids.values()))
 
 
 def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list[FigureFile]:
@@ -235,13 +236,13 @@ def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
             if not np.isfinite(vals).any():
                 empty_panel(ax)
                 continue
-            im = heatmap(ax, vals, rows, cols, "viridis", norm, ".0f", f"training budget {sym}",
-                         f"evaluation budget {sym}")
+            im = heatmap(ax, vals.T, cols, rows, "viridis", norm, ".0f", f"evaluation budget {sym}",
+                         f"training budget {sym}")
         fig.colorbar(im, ax=axes, label="return (median seed)", shrink=0.9)
         fig.suptitle(f"Same-type attacks — {task}")
         srcs = ", ".join(f"{label(m)}: {g[0]}" for m, g in grids.items())
-        caption = (f"Figure 4, {task}: return of protagonists (rows: training budget) against an attack of the "
-                   f"type they were trained for (columns: evaluation budget; attack used — {srcs}; 'co-trained' is "
+        caption = (f"Figure 4, {task}: return of protagonists (x: training budget, as in the paper) against an "
+                   f"attack of the type they were trained for (y: evaluation budget; attack used — {srcs}; 'co-trained' is "
                    f"the run's own adversary). Cell: {PROTOCOL} (mean shown). Hatched n/a: not evaluated.")
         return save(fig, path, "fig4", task, caption, stamp)
 
@@ -266,8 +267,8 @@ def fig5_transfer(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
             if not np.isfinite(vals).any():
                 empty_panel(ax)
                 continue
-            im = heatmap(ax, vals, rows, cols, "RdBu", norm, lambda v: f"{v:+.0f}%", f"training budget {tsym}",
-                         f"evaluation budget {esym}")
+            im = heatmap(ax, vals.T, cols, rows, "RdBu", norm, lambda v: f"{round(v):+d}%",  # no "-0%"
+                         f"evaluation budget {esym}", f"training budget {tsym}")
         fig.colorbar(im, ax=axes, label="change vs same type (%)", shrink=0.9)
         fig.suptitle(f"Cross-type attacks — {task}")
         caption = (f"Figure 5, {task}: relative change (%) of the mean return under the other attack type "
