@@ -133,7 +133,7 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title, stamp="") -> l
         rows = max((sub_t[sub_t["method"] == m][["eta", "kappa"]].drop_duplicates().shape[0] for m in methods),
                    default=1)
         fig, axes = new_figure(len(methods), width=3.3, height=2.8 + 0.17 * max(0, rows - 1), sharey=True)
-        kinds, dashed = {}, False
+        kinds, dashed, partial = {}, False, False
         for ax, method in zip(axes, methods):
             sub = sub_t[sub_t["method"] == method]
             kind = curve_kind(sub) if not sub.empty else "eval"
@@ -149,6 +149,7 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title, stamp="") -> l
                 x, y = curve_runs(pts)
                 open_ = bool(unfinished & set(pts["run_id"].astype(str)))
                 dashed |= open_
+                partial |= bool(np.isnan(y).any())
                 _draw_runs(ax, x, y, color, "--" if open_ else "-",
                            seed_legend(fmt_budget(eta, kappa), y, ", unfinished" if open_ else ""))
             ax.set_xlabel("environment steps (both players')" if method in LEARNED_ADVERSARY else "environment steps")
@@ -166,7 +167,9 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title, stamp="") -> l
         caption = (f"{title}, {task}: one panel per method, one colour per training budget; the thick line is the "
                    f"mean over seeds (n in the legend) of clean deterministic evaluation returns, thin lines are "
                    f"the seeds themselves (with more than {SEED_LINES_MAX} seeds, a band from the 25th to the "
-                   "75th percentile instead); where only some seeds reach, the mean is drawn faint")
+                   "75th percentile instead)")
+        if partial:
+            caption += "; where only some seeds reach, the mean is drawn faint"
         caption += (f"; {', '.join(train_only)}: no evaluation points, so training-episode returns under the "
                     "training adversary are shown." if train_only else ".")
         learned = [m for m in methods if m in LEARNED_ADVERSARY and m in kinds]
