@@ -813,22 +813,24 @@ def test_a_cell_short_of_its_trained_seeds_says_so_in_the_table_and_the_warnings
     _eval(reg, v0, PEND, "ppo", 0, "none", value=(300.0, 5.0))
     reg.put_evaluation(dict(run_id=v1, attack="none", eta=0.0, kappa=0.0, attacker=None, mass_scale=1.0,
                             damping_scale=1.0, episodes=10, deterministic=True, backend="mjx",
-                            returns=returns(400.0, 5.0, n=10), code_version="test-def", device="cpu:test"))
+                            returns=returns(200.0, 5.0, n=10), code_version="test-def", device="cpu:test"))
     cell = CellIndex.from_frames(reg.evaluations_frame(), reg.runs_frame()).get(PEND, "ppo", (0.0, 0.0), "none",
                                                                               (0.0, 0.0))
-    assert (cell["n_seeds"], cell["n_trained"], cell["episodes_min"]) == (2, 4, 10)
-    assert cell["seed"] == 0 and cell["code_version"] == "test-abc"  # median of two: the smaller
+    # The median seed (of two, the lower) is the one with fewer episodes: uneven all the same.
+    assert (cell["n_seeds"], cell["n_trained"], cell["episodes_min"], cell["episodes_max"]) == (2, 4, 10, 20)
+    assert (cell["seed"], cell["episodes"], cell["code_version"]) == (1, 10, "test-def")
 
     out = tmp_path / "report"
     build_report(tmp_path, out)
     table2 = (out / "table2.md").read_text()
-    assert "300.0 ± 5.0 (n=2 of 4)" in table2 and "\"n=k of K\": K seeds were trained" in table2
+    assert "200.0 ± 5.0 (n=2 of 4)" in table2 and "\"n=k of K\": K seeds were trained" in table2
     index = (out / "index.md").read_text()
     assert "1 cell(s) hold fewer seeds than were trained" in index and "2 of 4" in index
     assert "1 cell(s) score their seeds on different numbers of episodes" in index
     cells_csv = pd.read_csv(out / "cells.csv")
-    assert cells_csv[["n_seeds", "n_trained", "episodes", "episodes_min"]].values.tolist() == [[2, 4, 20, 10]]
-    assert cells_csv["code_version"].tolist() == ["test-abc"]
+    assert cells_csv[["n_seeds", "n_trained", "episodes", "episodes_min", "episodes_max"]].values.tolist() == \
+        [[2, 4, 10, 10, 20]]
+    assert cells_csv["code_version"].tolist() == ["test-def"]
 
 
 def test_a_cell_with_every_trained_seed_reads_n_alone_and_raises_no_warning(tmp_path):

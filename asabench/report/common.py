@@ -297,7 +297,7 @@ class CellIndex:
 
         mean, std, seed, episodes, run_id and code_version are the median seed's; n_seeds counts the
         cell's members and n_trained the protagonist runs of its config (at least n_seeds);
-        episodes_min is the fewest episodes any member was scored on."""
+        episodes_min and episodes_max are the fewest and most episodes any member was scored on."""
         sub = self.group(*args, **kw)
         if sub is None or sub.empty:
             return None
@@ -311,6 +311,7 @@ class CellIndex:
         return {"mean": float(row["mean"]), "std": float(row["std"]), "seed": int(row["seed"]),
                 "n_seeds": int(len(sub)), "n_trained": max(int(len(sub)), self.trained.get(key[:4], 0)),
                 "episodes": int(row["episodes"]), "episodes_min": int(sub["episodes"].astype(int).min()),
+                "episodes_max": int(sub["episodes"].astype(int).max()),
                 "run_id": str(row["run_id"]), "code_version": None if pd.isna(version) else str(version)}
 
     def values(self, column: str, **filters) -> list:
@@ -329,8 +330,8 @@ class CellIndex:
         for key in self._groups:
             s = self.get(*key[:2], key[2:4], key[4], key[5:7], key[7], key[8])
             out.append({**dict(zip(CELL, key)), **s})
-        cols = list(CELL) + ["n_seeds", "n_trained", "seed", "episodes", "episodes_min", "mean", "std", "run_id",
-                             "code_version"]
+        cols = list(CELL) + ["n_seeds", "n_trained", "seed", "episodes", "episodes_min", "episodes_max", "mean",
+                             "std", "run_id", "code_version"]
         df = pd.DataFrame(out, columns=cols)
         return df.sort_values(list(CELL)).reset_index(drop=True) if not df.empty else df
 

@@ -154,10 +154,10 @@ def mixed_configs_warning(mixed: pd.DataFrame) -> str | None:
 def uneven_cells_warning(summary: pd.DataFrame) -> str | None:
     """One paragraph for the top of the index, or None when every cell holds every trained seed
     and its seeds were scored on equally many episodes. `summary`: CellIndex.summary_frame()."""
-    if summary.empty or not {"n_trained", "episodes_min"} <= set(summary.columns):
+    if summary.empty or not {"n_trained", "episodes_min", "episodes_max"} <= set(summary.columns):
         return None
     short = summary[summary["n_trained"] > summary["n_seeds"]]
-    uneven = summary[summary["episodes_min"] < summary["episodes"]]
+    uneven = summary[summary["episodes_min"] < summary["episodes_max"]]
     parts = []
     if not short.empty:
         named = "; ".join(f"{r.task} {label(r.method)} under {r.attack} ({r.eta:g}, {r.kappa:g}): "
@@ -170,8 +170,8 @@ def uneven_cells_warning(summary: pd.DataFrame) -> str | None:
                      "seeds' means are not equally precise.")
     if not parts:
         return None
-    return ("Warning: " + " ".join(parts) + " cells.csv has n_seeds, n_trained, episodes and episodes_min "
-            "for every cell.")
+    return ("Warning: " + " ".join(parts) + " cells.csv has n_seeds, n_trained, episodes_min and "
+            "episodes_max for every cell.")
 
 
 def _diverged_column(evals: pd.DataFrame) -> pd.Series:
