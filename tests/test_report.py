@@ -825,12 +825,17 @@ def test_a_cell_short_of_its_trained_seeds_says_so_in_the_table_and_the_warnings
     table2 = (out / "table2.md").read_text()
     assert "200.0 ± 5.0 (n=2 of 4)" in table2 and "\"n=k of K\": K seeds were trained" in table2
     index = (out / "index.md").read_text()
-    assert "1 cell(s) hold fewer seeds than were trained" in index and "2 of 4" in index
+    assert "1 cell(s) hold fewer seeds than were trained (PendulumSwingup PPO trained at (0, 0) under none " \
+           "(0, 0): 2 of 4)" in index
     assert "1 cell(s) score their seeds on different numbers of episodes" in index
     cells_csv = pd.read_csv(out / "cells.csv")
     assert cells_csv[["n_seeds", "n_trained", "episodes", "episodes_min", "episodes_max"]].values.tolist() == \
         [[2, 4, 10, 10, 20]]
     assert cells_csv["code_version"].tolist() == ["test-def"]
+    # A cell whose trained seeds have no evaluation at all still says how many were trained.
+    table3 = pd.read_csv(out / "table3.csv")
+    assert table3.loc[(table3.method == "ppo") & (table3.task == PEND), ["n_seeds", "n_trained"]].values.tolist() == \
+        [[0, 4]]
 
 
 def test_a_cell_with_every_trained_seed_reads_n_alone_and_raises_no_warning(tmp_path):
@@ -869,6 +874,12 @@ def test_a_learning_curve_mean_goes_faint_where_a_seed_has_stopped_and_the_legen
     assert np.isnan(full[3:]).all()
     np.testing.assert_allclose(faint[2:], [42.0, 18.0, 19.0])  # joins at step 2, then a and b only
     assert np.isnan(faint[:2]).all() and ax.lines[1].get_alpha() < 1 and len(ax.lines) == 2 + 3
+    plt.close(fig)
+    # Two grid points, one run without the second: the faint stretch is both points, no error.
+    x2, y2 = curve_runs(pts[(pts["step"] <= 1) & ((pts["run_id"] != "c") | (pts["step"] == 0))])
+    fig, ax = plt.subplots()
+    _draw_runs(ax, x2, y2, "k", "-", "mean")
+    np.testing.assert_allclose(ax.lines[1].get_ydata(), [40.0, 16.0])
     plt.close(fig)
 
 
@@ -932,6 +943,11 @@ def test_figures_4_and_5_put_the_training_budget_on_x_as_the_paper_does(tmp_path
         assert ax.get_xlabel() == "training budget η" and ax.get_ylabel().startswith("evaluation budget")
         assert [t.get_text() for t in ax.get_xticklabels()] == ["0.05", "0.1"]
         assert [t.get_text() for t in ax.get_yticklabels()] == ["0.05", "0.1", "0.2"]
+    def cell_texts(name):
+        return {(round(t.get_position()[0]), round(t.get_position()[1])): t.get_text() for t in drawn[name].axes[0].texts}
+
     # fig4's cell at (x = training 0.1, y = evaluation 0.2): 1000 * 0.1 + 0.2 * 100
-    texts = {(round(t.get_position()[0]), round(t.get_position()[1])): t.get_text() for t in drawn["fig4"].axes[0].texts}
-    assert texts[(1, 2)] == "120" and texts[(0, 1)] == "60"
+    assert cell_texts("fig4")[(1, 2)] == "120" and cell_texts("fig4")[(0, 1)] == "60"
+    # fig5's: the obs return (500 - 100 * ev) against fig4's at the same numeric budget
+    assert cell_texts("fig5")[(1, 2)] == f"{round(100 * (480 / 120 - 1)):+d}%"
+    assert cell_texts("fig5")[(0, 0)] == f"{round(100 * (495 / 55 - 1)):+d}%"

@@ -110,7 +110,9 @@ def _draw_runs(ax, x, y, color, ls, label):
     ax.plot(x, np.where(full, mean, np.nan), color=color, lw=1.6, ls=ls, label=label)
     if not full.all():
         # One point of overlap each side, so the faint stretch joins the full one.
-        near = ~full | np.convolve(~full, np.ones(3), mode="same").astype(bool)
+        near = ~full
+        near[1:] |= ~full[:-1]
+        near[:-1] |= ~full[1:]
         ax.plot(x, np.where(near, mean, np.nan), color=color, lw=1.6, ls=ls, alpha=0.35)
     if len(y) <= SEED_LINES_MAX:
         for row in y:

@@ -160,8 +160,9 @@ def uneven_cells_warning(summary: pd.DataFrame) -> str | None:
     uneven = summary[summary["episodes_min"] < summary["episodes_max"]]
     parts = []
     if not short.empty:
-        named = "; ".join(f"{r.task} {label(r.method)} under {r.attack} ({r.eta:g}, {r.kappa:g}): "
-                          f"{int(r.n_seeds)} of {int(r.n_trained)}" for r in short.head(3).itertuples())
+        named = "; ".join(f"{r.task} {label(r.method)} trained at ({r.train_eta:g}, {r.train_kappa:g}) under "
+                          f"{r.attack} ({r.eta:g}, {r.kappa:g}): {int(r.n_seeds)} of {int(r.n_trained)}"
+                          for r in short.head(3).itertuples())
         more = f"; and {len(short) - 3} more" if len(short) > 3 else ""
         parts.append(f"{len(short)} cell(s) hold fewer seeds than were trained ({named}{more}): a seed that failed "
                      "or was not evaluated is left out, and the median of the others may flatter the method.")

@@ -90,7 +90,7 @@ def table_long(cells: CellIndex, number: int, tasks: list[str], table_budget: Ma
                     "table": number, "task": task, "method": method, "label": label(method),
                     "beyond_paper": method in spec.extra, "attack": attack,
                     "train_eta": train[0], "train_kappa": train[1], "eval_eta": ev[0], "eval_kappa": ev[1],
-                    "n_seeds": got["n_seeds"] if got else 0, "n_trained": got["n_trained"] if got else 0,
+                    "n_seeds": got["n_seeds"] if got else 0, "n_trained": got["n_trained"] if got else cells.trained.get((task, method, *train), 0),
                     "median_seed": got["seed"] if got else None,
                     "episodes": got["episodes"] if got else None, "mean": mean,
                     "std": got["std"] if got else np.nan, "ours": fmt_ms(mean, got["std"] if got else None),
@@ -180,8 +180,9 @@ def missing_cells(long: pd.DataFrame) -> list[str]:
     for r in long.itertuples(index=False):
         if not np.isfinite(r.mean):
             where = "no attack" if r.attack == "none" else f"{r.attack} at {fmt_budget(r.eval_eta, r.eval_kappa)}"
+            trained = f" of its {int(r.n_trained)} trained seed(s)" if r.n_trained else ""
             out.append(f"table {r.table}: {r.label} / {r.task} ({where}, trained at "
-                       f"{fmt_budget(r.train_eta, r.train_kappa)}): no evaluation")
+                       f"{fmt_budget(r.train_eta, r.train_kappa)}): no evaluation{trained}")
     return out
 
 
