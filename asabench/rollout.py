@@ -82,3 +82,10 @@ def unroll(game: Game, prot, adv, env_state: EnvState, first_state: EnvState, ke
     a_s, _, _, _ = game.perturbation(adv, env_state.obs, keys[-1])
     boot_obs_p = perturb_observation(env_state.obs, a_s, game.kappa)
     return env_state, traj, boot_obs_p
+
+
+def seen_final(game: Game, adv, final_obs, key):
+    """The protagonist's view of the states its episodes ended in ([..., obs] true states), drawn
+    from the adversary as at every step the protagonist acted on; the identity where kappa = 0."""
+    a_s, _, _, _ = game.perturbation(adv, final_obs, key)
+    return perturb_observation(final_obs, a_s, game.kappa)

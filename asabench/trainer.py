@@ -26,7 +26,7 @@ from asabench.methods import get_method
 from asabench.networks import Adversary, Protagonist
 from asabench.normalizer import init_stats, normalize, update_stats
 from asabench.ppo import PlayerState
-from asabench.rollout import Game, unroll
+from asabench.rollout import Game, seen_final, unroll
 
 PROTAGONIST, ADVERSARY = 0, 1
 
@@ -145,11 +145,11 @@ class Trainer:
         return ppo.compute_gae(rewards, v, next_v, traj["termination"], traj["done"],
                                cfg.discounting, cfg.gae_lambda)
 
-    def _update(self, player: PlayerState, net, obs_key, raw_key, logp_key, traj, boot_obs, key, sign):
+    def _update(self, player: PlayerState, net, obs_key, raw_key, logp_key, final_key, traj, boot_obs, key, sign):
         cfg = self.cfg
         if cfg.normalize_observations:
             player = player.replace(stats=update_stats(player.stats, traj[obs_key]))
-        adv, targets = self._advantages(player, net.value, traj[obs_key], traj["final_obs"], boot_obs, traj, sign)
+        adv, targets = self._advantages(player, net.value, traj[obs_key], traj[final_key], boot_obs, traj, sign)
         data = {"obs": normalize(player.stats, traj[obs_key], cfg.normalize_observations),
                 "raw": traj[raw_key], "log_prob": traj[logp_key], "advantages": adv, "targets": targets}
         data = _tmap(lambda x: jnp.swapaxes(x, 0, 1), data)  # [N, T, ...] trajectories
@@ -184,11 +184,18 @@ class Trainer:
 
         metrics = {}
         if self.protagonist_learns:
-            fn = lambda p: self._update(p, self.protagonist, "obs_p", "raw_p", "log_prob_p", traj, boot, k_p, 1.0)  # noqa: E731
+            def fn(p):
+                # The time-limit bootstrap values the final state as the protagonist would have seen
+                # it, perturbed like every other state it saw (and like `boot`); a key of its own
+                # leaves every other draw as it was. Computed here, batched, only when it learns.
+                seen = {**traj, "final_obs_p": seen_final(game, adv, traj["final_obs"], jax.random.fold_in(k_p, 1))}
+                return self._update(p, self.protagonist, "obs_p", "raw_p", "log_prob_p", "final_obs_p", seen, boot,
+                                    k_p, 1.0)
             prot, m = self._maybe(phase == PROTAGONIST, fn, prot) if self.adversary_learns else fn(prot)
             metrics.update({f"protagonist/{k}": v for k, v in m.items()})
         if self.adversary_learns:
-            fn = lambda p: self._update(p, self.adversary, "obs_a", "raw_a", "log_prob_a", traj, None, k_a, -1.0)  # noqa: E731
+            fn = lambda p: self._update(p, self.adversary, "obs_a", "raw_a", "log_prob_a", "final_obs", traj, None,  # noqa: E731
+                                        k_a, -1.0)
             adv, m = self._maybe(phase == ADVERSARY, fn, adv) if self.protagonist_learns else fn(adv)
             metrics.update({f"adversary/{k}": v for k, v in m.items()})
 

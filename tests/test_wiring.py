@@ -17,7 +17,7 @@ from flax import struct
 from asabench import ppo, trainer
 from asabench.envs import TaskEnv
 from asabench.networks import Adversary, Protagonist
-from asabench.normalizer import init_stats, update_stats
+from asabench.normalizer import init_stats, normalize, update_stats
 from asabench.ppo import PlayerState
 from asabench.rollout import Game, unroll
 from conftest import tiny_config
@@ -36,6 +36,7 @@ def _fake_traj(tr, rng):
     return {
         "obs_a": f32(obs_a), "obs_p": f32(obs_a * 2.0 + 3.0),  # what each player saw
         "final_obs": f32(obs_a + rng.normal(size=obs_a.shape)),
+        "final_obs_p": f32((obs_a + rng.normal(size=obs_a.shape)) * 2.0 + 3.0),  # the protagonist's view of it
         "raw_p": f32(rng.normal(size=(T, N, tr.env.action_size))), "log_prob_p": f32(rng.normal(size=(T, N))),
         "raw_a": f32(rng.normal(size=(T, N, tr.adversary.raw_size))), "log_prob_a": f32(rng.normal(size=(T, N))),
         "reward": f32(rng.normal(size=(T, N))), "done": f32(done), "termination": f32(term),
@@ -60,13 +61,13 @@ def test_each_player_normalises_its_own_view_and_values_normalised_inputs(monkey
         return player, {}
 
     monkeypatch.setattr(ppo, "update", fake_update)
-    for name, net, obs_key, raw_key, logp_key, boot_obs, sign in (
-            ("protagonist", tr.protagonist, "obs_p", "raw_p", "log_prob_p", boot, 1.0),
-            ("adversary", tr.adversary, "obs_a", "raw_a", "log_prob_a", None, -1.0)):
+    for name, net, obs_key, raw_key, logp_key, final_key, boot_obs, sign in (
+            ("protagonist", tr.protagonist, "obs_p", "raw_p", "log_prob_p", "final_obs_p", boot, 1.0),
+            ("adversary", tr.adversary, "obs_a", "raw_a", "log_prob_a", "final_obs", None, -1.0)):
         prior = rng.normal(size=(40, tr.env.obs_size)) * 1.5 - 1.0  # statistics from earlier iterations
         player = getattr(state, name).replace(stats=update_stats(init_stats(tr.env.obs_size),
                                                                  jnp.asarray(prior, jnp.float32)))
-        tr._update(player, net, obs_key, raw_key, logp_key, traj, boot_obs, jax.random.PRNGKey(1), sign)
+        tr._update(player, net, obs_key, raw_key, logp_key, final_key, traj, boot_obs, jax.random.PRNGKey(1), sign)
         got, data = seen["player"].stats, seen["data"]
 
         own = np.asarray(traj[obs_key], np.float64)
@@ -79,7 +80,7 @@ def test_each_player_normalises_its_own_view_and_values_normalised_inputs(monkey
         np.testing.assert_allclose(data["obs"], np.swapaxes(norm(own), 0, 1), rtol=1e-3, atol=1e-4, err_msg=name)
 
         V = lambda o: np.asarray(net.value(player.params, jnp.asarray(norm(o), jnp.float32)), np.float64)  # noqa: E731
-        v, v_final = V(own), V(traj["final_obs"])
+        v, v_final = V(own), V(traj[final_key])
         done, term = np.asarray(traj["done"]), np.asarray(traj["termination"])
         if boot_obs is None:  # the adversary sees true states: V(final state) at every step
             next_v = v_final
@@ -160,6 +161,51 @@ def test_task_env_and_unroll_hand_example():
     np.testing.assert_allclose(traj["final_obs"][..., 1], np.tanh(traj["raw_p"][..., 0]), rtol=1e-6, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(boot), np.asarray(end.obs))
     assert not traj["diverged"].any()
+
+
+def test_the_protagonists_time_limit_bootstrap_sees_the_final_state_perturbed():
+    """seen_final draws the adversary's state perturbation at each final state, as the protagonist
+    would have seen it (numpy reference of s (1 + kappa clip(a_s))); the identity at kappa = 0."""
+    from asabench.rollout import seen_final
+
+    env = TaskEnv(StubEnv(), action_repeat=1, episode_length=4)
+    prot_net, adv_net = Protagonist(2, 1, (4,), (4,)), Adversary("two_head", 2, 1, (4,), (4,))
+    adv = PlayerState(params=adv_net.init(jax.random.PRNGKey(2)), opt_state=None, stats=init_stats(2))
+    final = jnp.asarray(np.random.default_rng(0).normal(size=(5, 3, 2)) * 3.0, jnp.float32)  # [T, N, obs]
+    key = jax.random.PRNGKey(7)
+    game = Game(env, prot_net, adv_net, eta=0.1, kappa=0.2)
+    got = np.asarray(seen_final(game, adv, final, key))
+    a_s = np.asarray(adv_net.sample(adv.params, normalize(adv.stats, final, True), key)[0])
+    ref = np.asarray(final) * (1.0 + 0.2 * np.clip(a_s, -1.0, 1.0))
+    np.testing.assert_allclose(got, ref, rtol=1e-6)
+    assert np.abs(got - np.asarray(final)).max() > 1e-3  # it is perturbed...
+    assert np.all(np.abs(got - np.asarray(final)) <= 0.2 * np.abs(np.asarray(final)) + 1e-6)  # ...within kappa
+    clean = Game(env, prot_net, adv_net, eta=0.0, kappa=0.0)
+    np.testing.assert_array_equal(np.asarray(seen_final(clean, adv, final, key)), np.asarray(final))
+
+
+def test_an_iteration_bootstraps_the_protagonist_from_the_perturbed_final_state(monkeypatch):
+    """The compiled iteration hands the protagonist's update seen_final's view of the final states
+    and the adversary's update the true ones (read out of the program by a debug callback)."""
+    finals = {}
+    real = trainer.Trainer._update
+
+    def spy(self, player, net, obs_key, raw_key, logp_key, final_key, traj, *rest):
+        record = lambda seen, true: finals.__setitem__(obs_key, (final_key, np.asarray(seen), np.asarray(true)))  # noqa: E731
+        jax.debug.callback(record, traj[final_key], traj["final_obs"])
+        return real(self, player, net, obs_key, raw_key, logp_key, final_key, traj, *rest)
+
+    monkeypatch.setattr(trainer.Trainer, "_update", spy)
+    cfg = tiny_config(method="asa", eta=0.1, kappa=0.2)
+    tr = trainer.make_train(cfg)
+    state = tr.init_seeds(trainer.seed_keys([0]))
+    state, _ = tr.iterate(state, trainer.PROTAGONIST)
+    state, _ = tr.iterate(state, trainer.ADVERSARY)
+    jax.block_until_ready(state)
+    (key_p, seen_p, true_p), (key_a, seen_a, true_a) = finals["obs_p"], finals["obs_a"]
+    assert (key_p, key_a) == ("final_obs_p", "final_obs")
+    assert np.abs(seen_p - true_p).max() > 1e-4 and np.all(np.abs(seen_p - true_p) <= 0.2 * np.abs(true_p) + 1e-5)
+    np.testing.assert_array_equal(seen_a, true_a)
 
 
 # ------------------------------------------------- a simulation that diverges (a NaN state) ends
