@@ -171,6 +171,11 @@ class Adversary:
         return self.kind not in ("none", "random")
 
     @property
+    def perturbs_obs(self) -> bool:
+        """Whether a_bar_s can be non-zero (the protagonist may see anything but the true state)."""
+        return self.kind not in ("none", "action") and not (self.kind == "random" and self.target == "action")
+
+    @property
     def raw_size(self) -> int:
         return {"none": 0, "random": self.obs_size + self.action_size, "action": self.action_size,
                 "obs": self.obs_size, "naive": self.obs_size + self.action_size,

@@ -169,7 +169,8 @@ class Trainer:
     def _iteration(self, state: TrainState, phase, eta, kappa):
         cfg = self.cfg
         game = dataclasses.replace(self.game, eta=eta, kappa=kappa)
-        key, k_roll, k_p, k_a = jax.random.split(state.key, 4)
+        # k_seen came last, so that (partitionable threefry) the other four kept the values they had.
+        key, k_roll, k_p, k_a, k_seen = jax.random.split(state.key, 5)
         first_state = state.reset_pool
         prot, adv = state.protagonist, state.adversary
 
@@ -184,13 +185,17 @@ class Trainer:
 
         metrics = {}
         if self.protagonist_learns:
+            rollout_adv = adv  # the adversary that made the rollout, before any update below
+
             def fn(p):
                 # The time-limit bootstrap values the final state as the protagonist would have seen
-                # it, perturbed like every other state it saw (and like `boot`); a key of its own
-                # leaves every other draw as it was. Computed here, batched, only when it learns.
-                seen = {**traj, "final_obs_p": seen_final(game, adv, traj["final_obs"], jax.random.fold_in(k_p, 1))}
-                return self._update(p, self.protagonist, "obs_p", "raw_p", "log_prob_p", "final_obs_p", seen, boot,
-                                    k_p, 1.0)
+                # it, perturbed like every other state it saw (and like `boot`). Batched over the
+                # iteration's steps, inside the protagonist's branch; skipped where nothing perturbs
+                # observations.
+                final_p = (seen_final(game, rollout_adv, traj["final_obs"], k_seen) if self.adversary.perturbs_obs
+                           else traj["final_obs"])
+                return self._update(p, self.protagonist, "obs_p", "raw_p", "log_prob_p", "final_obs_p",
+                                    {**traj, "final_obs_p": final_p}, boot, k_p, 1.0)
             prot, m = self._maybe(phase == PROTAGONIST, fn, prot) if self.adversary_learns else fn(prot)
             metrics.update({f"protagonist/{k}": v for k, v in m.items()})
         if self.adversary_learns:

@@ -170,8 +170,11 @@ def test_the_protagonists_time_limit_bootstrap_sees_the_final_state_perturbed():
 
     env = TaskEnv(StubEnv(), action_repeat=1, episode_length=4)
     prot_net, adv_net = Protagonist(2, 1, (4,), (4,)), Adversary("two_head", 2, 1, (4,), (4,))
-    adv = PlayerState(params=adv_net.init(jax.random.PRNGKey(2)), opt_state=None, stats=init_stats(2))
-    final = jnp.asarray(np.random.default_rng(0).normal(size=(5, 3, 2)) * 3.0, jnp.float32)  # [T, N, obs]
+    rng = np.random.default_rng(0)
+    # Statistics far from (0, 1): the adversary must normalise its input as when acting.
+    stats = update_stats(init_stats(2), jnp.asarray(rng.normal(size=(50, 2)) * [4.0, 0.5] + [3.0, -2.0], jnp.float32))
+    adv = PlayerState(params=adv_net.init(jax.random.PRNGKey(2)), opt_state=None, stats=stats)
+    final = jnp.asarray(rng.normal(size=(5, 3, 2)) * 3.0, jnp.float32)  # [T, N, obs]
     key = jax.random.PRNGKey(7)
     game = Game(env, prot_net, adv_net, eta=0.1, kappa=0.2)
     got = np.asarray(seen_final(game, adv, final, key))
@@ -182,6 +185,13 @@ def test_the_protagonists_time_limit_bootstrap_sees_the_final_state_perturbed():
     assert np.all(np.abs(got - np.asarray(final)) <= 0.2 * np.abs(np.asarray(final)) + 1e-6)  # ...within kappa
     clean = Game(env, prot_net, adv_net, eta=0.0, kappa=0.0)
     np.testing.assert_array_equal(np.asarray(seen_final(clean, adv, final, key)), np.asarray(final))
+    unnormalised = np.asarray(adv_net.sample(adv.params, final, key)[0])
+    assert np.abs(unnormalised - a_s).max() > 1e-3  # so the reference above tells the two apart
+    # The trainer skips the draw for adversaries that cannot touch the observation.
+    kinds = {(k, t): Adversary(k, 2, 1, target=t).perturbs_obs
+             for k, t in (("none", "hybrid"), ("action", "hybrid"), ("random", "action"), ("random", "obs"),
+                          ("random", "hybrid"), ("obs", "hybrid"), ("naive", "hybrid"), ("two_head", "hybrid"))}
+    assert [k for k, on in kinds.items() if not on] == [("none", "hybrid"), ("action", "hybrid"), ("random", "action")]
 
 
 def test_an_iteration_bootstraps_the_protagonist_from_the_perturbed_final_state(monkeypatch):
@@ -196,6 +206,9 @@ def test_an_iteration_bootstraps_the_protagonist_from_the_perturbed_final_state(
         return real(self, player, net, obs_key, raw_key, logp_key, final_key, traj, *rest)
 
     monkeypatch.setattr(trainer.Trainer, "_update", spy)
+    # A program of this shape compiled by an earlier test would not be traced again (no spy), and
+    # the spied one must not serve later tests.
+    trainer._trainer_for_shape.cache_clear()
     cfg = tiny_config(method="asa", eta=0.1, kappa=0.2)
     tr = trainer.make_train(cfg)
     state = tr.init_seeds(trainer.seed_keys([0]))
@@ -206,6 +219,7 @@ def test_an_iteration_bootstraps_the_protagonist_from_the_perturbed_final_state(
     assert (key_p, key_a) == ("final_obs_p", "final_obs")
     assert np.abs(seen_p - true_p).max() > 1e-4 and np.all(np.abs(seen_p - true_p) <= 0.2 * np.abs(true_p) + 1e-5)
     np.testing.assert_array_equal(seen_a, true_a)
+    trainer._trainer_for_shape.cache_clear()
 
 
 # ------------------------------------------------- a simulation that diverges (a NaN state) ends
