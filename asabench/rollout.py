@@ -79,13 +79,11 @@ def unroll(game: Game, prot, adv, env_state: EnvState, first_state: EnvState, ke
 
     keys = jax.random.split(key, length + 1)
     env_state, traj = jax.lax.scan(step, env_state, keys[:-1])
-    a_s, _, _, _ = game.perturbation(adv, env_state.obs, keys[-1])
-    boot_obs_p = perturb_observation(env_state.obs, a_s, game.kappa)
-    return env_state, traj, boot_obs_p
+    return env_state, traj, seen_final(game, adv, env_state.obs, keys[-1])
 
 
 def seen_final(game: Game, adv, final_obs, key):
-    """The protagonist's view of the states its episodes ended in ([..., obs] true states), drawn
-    from the adversary as at every step the protagonist acted on; the identity where kappa = 0."""
+    """The protagonist's view of true states it has not acted on ([..., obs]: where an unroll or an
+    episode ended), drawn from the adversary as at every step it acted on; the identity where kappa = 0."""
     a_s, _, _, _ = game.perturbation(adv, final_obs, key)
     return perturb_observation(final_obs, a_s, game.kappa)

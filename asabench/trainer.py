@@ -196,11 +196,13 @@ class Trainer:
                            else traj["final_obs"])
                 return self._update(p, self.protagonist, "obs_p", "raw_p", "log_prob_p", "final_obs_p",
                                     {**traj, "final_obs_p": final_p}, boot, k_p, 1.0)
+
             prot, m = self._maybe(phase == PROTAGONIST, fn, prot) if self.adversary_learns else fn(prot)
             metrics.update({f"protagonist/{k}": v for k, v in m.items()})
         if self.adversary_learns:
-            fn = lambda p: self._update(p, self.adversary, "obs_a", "raw_a", "log_prob_a", "final_obs", traj, None,  # noqa: E731
-                                        k_a, -1.0)
+            def fn(p):
+                return self._update(p, self.adversary, "obs_a", "raw_a", "log_prob_a", "final_obs", traj, None, k_a, -1.0)
+
             adv, m = self._maybe(phase == ADVERSARY, fn, adv) if self.protagonist_learns else fn(adv)
             metrics.update({f"adversary/{k}": v for k, v in m.items()})
 

@@ -140,7 +140,8 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
         table_files += tab.write_table(long, n, out)
         missing += tab.missing_cells(long)
     cells_csv = out / "cells.csv"
-    write_csv(cells.summary_frame(), cells_csv)
+    summary = cells.summary_frame()
+    write_csv(summary, cells_csv)
     config_csv = out / "configs.csv"
     write_csv(config_table(runs, segments), config_csv)
     diverged_csv = out / "diverged.csv"
@@ -178,7 +179,7 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
                 f"{figs.NEEDS.get(f.figure, 'see its caption')}" for f in empty]
     diag_files = figs.diagnostics_figures(curves, out, ftasks, runs, stamp)  # beyond the paper: never "missing"
 
-    warnings = _warnings(runs, cells)
+    warnings = _warnings(runs, cells.rows, summary)
     doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois,
                  stability_table, missing, runs, evals, segments, suite_description, stamp, warnings, inferred)
     index_md, index_html = out / "index.md", out / "index.html"
@@ -197,10 +198,11 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     return manifest
 
 
-def _warnings(runs, cells: CellIndex) -> list[str]:
-    """What a reader must know before trusting any number of the report (also printed by the CLI)."""
-    return [w for w in (mixed_configs_warning(mixed_configs(runs)), diverged_warning(diverged_evaluations(cells.rows)),
-                        uneven_cells_warning(cells.summary_frame())) if w]
+def _warnings(runs, read, summary) -> list[str]:
+    """What a reader must know before trusting any number of the report (also printed by the CLI);
+    `read`: the evaluation rows the report's cells are made of, `summary`: the cells (cells.csv)."""
+    return [w for w in (mixed_configs_warning(mixed_configs(runs)), diverged_warning(diverged_evaluations(read)),
+                        uneven_cells_warning(summary)) if w]
 
 
 def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, stability_table, missing,

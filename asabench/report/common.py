@@ -292,13 +292,18 @@ class CellIndex:
         sub = self.group(*args, **kw)
         return {} if sub is None else {str(r): float(m) for r, m in zip(sub["run_id"], sub["mean"])}
 
+    def trained_count(self, task, method, train) -> int:
+        """How many protagonist runs of (task, method, training budget) the registry holds."""
+        return self.trained.get(self.key(task, method, train, "none", (0.0, 0.0))[:4], 0)  # the key's first 4
+
     def get(self, *args, **kw) -> dict | None:
         """The cell's median-seed summary; None if no rows.
 
         mean, std, seed, episodes, run_id and code_version are the median seed's; n_seeds counts the
         cell's members and n_trained the protagonist runs of its config (at least n_seeds);
         episodes_min and episodes_max are the fewest and most episodes any member was scored on."""
-        sub = self.group(*args, **kw)
+        key = self.key(*args, **kw)
+        sub = self._groups.get(key)
         if sub is None or sub.empty:
             return None
         # One member per run (two configs' runs may share a seed number), ordered by seed and run
@@ -306,7 +311,6 @@ class CellIndex:
         sub = sub.sort_values(["seed", "run_id"])
         by_member = {i: np.asarray(r, dtype=float) for i, r in enumerate(sub["returns"])}
         row = sub.iloc[median_seed(by_member)]
-        key = self.key(*args, **kw)
         version = row.get("code_version")
         return {"mean": float(row["mean"]), "std": float(row["std"]), "seed": int(row["seed"]),
                 "n_seeds": int(len(sub)), "n_trained": max(int(len(sub)), self.trained.get(key[:4], 0)),

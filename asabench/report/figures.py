@@ -247,8 +247,9 @@ def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
         fig.suptitle(f"Same-type attacks — {task}")
         srcs = ", ".join(f"{label(m)}: {g[0]}" for m, g in grids.items())
         caption = (f"Figure 4, {task}: return of protagonists (x: training budget, as in the paper) against an "
-                   f"attack of the type they were trained for (y: evaluation budget; attack used — {srcs}; 'co-trained' is "
-                   f"the run's own adversary). Cell: {PROTOCOL} (mean shown). Hatched n/a: not evaluated.")
+                   f"attack of the type they were trained for (y: evaluation budget; attack used — {srcs}; "
+                   f"'co-trained' is the run's own adversary). Cell: {PROTOCOL} (mean shown). Hatched n/a: not "
+                   "evaluated.")
         return save(fig, path, "fig4", task, caption, stamp)
 
     return _per_task("fig4", out_dir, _tasks(cells.rows, tasks), draw, stamp)

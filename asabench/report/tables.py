@@ -90,7 +90,8 @@ def table_long(cells: CellIndex, number: int, tasks: list[str], table_budget: Ma
                     "table": number, "task": task, "method": method, "label": label(method),
                     "beyond_paper": method in spec.extra, "attack": attack,
                     "train_eta": train[0], "train_kappa": train[1], "eval_eta": ev[0], "eval_kappa": ev[1],
-                    "n_seeds": got["n_seeds"] if got else 0, "n_trained": got["n_trained"] if got else cells.trained.get((task, method, *train), 0),
+                    "n_seeds": got["n_seeds"] if got else 0,
+                    "n_trained": got["n_trained"] if got else cells.trained_count(task, method, train),
                     "median_seed": got["seed"] if got else None,
                     "episodes": got["episodes"] if got else None, "mean": mean,
                     "std": got["std"] if got else np.nan, "ours": fmt_ms(mean, got["std"] if got else None),
@@ -129,7 +130,8 @@ def table_wide(long: pd.DataFrame, number: int) -> tuple[pd.DataFrame, list[tupl
                     row[f"{g}: ours"], row[f"{g}: paper"] = MISSING, MISSING
                     continue
                 r = sel.iloc[0]
-                ours = r["ours"] if r["ours"] == MISSING else f"{r['ours']} ({seed_count(r['n_seeds'], r['n_trained'])})"
+                n = seed_count(r["n_seeds"], r["n_trained"])
+                ours = r["ours"] if r["ours"] == MISSING else f"{r['ours']} ({n})"
                 row[f"{g}: ours"], row[f"{g}: paper"] = ours, r["paper"]
         out.append(row)
     return pd.DataFrame(out), groups
