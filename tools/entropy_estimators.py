@@ -3,9 +3,9 @@
     python tools/entropy_estimators.py                       # 3 variants x 6 seeds, ~8 min on 2 cores
     python tools/entropy_estimators.py --seeds 6-11 --variants gaussian,no-bonus
 
-Each variant trains the seeds in one vmapped program (CartpoleBalance, asabench.learning_check's
-configuration, the learning test's: 1.2e6 steps) and evaluates every seed every 10 iterations (16 deterministic
-episodes). A final snapshot lands anywhere in the swings PPO makes at this batch, so it reports
+Each variant trains the seeds in one vmapped program (CartpoleBalance at the learning test's
+configuration, asabench.learning_check: 1.2e6 steps) and evaluates every seed every 10 iterations
+(16 deterministic episodes). A final snapshot lands anywhere in the swings PPO makes at this batch, so it reports
 each seed's best evaluation, the mean over the second half of the evaluations ("kept"), the last
 one, and the protagonist's entropy at the last iteration (as the variant's estimator measures it;
 'no-bonus' reports the Gaussian's). The README's design notes quote its output.
