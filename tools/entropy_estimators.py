@@ -5,10 +5,11 @@
 
 Each variant trains the seeds in one vmapped program (CartpoleBalance at the learning test's
 configuration, asabench.learning_check: 1.2e6 steps) and evaluates every seed every 10 iterations
-(16 deterministic episodes). A final snapshot lands anywhere in the swings PPO makes at this batch, so it reports
-each seed's best evaluation, the mean over the second half of the evaluations ("kept"), the last
-one, and the protagonist's entropy at the last iteration (as the variant's estimator measures it;
-'no-bonus' reports the Gaussian's). The README's design notes quote its output.
+(16 deterministic episodes). A final snapshot lands anywhere in the swings PPO makes at this batch,
+so it reports each seed's best evaluation, the mean over the second half of the evaluations
+("kept"), the last one, and the protagonist's entropy at the last iteration (as the variant's
+estimator measures it; 'no-bonus' reports the Gaussian's). The README's design notes quote its
+output.
 
 Variants: 'gaussian' (the default: the unsquashed Gaussian's entropy), 'tanh' (brax's estimate for
 the squashed policy) and 'no-bonus' (entropy_cost 0, which tells whether the bonus is the cause).
