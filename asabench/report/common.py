@@ -193,19 +193,23 @@ def transfer_attacks(evals: pd.DataFrame, runs: pd.DataFrame | None) -> pd.Serie
     return out
 
 
+def protagonist_runs(runs: pd.DataFrame) -> pd.DataFrame:
+    """The registry's protagonist ('train' kind) runs, one row per run id, their budgets rounded as
+    cells round them and an absent one read as 0."""
+    df = runs[runs["kind"] == "train"].drop_duplicates("run_id").copy()
+    for col in ("eta", "kappa"):
+        df[col] = df[col].fillna(0.0).astype(float).round(DECIMALS) + 0.0
+    return df
+
+
 def trained_seeds(runs: pd.DataFrame | None) -> dict[tuple, int]:
     """{(task, method, train eta, train kappa): protagonist runs the registry holds}, whatever
     their status: the seeds a cell of that protagonist should have. A seed that failed, diverged
     or was never evaluated is missing from the cell, and the median of the rest flatters it."""
     if runs is None or runs.empty or not {"kind", "task", "method", "eta", "kappa"} <= set(runs.columns):
         return {}
-    train = runs[runs["kind"] == "train"].drop_duplicates("run_id")
-    out: dict[tuple, int] = {}
-    for r in train.itertuples(index=False):
-        key = (str(r.task), str(r.method), rnd(0.0 if pd.isna(r.eta) else r.eta),
-               rnd(0.0 if pd.isna(r.kappa) else r.kappa))
-        out[key] = out.get(key, 0) + 1
-    return out
+    sizes = protagonist_runs(runs).groupby(["task", "method", "eta", "kappa"]).size()
+    return {(str(t), str(m), float(e), float(k)): int(n) for (t, m, e, k), n in sizes.items()}
 
 
 def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = None,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from asabench.report.common import label
+from asabench.report.common import label, protagonist_runs
 from asabench.report.render import Doc
 
 
@@ -127,8 +127,7 @@ def mixed_configs(runs: pd.DataFrame) -> pd.DataFrame:
     need = {"kind", "config_hash", "task", "method", "eta", "kappa"}
     if runs.empty or not need <= set(runs.columns):
         return pd.DataFrame(columns=cols)
-    df = runs[runs["kind"] == "train"].copy()
-    df[["eta", "kappa"]] = df[["eta", "kappa"]].fillna(0.0).astype(float).round(6)
+    df = protagonist_runs(runs)
     rows = []
     for (task, method, eta, kappa), g in df.groupby(["task", "method", "eta", "kappa"], sort=True):
         hashes = sorted(g["config_hash"].fillna("(none)").astype(str).unique())
