@@ -704,7 +704,12 @@ def report(
 
     if out is not None and out.exists() and not out.is_dir():
         raise RegistryError(f"--out {out} is a file; the report needs a directory (a new or existing one)")
-    root = registry_for(results, must_exist=True).root
+    reg = registry_for(results, must_exist=True)
+    root = reg.root
+    if reg.runs_frame().empty and reg.evaluations_frame().empty:
+        # Twenty tables of dashes and six blank figures would read as a report of runs that failed.
+        raise RegistryError(f"the registry at {root} holds no runs and no evaluations yet, so there is nothing "
+                            "to report; fill it first (asabench train ..., or asabench sweep SUITE)")
     name, budgets, about = None, None, None
     if suite is not None:
         from asabench import suites

@@ -52,9 +52,14 @@ def plan(registry, runs: list[dict], attacks: list[str], budgets: list[float], *
          mass_scales=(), damping_scales=(), deterministic: bool = True, backend: str = "mjx") -> list[PlannedCell]:
     """Cells for every run x attack x budget, plus clean cells at each mass and damping scale."""
     out: list[PlannedCell] = []
+    planned: set[EvalCell] = set()
 
     def add(cell: EvalCell, missing=False):
-        out.append(PlannedCell(cell, (not missing) and registry.has_evaluation(cell.spec()), missing))
+        # The clean cell at the nominal model comes from attack "none" and again from a mass or
+        # damping scale of 1; a cell once is what the grid means, and twice would run it twice.
+        if cell not in planned:
+            planned.add(cell)
+            out.append(PlannedCell(cell, (not missing) and registry.has_evaluation(cell.spec()), missing))
 
     for run in runs:
         for attack in attacks:

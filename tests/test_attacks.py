@@ -112,6 +112,23 @@ def test_attack_names_and_budgets_are_validated():
     check_budgets(get_attack("co-trained"), 0.0, 0.1)
 
 
+def test_a_grid_plans_each_cell_once_however_the_flags_name_it():
+    from asabench import grids
+
+    class Empty:
+        def has_evaluation(self, spec):
+            return False
+
+    runs = [{"run_id": "a", "method": "ppo"}, {"run_id": "b", "method": "ppo"}]
+    cells = [p.cell for p in grids.plan(Empty(), runs, ["none", "random-obs"], [0.1, 0.1], episodes=3,
+                                        mass_scales=[0.5, 1, 2, 2], damping_scales=[1.0, 3])]
+    per_run = {("none", 0.0, 1.0, 1.0), ("random-obs", 0.1, 1.0, 1.0), ("none", 0.0, 0.5, 1.0),
+               ("none", 0.0, 2.0, 1.0), ("none", 0.0, 1.0, 3.0)}
+    assert len(cells) == len(set(cells)) == 2 * len(per_run)
+    for rid in ("a", "b"):
+        assert {(c.attack, c.kappa, c.mass_scale, c.damping_scale) for c in cells if c.run_id == rid} == per_run
+
+
 def test_grid_is_idempotent_and_scales_change_dynamics(registry, monkeypatch):
     from asabench import runner
     from conftest import tiny_config

@@ -362,10 +362,36 @@ def test_a_config_file_that_is_not_utf8_is_one_clear_line(tmp_path):
     assert result.exit_code == 2 and "is not UTF-8 text (byte 0)" in text and "Traceback" not in text, text
 
 
-def test_report_refuses_a_file_as_its_output_directory(tmp_path):
+def _registry_with_one_run(root):
+    from asabench.registry import Registry
+
+    reg = Registry(root)
+    cfg = {"env": "PendulumSwingup", "method": "ppo", "seed": 0}
+    reg.claim_run("pendulumswingup-ppo-s0-test", kind="train", task="PendulumSwingup", method="ppo", eta=0.0,
+                  kappa=0.0, seed=0, config=cfg, code_version="test", packages={}, device="cpu:test",
+                  num_timesteps=100)
+    reg.complete_run("pendulumswingup-ppo-s0-test", 100)
+    return reg
+
+
+def test_report_on_an_empty_registry_is_an_error_not_a_report_of_dashes(tmp_path):
     from asabench.registry import Registry
 
     Registry(tmp_path / "reg")
+    result = runner.invoke(app, ["report", "--results", str(tmp_path / "reg"), "--out", str(tmp_path / "rep")],
+                           env={"COLUMNS": "300"})
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2 and "holds no runs and no evaluations yet" in text and "Traceback" not in text, text
+    assert not (tmp_path / "rep").exists()
+    # One run is enough to report on (its learning curve, and the tables' missing cells).
+    _registry_with_one_run(tmp_path / "reg")
+    result = runner.invoke(app, ["report", "--results", str(tmp_path / "reg"), "--out", str(tmp_path / "rep")],
+                           env={"COLUMNS": "300"})
+    assert result.exit_code == 0 and (tmp_path / "rep" / "index.html").is_file(), result.output
+
+
+def test_report_refuses_a_file_as_its_output_directory(tmp_path):
+    _registry_with_one_run(tmp_path / "reg")
     taken = tmp_path / "notes.txt"
     taken.write_text("keep me")
     result = runner.invoke(app, ["report", "--results", str(tmp_path / "reg"), "--out", str(taken)],
