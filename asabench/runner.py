@@ -217,9 +217,15 @@ def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, 
     todo = [r for r in runs if r.claim != "completed"]
     for r in runs:
         if r.claim == "completed":
-            gone = checkpoint.latest(registry.run_dir(r.run_id)) is None
-            log(f"{r.run_id}: already completed, reusing (pass --force to retrain)"
-                + ("; its checkpoints are not here, so it cannot be evaluated or attacked" if gone else ""))
+            last = checkpoint.latest(registry.run_dir(r.run_id))
+            if last is None:
+                gone = "; its checkpoints are not here, so it cannot be evaluated or attacked"
+            elif int(last.name) < cfg.num_iterations:
+                gone = (f"; its final checkpoint (iteration {cfg.num_iterations}) is not here, so it cannot be "
+                        "evaluated or attacked until it is retrained (--force)")
+            else:
+                gone = ""
+            log(f"{r.run_id}: already completed, reusing (pass --force to retrain){gone}")
     if not todo:
         return [r.run_id for r in runs]
     try:
@@ -441,7 +447,10 @@ def load_policy(registry: Registry, run_id: str):
     path = checkpoint.latest(registry.run_dir(run["run_id"]))
     if path is None:
         raise checkpoint.CheckpointError(f"run {run['run_id']} has no complete checkpoint in {registry.run_dir(run['run_id'])}")
-    desc = checkpoint.read_description(path)
+    try:
+        desc = checkpoint.read_description(path)
+    except checkpoint.CheckpointError as e:
+        raise _for_completed(e, run) from None
     cfg = config_mod.from_dict(desc["config"])
     at = desc.get("iteration")
     if run["status"] == "completed" and at is not None and int(at) < cfg.num_iterations:
@@ -460,6 +469,19 @@ def load_policy(registry: Registry, run_id: str):
     template = {"protagonist": {"params": jax.eval_shape(prot.init, key), "stats": stats},
                 "adversary": {"params": jax.eval_shape(adv.init, key), "stats": stats}}
     players = checkpoint.policy_players(desc)
-    policy = checkpoint.restore_policy(path, {k: template[k] for k in players})
+    try:
+        policy = checkpoint.restore_policy(path, {k: template[k] for k in players})
+    except checkpoint.CheckpointError as e:
+        raise _for_completed(e, run) from None
     return cfg, policy, desc
+
+
+def _for_completed(error: checkpoint.CheckpointError, run: dict) -> checkpoint.CheckpointError:
+    """A corrupt latest checkpoint of a completed run is its final policy: removing it (the advice
+    for a run still training) would leave an earlier policy that `load_policy` refuses to stand in."""
+    head, sep, _ = str(error).rpartition("; remove ")
+    if run["status"] != "completed" or not sep:
+        return error
+    return checkpoint.CheckpointError(f"{head}; it holds completed run {run['run_id']}'s final policy, so retrain "
+                                      "the run (train --force)")
 

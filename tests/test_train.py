@@ -3,6 +3,7 @@
 import json
 import os
 import re
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -194,6 +195,18 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(checkpoint.CheckpointError) as e:
         runner.load_policy(reg, run_id)
     assert run_id in str(e.value) and "\n" not in str(e.value)
+    # The run is completed: this is its final policy, and removing it (the advice while a run is
+    # still training) would only lead to a second error, so the advice is to retrain.
+    assert str(e.value).endswith(f"it holds completed run {run_id}'s final policy, so retrain the run "
+                                 "(train --force)"), str(e.value)
+    # Removed all the same, a rerun reuses the completed run but says it cannot be used.
+    assert len(checkpoint.complete_checkpoints(reg.run_dir(run_id))) >= 2
+    shutil.rmtree(path)
+    lines = []
+    runner.train(cfg, [0], reg, progress=False, log=lines.append)
+    assert lines == [f"{run_id}: already completed, reusing (pass --force to retrain); its final checkpoint "
+                     f"(iteration {cfg.num_iterations}) is not here, so it cannot be evaluated or attacked until "
+                     "it is retrained (--force)"]
 
 
 def test_resume_refuses_a_group_whose_seeds_share_no_checkpoint(tmp_path):
