@@ -14,6 +14,26 @@ from rich.markup import escape
 
 from asabench import interrupt
 
+def _flags_take_no_value() -> None:
+    # typer 0.29's help labels every flag "<bool>", which reads as if it took a value; but
+    # `--dry-run true` is a usage error. A flag's row shows no type, as click's own help does.
+    try:
+        from typer.core import TyperOption
+    except ImportError:  # pragma: no cover - another typer layout: its help stays as it is
+        return
+    shown = getattr(TyperOption, "display_type_rich", None)
+    if shown is None or getattr(shown, "_flags_bare", False):
+        return
+
+    def display_type_rich(self, ctx):
+        return None if getattr(self, "is_flag", False) else shown(self, ctx)
+
+    display_type_rich._flags_bare = True
+    TyperOption.display_type_rich = display_type_rich
+
+
+_flags_take_no_value()
+
 app = typer.Typer(
     help="Adversarially robust RL benchmarks: ASA-PPO and its baselines on MuJoCo Playground (MJX).",
     epilog="""[bold]Examples[/bold]

@@ -26,6 +26,7 @@ def test_every_command_has_help_with_examples(command):
     result = runner.invoke(app, [command, "--help"], env={"COLUMNS": "200"})
     assert result.exit_code == 0
     assert "Examples" in result.output and "asabench " + command.split()[0] in result.output
+    assert "<bool>" not in result.output  # a flag takes no value: "--dry-run <bool>" invited "--dry-run true"
 
 
 @pytest.mark.parametrize("command", COMMANDS)
@@ -38,7 +39,7 @@ def test_no_help_text_is_swallowed_as_rich_markup(command):
 
 def test_top_level_help_has_examples_and_names_every_command():
     result = runner.invoke(app, ["--help"], env={"COLUMNS": "200"})
-    assert result.exit_code == 0 and "Examples" in result.output
+    assert result.exit_code == 0 and "Examples" in result.output and "<bool>" not in result.output
     assert all(c in result.output for c in COMMANDS)
 
 
