@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import os
 import time
 from dataclasses import dataclass, replace
 from typing import Any, Callable, Mapping
@@ -242,6 +243,9 @@ def _flatten_mocap(model) -> None:
 
 def make_env(task: str, settings: DMCSettings = DMCSettings(), seed: int | None = None):
     """A dm_control `control.Environment` for a Playground task, with the requested model and timing."""
+    # Nothing here renders, but dm_control tries OpenGL backends on import, and on a machine
+    # without a display GLFW prints an X11 warning that reads like a failure. A user's choice stands.
+    os.environ.setdefault("MUJOCO_GL", "disable")
     from dm_control import suite
     from dm_control.mujoco import wrapper
     from dm_control.rl import control

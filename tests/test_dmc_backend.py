@@ -46,6 +46,18 @@ def test_task_table_names_real_tasks_in_both_suites():
         assert domain_task in suite.ALL_TASKS, domain_task
 
 
+def test_the_dm_control_backend_prints_no_display_warning_on_a_headless_machine():
+    # Nothing here renders; GLFW's "X11: The DISPLAY environment variable is missing" read like a failure.
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "MUJOCO_GL")}
+    out = subprocess.run([sys.executable, "-c", "from asabench import dmc_backend as D; D.make_env('PendulumSwingup')"],
+                         capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0 and "GLFW" not in out.stderr + out.stdout and "DISPLAY" not in out.stderr, out.stderr
+
+
 @pytest.mark.parametrize("task", PAPER)
 def test_adapter_matches_playground_observation(task):
     """Same random qpos/qvel/ctrl in Playground (mjx.forward) and dm_control (physics.forward())."""
