@@ -438,7 +438,7 @@ def test_curve_runs_interpolates_each_run_inside_its_own_range_only():
     np.testing.assert_allclose(std[-1], np.std([30.0, 4.0]))
 
 
-def test_diagnostics_figure_only_for_tasks_that_stored_diagnostics(tmp_path):
+def test_diagnostics_figure_only_for_tasks_that_stored_diagnostics(tmp_path, monkeypatch):
     from PIL import Image
 
     from asabench.report.figures import diagnostics_figures
@@ -461,6 +461,14 @@ def test_diagnostics_figure_only_for_tasks_that_stored_diagnostics(tmp_path):
         assert im.size[0] > 400 and im.size[1] > 300
     assert not (tmp_path / "diagnostics_CheetahRun.png").exists()  # only training returns stored there
     assert diagnostics_figures(curves[curves.kind == "train"], tmp_path / "none", None, runs) == []
+    # As in Figures 3 and 7, a learned adversary's steps count both players' phases.
+    from asabench.report import figures
+
+    drawn = {}
+    monkeypatch.setattr(figures, "save", lambda fig, path, figure, task, caption, stamp="": drawn.setdefault(figure, fig))
+    diagnostics_figures(curves, tmp_path / "again", None, runs)
+    bottom = [ax.get_xlabel() for ax in drawn["diagnostics"].axes if ax.get_xlabel()]  # PPO's last row is empty
+    assert bottom == ["environment steps (both players')"], bottom
 
 
 def test_training_stability_counts_each_seed_from_its_clean_eval_curve(tmp_path):
@@ -951,3 +959,33 @@ def test_figures_4_and_5_put_the_training_budget_on_x_as_the_paper_does(tmp_path
     # fig5's: the obs return (500 - 100 * ev) against fig4's at the same numeric budget
     assert cell_texts("fig5")[(1, 2)] == f"{round(100 * (480 / 120 - 1)):+d}%"
     assert cell_texts("fig5")[(0, 0)] == f"{round(100 * (495 / 55 - 1)):+d}%"
+
+
+def test_figure_4_says_why_a_panel_is_one_column_and_figure_8_shares_its_return_axis(tmp_path, monkeypatch):
+    from asabench.report import figures
+
+    drawn, captions = {}, {}
+
+    def keep(fig, path, figure, task, caption, stamp=""):
+        drawn[figure], captions[figure] = fig, caption
+        return figures.FigureFile(path, figure, task, False, caption)
+
+    monkeypatch.setattr(figures, "save", keep)
+    for trained in ((0.05,), (0.05, 0.1)):
+        reg = Registry(tmp_path / str(len(trained)))
+        for train in trained:
+            rid = _train(reg, PEND, "nr", train, 0.0, 0)
+            for ev in (0.05, 0.1):
+                _eval(reg, rid, PEND, "nr", 0, "co-trained", ev, 0.0, value=(700.0, 1.0))
+        figures.fig4_heatmaps(reg.evaluations_frame(), tmp_path, runs=reg.runs_frame())
+        one_column = "Each panel is one column: the registry holds runs of one training budget only" in captions["fig4"]
+        assert one_column == (len(trained) == 1), captions["fig4"]
+    # Figure 8: mass and damping panels on one return scale, though their returns differ.
+    reg = Registry(tmp_path / "model")
+    rid = _train(reg, PEND, "ppo", 0.0, 0.0, 0)
+    for scale, value in ((0.5, 900.0), (2.0, 800.0)):
+        _eval(reg, rid, PEND, "ppo", 0, "none", mass=scale, value=(value, 5.0))
+        _eval(reg, rid, PEND, "ppo", 0, "none", damping=scale, value=(value - 500.0, 5.0))
+    figures.fig8_model_change(reg.evaluations_frame(), tmp_path, tasks=[PEND], runs=reg.runs_frame())
+    mass, damping = drawn["fig8"].axes[:2]
+    assert mass.get_ylim() == damping.get_ylim()

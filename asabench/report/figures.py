@@ -250,6 +250,10 @@ def fig4_heatmaps(evaluations, out_dir, tasks=None, runs=None, stamp="") -> list
                    f"attack of the type they were trained for (y: evaluation budget; attack used — {srcs}; "
                    f"'co-trained' is the run's own adversary). Cell: {PROTOCOL} (mean shown). Hatched n/a: not "
                    "evaluated.")
+        trained = {len(g[1]) for g in grids.values() if np.isfinite(g[3]).any()}
+        if trained == {1}:  # the paper's figure spans five; a single strip reads as a drawing fault
+            caption += (" Each panel is one column: the registry holds runs of one training budget only (the "
+                        "paper trains five).")
         return save(fig, path, "fig4", task, caption, stamp)
 
     return _per_task("fig4", out_dir, _tasks(cells.rows, tasks), draw, stamp)
@@ -341,7 +345,7 @@ def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
                 for s in ("mass_scale", "damping_scale")}
         if not any(p for d in data.values() for p in d.values()):
             return None
-        fig, axes = new_figure(2, width=3.5, height=3.0)
+        fig, axes = new_figure(2, width=3.5, height=3.0, sharey=True)  # one return scale: mass vs damping compare
         top = max_return(runs, task)
         flat = []
         for ax, (scale, per) in zip(axes, data.items()):
@@ -444,7 +448,8 @@ def diagnostics_figures(curves, out_dir, tasks=None, runs=None, stamp="") -> lis
                 ax.set_ylabel(name, fontsize=8)
                 ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
                 if r == len(rows) - 1:
-                    ax.set_xlabel("environment steps")
+                    ax.set_xlabel("environment steps (both players')" if method in LEARNED_ADVERSARY
+                                  else "environment steps")
                 if r == 0:
                     ax.legend(loc="best", frameon=False, fontsize=7)
         if any(len(kinds) > 1 for _, kinds in rows):  # which line of a budget row is which attack
