@@ -91,7 +91,9 @@ def command(fn):
             return fn(*args, **kwargs)
         except KeyboardInterrupt:
             interrupt.clear()
-            err.print("[red]interrupted[/red]: completed work is in the registry; rerun with --resume to continue")
+            # Only `train` takes --resume; every other command carries on by being rerun as it was.
+            again = "rerun with --resume to continue" if fn.__name__ == "train" else "rerun the same command to continue"
+            err.print(f"[red]interrupted[/red]: completed work is in the registry; {again}")
             raise typer.Exit(130)
         except typer.Exit:
             raise

@@ -7,6 +7,7 @@ stopped at any point and rerun to carry on. See suites/paper.toml for every key,
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,7 +15,7 @@ from typing import Any
 
 from asabench import config as config_mod
 from asabench import checkpoint, grids, runner, tasks
-from asabench.attacks import AttackError, get_attack
+from asabench.attacks import ATTACKS, AttackError, get_attack
 from asabench.config import ConfigError
 from asabench.evaluation import EvalCell, evaluate_cells
 from asabench.methods import get_method
@@ -96,11 +97,25 @@ def _parse_suite(p: Path, raw: dict) -> Suite:
     s = raw.get("suite", {})
     _check_keys(s, {"name", "description", "tasks", "seeds", "budgets", "table_budget"}, "suite")
     names = tuple(_list(s, "tasks", "suite", list(PAPER_TABLE_BUDGET)))
+    twice = sorted({t for t in names if names.count(t) > 1})
+    if twice:  # the plan would count (and the sweep visit) its cells twice
+        raise SuiteError(f"[suite] tasks names {', '.join(map(str, twice))} more than once")
     if not names:
         raise SuiteError(f"suite file '{p}' names no tasks: [suite] tasks = [...]; valid: {', '.join(tasks.available_tasks())}")
     for t in names:
         tasks.check_task(t)
-    table_budget = {**PAPER_TABLE_BUDGET, **{k: float(v) for k, v in s.get("table_budget", {}).items()}}
+    given = s.get("table_budget", {})
+    if not isinstance(given, dict):
+        raise SuiteError(f"[suite] table_budget must be a table of task = budget, e.g. table_budget = "
+                         f"{{ {names[0]} = 0.05 }} (got {given!r})")
+    stray = [k for k in given if k not in names]
+    if stray:  # a misspelt task would leave the real one at the paper's default, unremarked
+        raise SuiteError(f"[suite] table_budget names {', '.join(stray)}, not a task of this suite; its tasks: "
+                         f"{', '.join(names)}")
+    for k, v in given.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise SuiteError(f"[suite] table_budget of {k} must be a number (got {v!r})")
+    table_budget = {**PAPER_TABLE_BUDGET, **{k: float(v) for k, v in given.items()}}
     for t in names:
         if t not in table_budget:
             raise SuiteError(f"task '{t}' needs a table budget: [suite] table_budget = {{ {t} = 0.05 }}")
@@ -126,12 +141,27 @@ def _parse_suite(p: Path, raw: dict) -> Suite:
     _check_keys(a, {"steps", "kinds", "fig6", "fig5", "train"}, "attack")
     e = raw.get("eval", {})
     _check_keys(e, {"episodes", "mass_scales", "damping_scales", "cotrained", "whitebox", "dm_control"}, "eval")
-    for kind in _list(a, "kinds", "attack") + _list(a, "fig6", "attack") + _list(e, "whitebox", "eval"):
-        get_attack(kind)
+    for key, table, where, families in (("kinds", a, "attack", ("learned",)),
+                                        ("fig6", a, "attack", ("random", "learned", "whitebox")),
+                                        ("whitebox", e, "eval", ("whitebox",))):
+        # Each list feeds one stage (kinds: attackers to train; fig6: attacks on PPO, which has no
+        # co-trained adversary), and a misfit would fail only when that stage came, hours later.
+        for kind in _list(table, key, where):
+            if not isinstance(kind, str):
+                raise SuiteError(f"[{where}] {key} must be a list of attack names (got {kind!r})")
+            if get_attack(kind).family not in families:
+                valid = [n for n, k in ATTACKS.items() if k.family in families]
+                raise SuiteError(f"[{where}] {key} cannot name '{kind}' ({get_attack(kind).family}); valid: "
+                                 f"{', '.join(valid)}")
+    if not isinstance(a.get("train", {}), dict):
+        raise SuiteError(f"[attack] train must be a table of config keys, e.g. [attack.train] with "
+                         f"num_envs = 64 (got {a['train']!r})")
     budgets = _numbers(s, "budgets", "suite", grids.PAPER_BUDGETS)
     for where, table, key in (("attack", a, "steps"), ("eval", e, "episodes")):
         if key in table and (isinstance(table[key], bool) or not isinstance(table[key], (int, float))):
             raise SuiteError(f"[{where}] {key} must be a number (got {table[key]!r})")
+        if key in table and not (math.isfinite(table[key]) and table[key] == int(table[key])):
+            raise SuiteError(f"[{where}] {key} must be a whole number (got {table[key]!r})")  # int() would cut it
     if any(not (0 < b <= 1) for b in budgets):
         raise SuiteError(f"[suite] budgets must lie in (0, 1]: {budgets}")
     for where, table, keys in (("attack", a, ("fig5",)), ("eval", e, ("cotrained", "dm_control"))):

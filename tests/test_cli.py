@@ -664,3 +664,23 @@ def test_an_attackers_budget_comes_from_its_flags_not_set(tiny):
         with pytest.raises(AttackError, match=f"config key '{key}' of an attacker is its budget: set it with --{key}"):
             attacker_config(victim, "hybrid", 0.1, 0.1, None, {key: 0.5})
     assert attacker_config(victim, "hybrid", 0.1, 0.1, None, {"num_envs": 16}).eta == 0.1
+
+
+def test_an_interrupt_says_how_each_command_carries_on(capsys):
+    # Only train takes --resume; a sweep told to "rerun with --resume" got "No such option".
+    import typer
+
+    from asabench.cli import command
+
+    def train():
+        raise KeyboardInterrupt
+
+    def sweep():
+        raise KeyboardInterrupt
+
+    for fn, expect in ((train, "rerun with --resume to continue"), (sweep, "rerun the same command to continue")):
+        with pytest.raises(typer.Exit) as stop:
+            command(fn)()
+        assert stop.value.exit_code == 130
+        err = " ".join(capsys.readouterr().err.split())
+        assert err == f"interrupted: completed work is in the registry; {expect}", err

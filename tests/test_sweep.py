@@ -131,7 +131,13 @@ def test_every_shipped_suite_loads_and_plans_work(tmp_path):
     ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n[methods]\nppo = "clean"\n'
      '[train.CartpolBalance]\nnum_envs = 8\n', "[train.CartpolBalance] names no task of this suite"),
     ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = "a tenth" }\n[methods]\nppo = "clean"\n',
-     "has a value of the wrong type"),
+     "[suite] table_budget of CartpoleBalance must be a number (got 'a tenth')"),
+    ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = 0.1\n[methods]\nppo = "clean"\n',
+     "[suite] table_budget must be a table of task = budget, e.g. table_budget = { CartpoleBalance = 0.05 }"),
+    ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1, CartpoleBalanse = 0.2 }\n'
+     '[methods]\nppo = "clean"\n', "[suite] table_budget names CartpoleBalanse, not a task of this suite"),
+    ('[suite]\ntasks = ["CartpoleBalance", "CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n'
+     '[methods]\nppo = "clean"\n', "[suite] tasks names CartpoleBalance more than once"),
     ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0 }\n[methods]\nppo = "clean"\n',
      "table_budget of CartpoleBalance must lie in (0, 1] (got 0)"),
     ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n[methods]\nnr = "clean"\n',
@@ -171,6 +177,14 @@ _OK = '[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 
     ('[eval]\ndamping_scales = ["x"]\n', "[eval] damping_scales must be a list of numbers (got ['x'])"),
     ('[attack]\nsteps = "abc"\n', "[attack] steps must be a number (got 'abc')"),
     ('[eval]\nepisodes = "20"\n', "[eval] episodes must be a number (got '20')"),
+    ('[attack]\nsteps = inf\n', "[attack] steps must be a whole number (got inf)"),
+    ('[eval]\nepisodes = 8.7\n', "[eval] episodes must be a whole number (got 8.7)"),
+    ('[attack]\ntrain = 5\n', "[attack] train must be a table of config keys"),
+    # each list feeds one stage, which would otherwise fail only when it came
+    ('[attack]\nkinds = ["hybrid", "none"]\n', "[attack] kinds cannot name 'none' (none); valid: action, obs,"),
+    ('[attack]\nkinds = [1]\n', "[attack] kinds must be a list of attack names (got 1)"),
+    ('[attack]\nfig6 = ["co-trained"]\n', "[attack] fig6 cannot name 'co-trained' (co-trained); valid: random-obs"),
+    ('[eval]\nwhitebox = ["hybrid"]\n', "[eval] whitebox cannot name 'hybrid' (learned); valid: mad, critic,"),
 ])
 def test_values_of_later_stages_are_checked_when_the_suite_loads(extra, expect, tmp_path):
     # not only when the attack or eval stage reaches them, after hours of training
