@@ -123,7 +123,13 @@ class TrainConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
     def hash(self) -> str:
-        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        # Keys added after runs were stored are left out at those runs' value, as in run ids: an
+        # attacker names its victims by this hash, so otherwise a later attack (or a suite looking
+        # for its attackers) against an older victim would find none of the attackers it has.
+        from asabench.registry import HASH_OMITTED_AT
+
+        d = {k: v for k, v in self.to_dict().items() if not (k in HASH_OMITTED_AT and v == HASH_OMITTED_AT[k])}
+        blob = json.dumps(d, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:12]
 
 

@@ -289,19 +289,39 @@ def attacker_jobs(suite: Suite, prot: Protagonists) -> list[tuple[list[str], str
     return [(ids, kind, eta, kappa) for (kind, eta, kappa, _), ids in jobs.items()]
 
 
+def expected_attackers(suite: Suite, prot: Protagonists) -> dict[tuple, str]:
+    """(victim run id, attack kind, eta, kappa) -> the attacker run id this suite trains for it.
+
+    The id hashes the attacker's whole config, [attack] steps and train included: an attacker of
+    the same kind and budget trained under other settings is not this suite's, and a changed
+    `steps` trains new attackers instead of reusing the old ones unremarked.
+    """
+    from asabench.attacks.learned import attacker_config
+
+    victim_cfgs = {rid: cfg for *_, cfg in prot.cells for rid in runner.run_ids(cfg, suite.seeds)}
+    out = {}
+    for ids, kind, eta, kappa in attacker_jobs(suite, prot):
+        cfg = attacker_config(victim_cfgs[ids[0]], kind, eta, kappa, suite.attack_steps, suite.attack_train)
+        out.update({(v, kind, eta, kappa): a for v, a in zip(ids, runner.run_ids(cfg, suite.seeds))})
+    return out
+
+
 def eval_cells(suite: Suite, prot: Protagonists, registry) -> tuple[list[EvalCell], int]:
     """Every evaluation cell whose inputs exist, and how many more cells still wait for their
     protagonist or attacker to be trained (so a dry run before training counts the whole plan)."""
     cells, pending = [], set()  # pending: cells a missing protagonist or attacker still blocks
     n = suite.episodes
     ready = False
+    attackers = expected_attackers(suite, prot)
 
     def add(*new):
         (cells.extend if ready else pending.update)(new)
 
     def learned(run_id, kind, eta, kappa, attacker_budget=None):
         ae, ak = attacker_budget or (eta, kappa)
-        who = grids.find_attacker(registry, run_id, kind, ae, ak) if ready else None
+        who = attackers.get((run_id, kind, ae, ak)) if ready else None
+        if who is not None and not _all_completed(registry, [who]):
+            who = None
         if who is None:
             pending.add((run_id, kind, eta, kappa))
         else:
@@ -352,8 +372,9 @@ def runs_still_needed(suite: Suite, registry) -> set[str]:
     stored yet. A completed run outside this set is needed again only to re-evaluate it."""
     prot = protagonists(suite)
     need = {r for *_, cfg in prot.cells for r in runner.run_ids(cfg, suite.seeds) if not _all_completed(registry, [r])}
+    attackers = expected_attackers(suite, prot)
     for ids, kind, eta, kappa in attacker_jobs(suite, prot):
-        if not _attackers_done(registry, ids, kind, eta, kappa):
+        if not _attackers_done(registry, ids, kind, eta, kappa, attackers):
             need.update(ids)
     cells, _ = eval_cells(suite, prot, registry)
     for c in cells:
@@ -412,7 +433,8 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
 
     # Stage 2: attackers.
     jobs = attacker_jobs(suite, prot)
-    pending = [j for j in jobs if not _attackers_done(registry, *j)]
+    attackers = expected_attackers(suite, prot)
+    pending = [j for j in jobs if not _attackers_done(registry, *j, attackers)]
     log(f"attack: {len(jobs) - len(pending)}/{len(jobs)} attacker groups done")
     summary["attack"] = {"groups": len(jobs), "todo": len(pending)}
     if not dry_run and only in (None, "attack"):
@@ -459,7 +481,7 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
         prot_done = sum(_all_completed(registry, runner.run_ids(c[4], suite.seeds)) for c in prot.cells)
         cells, waiting = eval_cells(suite, prot, registry)
         ev_done = sum(registry.has_evaluation(c.spec()) for c in cells)
-        att_done = sum(_attackers_done(registry, *j) for j in jobs)
+        att_done = sum(_attackers_done(registry, *j, attackers) for j in jobs)
         log(f"[bold]summary[/bold]: train {prot_done}/{len(prot.cells)}, attackers {att_done}/{len(jobs)}, "
             f"evaluations {ev_done}/{len(cells)} (+{waiting} waiting)"
             + (f"; {busy} cell(s) skipped while another process held them, rerun once it is done" if busy else "")
@@ -484,5 +506,5 @@ def _all_completed(registry, ids) -> bool:
     return True
 
 
-def _attackers_done(registry, ids, kind, eta, kappa) -> bool:
-    return all(grids.find_attacker(registry, v, kind, eta, kappa) for v in ids)
+def _attackers_done(registry, ids, kind, eta, kappa, attackers: dict[tuple, str]) -> bool:
+    return _all_completed(registry, [attackers[(v, kind, eta, kappa)] for v in ids])

@@ -224,7 +224,8 @@ def test_pack_registry_leaves_behind_policies_the_suite_no_longer_needs(tmp_path
     for s, v in enumerate(victims):
         finished(v, s, kind="train", method="ppo", eta=0.0, kappa=0.0)
     [(ids, kind, eta, kappa)] = suites.attacker_jobs(suite, prot)
-    attackers = [f"attacker-s{s}" for s in range(3)]
+    expected = suites.expected_attackers(suite, prot)  # the ids the suite's attack stage would train
+    attackers = [expected[(v, kind, eta, kappa)] for v in ids]
     for s, (v, a) in enumerate(zip(ids, attackers)):
         finished(a, s, kind="attack", method=get_attack(kind).method, eta=eta, kappa=kappa, parent=v)
     cells, waiting = suites.eval_cells(suite, prot, reg)

@@ -174,3 +174,20 @@ def test_every_shipped_table_cell_is_the_median_seed_of_its_stored_episodes():
             assert row.ours == f"{mean:.1f} ± {sd:.1f}", (n, row)
             checked += 1
     assert checked >= 15  # the quick suite fills most cells of PendulumSwingup's four tables
+
+
+def test_the_shipped_suite_finds_every_one_of_its_runs_in_the_reference(tmp_path):
+    # A config key added since (entropy_estimator) must change neither the protagonists' ids nor
+    # the victim hash their attackers are named by: else a resumed or rerun suite would retrain
+    # the reference's 26 attacker groups instead of finding them.
+    import shutil
+
+    from asabench import suites
+    from asabench.registry import Registry
+
+    shutil.copy(REF / "registry.sqlite", tmp_path / "registry.sqlite")  # a dry run only reads it
+    plan = suites.sweep(suites.load_suite(REF / "suite.toml"), Registry(tmp_path), dry_run=True, progress=False,
+                        log=lambda *_: None)
+    assert plan["train"] == {"cells": 5, "todo": 0}
+    assert plan["attack"] == {"groups": 26, "todo": 0}
+    assert plan["eval"]["todo"] == 0 and plan["eval"]["waiting"] == 0 and plan["eval"]["cells"] == 252

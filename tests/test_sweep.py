@@ -207,3 +207,33 @@ def test_a_dry_run_leaves_no_registry_behind(tmp_path):
     assert result.exit_code == 0, result.output
     assert "train 0/8 cells done" in result.output and "every cell is to run" in result.output
     assert not where.exists()
+
+
+def test_attackers_trained_under_other_attack_settings_are_not_this_suites(tmp_path):
+    # Attackers of the right kind and budget, but 1000 steps long: a suite that asks for 2000
+    # must train its own, not report the attack stage done and evaluate the short ones.
+    from asabench.attacks import get_attack
+
+    (tmp_path / "a.toml").write_text(PLAN)
+    (tmp_path / "b.toml").write_text(PLAN.replace("[attack]\nsteps = 1000", "[attack]\nsteps = 2000"))
+    short, longer = suites.load_suite(tmp_path / "a.toml"), suites.load_suite(tmp_path / "b.toml")
+    reg = Registry(tmp_path / "reg")
+    prot = suites.protagonists(short)
+    for s, v in enumerate(prot.ids(short)):
+        reg.claim_run(v, kind="train", task="PendulumSwingup", method="ppo", eta=0.0, kappa=0.0, seed=s, config={},
+                      code_version=None, packages=None, device=None, num_timesteps=1000)
+        reg.complete_run(v, 1000)
+    [(ids, kind, eta, kappa)] = suites.attacker_jobs(short, prot)
+    made = suites.expected_attackers(short, prot)
+    for s, v in enumerate(ids):
+        reg.claim_run(made[(v, kind, eta, kappa)], kind="attack", task="PendulumSwingup", method=get_attack(kind).method,
+                      eta=eta, kappa=kappa, seed=s, config={}, code_version=None, packages=None, device=None,
+                      num_timesteps=1000, parent=v)
+        reg.complete_run(made[(v, kind, eta, kappa)], 1000)
+    quiet = dict(dry_run=True, progress=False, log=lambda *_: None)
+    assert suites.sweep(short, reg, **quiet)["attack"] == {"groups": 1, "todo": 0}
+    assert suites.sweep(longer, reg, **quiet)["attack"] == {"groups": 1, "todo": 1}
+    assert not set(suites.expected_attackers(longer, prot).values()) & set(made.values())
+    # and the evaluation stage waits for the longer attackers instead of taking the short ones
+    cells, _ = suites.eval_cells(longer, prot, reg)
+    assert cells and not {c.attacker for c in cells} & set(made.values())

@@ -262,13 +262,15 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
     """
     from asabench import runner
     from asabench.registry import group_of
-    from asabench.suites import _all_completed, _attackers_done, attacker_jobs, eval_cells, protagonists
+    from asabench.suites import (_all_completed, _attackers_done, attacker_jobs, eval_cells, expected_attackers,
+                                 protagonists)
 
     root = str(Path(registry.root).expanduser().resolve())
     prot = protagonists(suite)
     train_todo = [c for c in prot.cells if not _all_completed(registry, runner.run_ids(c[4], suite.seeds))]
     jobs = attacker_jobs(suite, prot)
-    attack_todo = [j for j in jobs if not _attackers_done(registry, *j)]
+    attackers = expected_attackers(suite, prot)
+    attack_todo = [j for j in jobs if not _attackers_done(registry, *j, attackers)]
     cells, waiting = eval_cells(suite, prot, registry)
     eval_todo = [c for c in cells if not registry.has_evaluation(c.spec())]
     summary = {"train": {"cells": len(prot.cells), "todo": len(train_todo)},
@@ -297,7 +299,7 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
             stats["train"] = _run_stage("train", refs, log)
 
         if only in (None, "attack"):
-            attack_todo = [j for j in jobs if not _attackers_done(registry, *j)]
+            attack_todo = [j for j in jobs if not _attackers_done(registry, *j, attackers)]
             refs, skipped = [], 0
             for ids, kind, eta, kappa in attack_todo:
                 label = f"attack {kind} eta={eta:g} kappa={kappa:g} vs {group_of(ids[0])}"
@@ -324,7 +326,7 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
             ray.shutdown()
 
     prot_done = sum(_all_completed(registry, runner.run_ids(c[4], suite.seeds)) for c in prot.cells)
-    att_done = sum(_attackers_done(registry, *j) for j in jobs)
+    att_done = sum(_attackers_done(registry, *j, attackers) for j in jobs)
     cells, waiting = eval_cells(suite, prot, registry)
     ev_done = sum(registry.has_evaluation(c.spec()) for c in cells)
     for stage, st in stats.items():
