@@ -150,21 +150,35 @@ def _coerce(name: str, value: Any) -> Any:
                 if low in ("0", "false", "no", "off"):
                     return False
                 raise ValueError(value)
-            return bool(value)
-        if kind is int:
-            f = float(value)
-            if f != int(f):
+            if type(value).__name__ not in ("bool", "bool_"):  # bool(2) is True: a number is a mistake here
                 raise ValueError(value)
-            return int(f)
+            return bool(value)
+        if isinstance(value, bool):  # TOML's `num_envs = true` would otherwise train with 1
+            raise ValueError(value)
+        if kind is int:
+            return _whole(value)
         if kind is float:
             return float(value)
         if kind is tuple:
             if isinstance(value, str):
-                value = [v for v in value.replace("(", "").replace(")", "").replace("[", "").replace("]", "").split(",") if v.strip()]
-            return tuple(int(v) for v in value)
+                parts = value.replace("(", "").replace(")", "").replace("[", "").replace("]", "").split(",")
+                if any(not v.strip() for v in parts) and value.strip() not in ("", "()", "[]"):
+                    raise ValueError(value)  # "32,,32": a missing layer, not two
+                value = [v for v in parts if v.strip()]
+            return tuple(_whole(v) for v in value)
         return str(value)
     except (TypeError, ValueError, OverflowError):  # OverflowError: int(float('inf'))
         raise ConfigError(f"config key '{name}' expects {kind.__name__}, got {value!r}") from None
+
+
+def _whole(value: Any) -> int:
+    """An int from an int, a whole float or their text; 32.7 or True is an error, not 32 or 1."""
+    if isinstance(value, bool):
+        raise ValueError(value)
+    f = float(value)
+    if f != int(f):
+        raise ValueError(value)
+    return int(f)
 
 
 def unknown_key_error(key: str) -> ConfigError:
@@ -203,6 +217,8 @@ def parse_overrides(items: list[str] | None) -> dict[str, str]:
         key = key.strip()
         if key not in _FIELDS:
             raise unknown_key_error(key)
+        if key in out and out[key] != value.strip():  # as an option and a --set: neither silently wins
+            raise ConfigError(f"--set {key}={out[key]} and --set {key}={value.strip()} disagree; give one of them")
         out[key] = value.strip()
     return out
 

@@ -74,6 +74,8 @@ def _list(table: dict, key: str, where: str, default=()) -> list:
 def _numbers(table: dict, key: str, where: str, default=()) -> tuple[float, ...]:
     values = _list(table, key, where, default)
     try:
+        if any(isinstance(v, bool) for v in values):  # float(True) is 1.0
+            raise TypeError
         return tuple(float(v) for v in values)
     except (TypeError, ValueError):
         raise SuiteError(f"[{where}] {key} must be a list of numbers (got {values!r})") from None

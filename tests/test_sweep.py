@@ -138,6 +138,8 @@ def test_every_shipped_suite_loads_and_plans_work(tmp_path):
      '[methods]\nppo = "clean"\n', "[suite] table_budget names CartpoleBalanse, not a task of this suite"),
     ('[suite]\ntasks = ["CartpoleBalance", "CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n'
      '[methods]\nppo = "clean"\n', "[suite] tasks names CartpoleBalance more than once"),
+    ('[suite]\ntasks = ["CartpoleBalance"]\nbudgets = [true]\ntable_budget = { CartpoleBalance = 0.1 }\n'
+     '[methods]\nppo = "clean"\n', "[suite] budgets must be a list of numbers (got [True])"),
     ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0 }\n[methods]\nppo = "clean"\n',
      "table_budget of CartpoleBalance must lie in (0, 1] (got 0)"),
     ('[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 0.1 }\n[methods]\nnr = "clean"\n',
@@ -178,6 +180,10 @@ _OK = '[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 
     ('[attack]\nsteps = "abc"\n', "[attack] steps must be a number (got 'abc')"),
     ('[eval]\nepisodes = "20"\n', "[eval] episodes must be a number (got '20')"),
     ('[attack]\nsteps = inf\n', "[attack] steps must be a whole number (got inf)"),
+    # TOML values of the wrong type are errors, not coerced (true as 1, 32.7 as 32, 2 as true)
+    ('[train]\nnum_envs = true\n', "config key 'num_envs' expects int, got True"),
+    ('[train]\npolicy_hidden_layer_sizes = [32.7, 32]\n', "config key 'policy_hidden_layer_sizes' expects tuple"),
+    ('[train]\nnormalize_observations = 2\n', "config key 'normalize_observations' expects bool, got 2"),
     ('[eval]\nepisodes = 8.7\n', "[eval] episodes must be a whole number (got 8.7)"),
     ('[attack]\ntrain = 5\n', "[attack] train must be a table of config keys"),
     # each list feeds one stage, which would otherwise fail only when it came
