@@ -14,6 +14,7 @@ from rich.markup import escape
 
 from asabench import interrupt
 
+
 def _flags_take_no_value() -> None:
     # typer 0.29's help labels every flag "<bool>", which reads as if it took a value; but
     # `--dry-run true` is a usage error. A flag's row shows no type, as click's own help does.
