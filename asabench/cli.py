@@ -729,7 +729,7 @@ def report(
         raise RegistryError(f"--out {out} is a file; the report needs a directory (a new or existing one)")
     reg = registry_for(results, must_exist=True)
     root = reg.root
-    if reg.runs_frame().empty and reg.evaluations_frame().empty:
+    if reg.is_empty():
         # Twenty tables of dashes and six blank figures would read as a report of runs that failed.
         raise RegistryError(f"the registry at {root} holds no runs and no evaluations yet, so there is nothing "
                             "to report; fill it first (asabench train ..., or asabench sweep SUITE)")

@@ -126,10 +126,9 @@ class TrainConfig:
         # Keys added after runs were stored are left out at those runs' value, as in run ids: an
         # attacker names its victims by this hash, so otherwise a later attack (or a suite looking
         # for its attackers) against an older victim would find none of the attackers it has.
-        from asabench.registry import HASH_OMITTED_AT
+        from asabench.registry import identifying
 
-        d = {k: v for k, v in self.to_dict().items() if not (k in HASH_OMITTED_AT and v == HASH_OMITTED_AT[k])}
-        blob = json.dumps(d, sort_keys=True).encode()
+        blob = json.dumps(identifying(self.to_dict()), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:12]
 
 

@@ -58,6 +58,7 @@ __all__ = [
     "default_root",
     "canonical_json",
     "config_hash",
+    "identifying",
     "make_run_id",
     "make_eval_id",
     "eval_identity",
@@ -259,9 +260,13 @@ def _sha256(text: str) -> str:
 HASH_OMITTED_AT = {"entropy_estimator": "gaussian"}
 
 
+def identifying(config: dict) -> dict:
+    """The config as hashes see it: keys of HASH_OMITTED_AT left out at their old value."""
+    return {k: v for k, v in dict(config).items() if not (k in HASH_OMITTED_AT and v == HASH_OMITTED_AT[k])}
+
+
 def _without_seed(resolved_config: dict) -> dict:
-    return {k: v for k, v in dict(resolved_config).items()
-            if k != "seed" and not (k in HASH_OMITTED_AT and v == HASH_OMITTED_AT[k])}
+    return {k: v for k, v in identifying(resolved_config).items() if k != "seed"}
 
 
 def config_hash(resolved_config: dict) -> str:
@@ -1051,6 +1056,11 @@ class Registry:
 
         with self._connect() as conn:
             return pd.read_sql_query(sql, conn)
+
+    def is_empty(self) -> bool:
+        """No runs and no evaluations (curves and segments belong to runs)."""
+        with self._connect() as conn:
+            return not conn.execute("SELECT EXISTS (SELECT 1 FROM runs) OR EXISTS (SELECT 1 FROM evaluations)").fetchone()[0]
 
     def runs_frame(self) -> "pd.DataFrame":
         """All runs, one row each, with the table's columns (config_json left as text)."""
