@@ -26,7 +26,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 
 DESCRIPTION = "description.json"
@@ -47,6 +46,8 @@ def _checkpointer():
 
 
 def _named_leaves(tree) -> dict[str, Any]:
+    import jax  # here, not at the top: `ls` reads checkpoint folders without paying for jax
+
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
     out = {}
     for i, (path, leaf) in enumerate(flat):
@@ -153,6 +154,8 @@ def _verify(tree_path: Path) -> None:
 
 def _restore_tree(path: Path, template):
     """Restore into the structure of `template` (arrays or ShapeDtypeStructs)."""
+    import jax
+
     _verify(Path(path))
     flat, treedef = jax.tree_util.tree_flatten(template)
     names = list(_named_leaves(jax.tree_util.tree_map(lambda x: np.zeros((0,)), template)).keys())
@@ -189,6 +192,8 @@ def policy_players(description: dict) -> tuple[str, ...]:
 
 def save(run_dir: Path, iteration: int, state, description: dict, keep: int = 2) -> Path:
     """Write one seed's state. Older complete checkpoints beyond `keep` are removed."""
+    import jax
+
     root = Path(run_dir) / "checkpoints"
     path = root / f"{iteration:08d}"
     if path.exists():
@@ -216,6 +221,13 @@ def complete_checkpoints(run_dir: Path) -> list[Path]:
 def latest(run_dir: Path) -> Path | None:
     found = complete_checkpoints(run_dir)
     return found[-1] if found else None
+
+
+def final_is_missing(run_dir: Path, num_iterations: int) -> bool:
+    """Whether a completed run's final checkpoint is gone (removed by hand, or on the advice for a
+    corrupt one): the run can then be neither evaluated nor attacked until it is retrained."""
+    last = latest(run_dir)
+    return last is None or int(last.name) < num_iterations
 
 
 DESCRIPTION_KEYS = ("config", "obs_size", "action_size")

@@ -487,6 +487,9 @@ def ls(
             r["shown"] = reg.shown_status(r)
         if status is not None:  # as shown: 'running' leaves out the stale, 'failed' the paused
             rows = [r for r in rows if r["shown"] == status]
+        for r in rows[-limit:]:
+            if _final_gone(reg, r):
+                r["shown"] = FINAL_GONE
         cols = ("run id", "kind", "attack", "task", "method", "eta", "kappa", "seed", "status", "steps", "parent") \
             if wide else \
             ("run id", "kind", "method", "eta/kappa", "status", "done")
@@ -498,7 +501,10 @@ def ls(
                   "steps": f"{r['steps_done'] or 0:,}/{r['num_timesteps'] or 0:,}",
                   "done": f"{100 * (r['steps_done'] or 0) / max(r['num_timesteps'] or 1, 1):.0f}%",
                   "parent": r["parent"] or ""} for r in rows[-limit:]]
-    caption = f"the newest {limit} of {len(rows)}, oldest first; --limit {len(rows)} shows all" if len(rows) > limit else None
+    notes = [f"the newest {limit} of {len(rows)}, oldest first; --limit {len(rows)} shows all"] if len(rows) > limit else []
+    if not evals and any(r["shown"] == FINAL_GONE for r in rows[-limit:]):
+        notes.append(FINAL_GONE_NOTE)
+    caption = "\n".join(notes) or None
     table = Table(title=title, caption=caption, box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1, 0, 0),
                   show_edge=False)
     for i, col in enumerate(cols):  # the id column is as wide as its longest id: the others shrink first
@@ -506,6 +512,20 @@ def ls(
     for cell in cells:
         table.add_row(*[cell[c] for c in cols])
     (console if console.is_terminal else Console(width=width)).print(table)
+
+
+FINAL_GONE = "completed*"
+FINAL_GONE_NOTE = ("* its final checkpoint is gone: it can be neither evaluated nor attacked until "
+                   "`asabench train ... --force` retrains it")
+
+
+def _final_gone(reg, run: dict) -> bool:
+    """A completed run whose final checkpoint was removed: `ls` and `show` say so, as train does."""
+    if run["status"] != "completed" or not run.get("config"):
+        return False
+    from asabench import checkpoint, config as config_mod
+
+    return checkpoint.final_is_missing(reg.run_dir(run["run_id"]), config_mod.from_dict(run["config"]).num_iterations)
 
 
 def _utc(unix_s: float) -> str:
@@ -523,11 +543,17 @@ def _show_group(reg, ids: list[str]) -> None:
     table = Table(title=f"{len(ids)} seeds of {group_of(ids[0])}")
     for col in ("run id", "kind", "status", "steps", "last eval return", "evaluations"):
         table.add_column(col, no_wrap=True)
+    gone = False
     for run_id in ids:
         r = reg.get_run(run_id)
         curve = reg.get_curve(run_id, "eval")
-        table.add_row(run_id, r["kind"], reg.shown_status(r), f"{r['steps_done'] or 0:,}/{r['num_timesteps'] or 0:,}",
+        final_gone = _final_gone(reg, r)
+        gone = gone or final_gone
+        table.add_row(run_id, r["kind"], FINAL_GONE if final_gone else reg.shown_status(r),
+                      f"{r['steps_done'] or 0:,}/{r['num_timesteps'] or 0:,}",
                       f"{curve[-1][1]:.1f}" if curve else "-", str(len(reg.find_evaluations(run_id=run_id))))
+    if gone:
+        table.caption = FINAL_GONE_NOTE
     (console if console.is_terminal else Console(width=200)).print(table)  # piped: ids whole, as in ls
     console.print(f"config: [bold]asabench show {ids[0]}[/bold] (the seeds share it but for the seed)")
 
@@ -570,6 +596,8 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
                else "rerun its `asabench attack` command (attackers resume by themselves)")
         console.print(f"[bold]{shown}[/bold]: {why}; {how}, or the suite's `asabench sweep`, to carry on from its "
                       "last checkpoint")
+    if _final_gone(reg, {**run, "config": cfg}):
+        console.print(f"[bold]{FINAL_GONE}[/bold]{FINAL_GONE_NOTE[1:]}")
     console.print("[bold]config[/bold]")
     console.print_json(json.dumps(cfg))
     for seg in reg.segments(run["run_id"]):  # who trained which steps, when the run was resumed elsewhere

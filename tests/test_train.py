@@ -207,6 +207,15 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     assert lines == [f"{run_id}: already completed, reusing (pass --force to retrain); its final checkpoint "
                      f"(iteration {cfg.num_iterations}) is not here, so it cannot be evaluated or attacked until "
                      "it is retrained (--force)"]
+    # The registry views say so too, rather than a plain 'completed' that eval would then refuse.
+    from typer.testing import CliRunner
+
+    from asabench.cli import app
+
+    for args in (["ls"], ["show", run_id], ["show", run_id.rsplit("-", 1)[0]]):
+        shown = CliRunner().invoke(app, [*args, "--results", str(tmp_path)], env={"COLUMNS": "250"})
+        assert shown.exit_code == 0 and "completed*" in shown.stdout, shown.stdout
+        assert "its final checkpoint is gone" in " ".join(shown.stdout.split()), shown.stdout
 
 
 def test_resume_refuses_a_group_whose_seeds_share_no_checkpoint(tmp_path):
