@@ -761,13 +761,19 @@ def report(
         # Twenty tables of dashes and six blank figures would read as a report of runs that failed.
         raise RegistryError(f"the registry at {root} holds no runs and no evaluations yet, so there is nothing "
                             "to report; fill it first (asabench train ..., or asabench sweep SUITE)")
-    name, budgets, about = None, None, None
+    name, budgets, about, held = None, None, None, None
     if suite is not None:
         from asabench import suites
 
         spec = suites.load_suite(suite)
         name, budgets, about = spec.name, spec.table_budget, spec.description
-    manifest = build_report(root, out or root / "report", name, budgets, suite_description=about)
+        progress = suites.progress_of(spec, reg)
+        held = suites.describe_progress(progress)
+        console.print(f"suite {spec.name}: the registry holds {held}")
+        if progress["train"][0] == 0 and progress["evaluations"][0] == 0:
+            console.print(f"[yellow]none of suite {spec.name}'s runs or evaluations are in {root}: is this the "
+                          "suite that filled it? (`asabench sweep SUITE --dry-run` lists what it expects)[/yellow]")
+    manifest = build_report(root, out or root / "report", name, budgets, suite_description=about, suite_progress=held)
     gaps = len(manifest["missing"])
     console.print(f"report: {manifest['index']}  ({len(manifest['figures'])} figures, {len(manifest['tables'])} tables; "
                   + (f"{gaps} table cells or figures without results, listed under 'Missing results')" if gaps

@@ -480,17 +480,31 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
 
             evaluate_dmc_cells(registry, dmc, log=log)
     if not dry_run:
-        prot_done = sum(_all_completed(registry, runner.run_ids(c[4], suite.seeds)) for c in prot.cells)
-        cells, waiting = eval_cells(suite, prot, registry)
-        ev_done = sum(registry.has_evaluation(c.spec()) for c in cells)
-        att_done = sum(_attackers_done(registry, *j, attackers) for j in jobs)
-        log(f"[bold]summary[/bold]: train {prot_done}/{len(prot.cells)}, attackers {att_done}/{len(jobs)}, "
-            f"evaluations {ev_done}/{len(cells)} (+{waiting} waiting)"
+        log(f"[bold]summary[/bold]: {describe_progress(progress_of(suite, registry, prot))}"
             + (f"; {busy} cell(s) skipped while another process held them, rerun once it is done" if busy else "")
             + (f"; a seed diverged in {len(diverged)} cell(s) ({', '.join(diverged)}): `asabench ls` names it"
                if diverged else "")
             + ("; stopped at the time limit, rerun to carry on" if out_of_time() else ""))
     return summary
+
+
+def progress_of(suite: Suite, registry, prot: Protagonists | None = None) -> dict:
+    """How much of the suite the registry holds: (done, total) of its protagonist groups, attacker
+    groups and evaluation cells, and the cells still waiting for a run or an attacker."""
+    prot = prot or protagonists(suite)
+    jobs = attacker_jobs(suite, prot)
+    attackers = expected_attackers(suite, prot)
+    cells, waiting = eval_cells(suite, prot, registry)
+    return {"train": (sum(_all_completed(registry, runner.run_ids(c[4], suite.seeds)) for c in prot.cells),
+                      len(prot.cells)),
+            "attackers": (sum(_attackers_done(registry, *j, attackers) for j in jobs), len(jobs)),
+            "evaluations": (sum(registry.has_evaluation(c.spec()) for c in cells), len(cells)),
+            "waiting": waiting}
+
+
+def describe_progress(p: dict) -> str:
+    (t, nt), (a, na), (e, ne) = p["train"], p["attackers"], p["evaluations"]
+    return f"train {t}/{nt}, attackers {a}/{na}, evaluations {e}/{ne} (+{p['waiting']} waiting)"
 
 
 def _has_policy(registry, run_id: str) -> bool:

@@ -393,6 +393,15 @@ def test_report_on_an_empty_registry_is_an_error_not_a_report_of_dashes(tmp_path
     result = runner.invoke(app, ["report", "--results", str(tmp_path / "reg"), "--out", str(tmp_path / "rep")],
                            env={"COLUMNS": "300"})
     assert result.exit_code == 0 and (tmp_path / "rep" / "index.html").is_file(), result.output
+    # With a suite, the report says how much of it the registry holds: none of it here, so the
+    # suite is likely not the one that filled the registry, and the gaps are not work left to do.
+    suite = Path(__file__).resolve().parents[1] / "suites" / "smoke.toml"
+    result = runner.invoke(app, ["report", "--results", str(tmp_path / "reg"), "--out", str(tmp_path / "rep"),
+                                 "--suite", str(suite)], env={"COLUMNS": "300"})
+    text = " ".join(result.output.split())
+    assert result.exit_code == 0 and "suite smoke: the registry holds train 0/" in text, text
+    assert "none of suite smoke's runs or evaluations are in" in text, text
+    assert "Of this suite, the registry holds: train 0/" in (tmp_path / "rep" / "index.md").read_text()
 
 
 def test_report_refuses_a_file_as_its_output_directory(tmp_path):

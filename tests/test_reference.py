@@ -191,3 +191,6 @@ def test_the_shipped_suite_finds_every_one_of_its_runs_in_the_reference(tmp_path
     assert plan["train"] == {"cells": 5, "todo": 0}
     assert plan["attack"] == {"groups": 26, "todo": 0}
     assert plan["eval"]["todo"] == 0 and plan["eval"]["waiting"] == 0 and plan["eval"]["cells"] == 252
+    # and the report's account of the suite agrees
+    held = suites.progress_of(suites.load_suite(REF / "suite.toml"), Registry(tmp_path))
+    assert held == {"train": (5, 5), "attackers": (26, 26), "evaluations": (252, 252), "waiting": 0}

@@ -104,8 +104,11 @@ def add_stats(doc: Doc, iqms: pd.DataFrame, worst: pd.DataFrame, pois: pd.DataFr
 
 def build_report(results_root, out_dir, suite_name: str | None = None,
                  table_budget: Mapping[str, float] | None = None, registry_label: str | None = None,
-                 suite_description: str | None = None) -> dict:
+                 suite_description: str | None = None, suite_progress: str | None = None) -> dict:
     """Read the registry at ``results_root`` once and write the report into ``out_dir``.
+
+    ``suite_progress`` says how much of the suite the registry holds (suites.describe_progress), so
+    that a reader knows whether the gaps are work not done or a registry of another suite.
 
     ``registry_label`` is the registry path the provenance names, when the report is built
     somewhere the registry will not stay (a reference is built in a scratch folder, then moved).
@@ -181,7 +184,8 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
 
     warnings = _warnings(runs, cells.rows, summary)
     doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois,
-                 stability_table, missing, runs, evals, segments, suite_description, stamp, warnings, inferred)
+                 stability_table, missing, runs, evals, segments, suite_description, stamp, warnings, inferred,
+                 suite_progress)
     index_md, index_html = out / "index.md", out / "index.html"
     index_md.write_text(doc.to_markdown(), encoding="utf-8")
     index_html.write_text(doc.to_html(), encoding="utf-8")
@@ -206,13 +210,16 @@ def _warnings(runs, read, summary) -> list[str]:
 
 
 def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, stability_table, missing,
-           runs, evals, segments=None, suite_description=None, stamp="", warnings=(), inferred=()) -> Doc:
+           runs, evals, segments=None, suite_description=None, stamp="", warnings=(), inferred=(),
+           suite_progress=None) -> Doc:
     doc = Doc(_title(suite_name))
     doc.p(f"Reproduction of Erdem & Üre (2025), \"Learning to Balance Mixed Adversarial Attacks for Robust RL\" "
           f"(ASA-PPO). Generated {prov['generated']} from {prov['runs']} runs and {prov['evaluations']} "
           f"evaluation rows. Tasks: {', '.join(tasks) if tasks else MISSING}.", "note")
     if suite_description:  # e.g. the smoke suite's "tiny, not a result", before anyone reads a number
         doc.p(f"Suite: {suite_description}.", "note")
+    if suite_progress:
+        doc.p(f"Of this suite, the registry holds: {suite_progress}.", "note")
     if stamp:
         doc.p(f"Where the numbers come from (the line under every figure): {stamp}.", "note")
     for warning in warnings:
