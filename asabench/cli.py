@@ -257,7 +257,7 @@ def eval_cmd(
                                         "\\[default: 0; for co-trained, the run's own training eta]."),
     kappa: Optional[float] = typer.Option(None, help="Observation budget \\[default: 0; for co-trained, the run's own "
                                           "training kappa]."),
-    attacker: Optional[str] = typer.Option(None, help="Attacker run for a learned attack (default: the newest matching one)."),
+    attacker: Optional[str] = typer.Option(None, help="Attacker run for a learned attack (default: the newest completed one of this kind and budget against the run; eval names the others when there are several)."),
     episodes: int = typer.Option(20, help="Episodes, all run in parallel."),
     stochastic: bool = typer.Option(False, help="Sample the protagonist's actions instead of its mean."),
     mass_scale: float = typer.Option(1.0, help="Scale every body's mass (Figure 8)."),
@@ -292,10 +292,14 @@ def eval_cmd(
             check_budgets(kind, e, k)
         who = named
         if kind.family == "learned" and who is None:
-            who = grids.find_attacker(reg, run_id, kind.name, e, k)
-            if who is None:
+            found = grids.matching_attackers(reg, run_id, kind.name, e, k)
+            if not found:
                 raise AttackError(f"no completed '{kind.name}' attacker at eta={e:g} kappa={k:g} against {run_id}; "
                                   "train one with asabench attack")
+            who = found[-1]
+            if len(found) > 1:  # trained under different attack settings: which one is a choice
+                console.print(f"{run_id}: {len(found)} completed '{kind.name}' attackers match; using the newest, "
+                              f"{who} (--attacker names another: {', '.join(found[:-1])})", highlight=False)
         cells.append(EvalCell(run_id, kind.name, e, k, who, mass_scale, damping_scale, episodes,
                               not stochastic, backend))
     stored = {c for c in cells if not force and reg.has_evaluation(c.spec())}

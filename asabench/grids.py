@@ -33,12 +33,18 @@ def budget_pair(attack: str, run_method: str, b: float) -> tuple[float, float]:
     return {"none": (0.0, 0.0), "action": (b, 0.0), "obs": (0.0, b), "hybrid": (b, b)}[target]
 
 
+def matching_attackers(registry, victim: str, attack: str, eta: float, kappa: float) -> list[str]:
+    """The completed attackers of this kind and budget trained against `victim`, oldest first
+    (more than one where they were trained with different attack settings)."""
+    kind = get_attack(attack)
+    return [r["run_id"] for r in registry.find_runs(kind="attack", parent=victim, method=kind.method, eta=eta,
+                                                    kappa=kappa, status="completed")]
+
+
 def find_attacker(registry, victim: str, attack: str, eta: float, kappa: float) -> str | None:
     """The newest completed attacker of this kind and budget trained against `victim`."""
-    kind = get_attack(attack)
-    found = registry.find_runs(kind="attack", parent=victim, method=kind.method, eta=eta, kappa=kappa,
-                               status="completed")
-    return found[-1]["run_id"] if found else None
+    found = matching_attackers(registry, victim, attack, eta, kappa)
+    return found[-1] if found else None
 
 
 @dataclass

@@ -276,6 +276,29 @@ def test_ls_and_show_name_an_attackers_attack(tmp_path):
     assert "the learned 'hybrid' attack (asa architecture) against pendulumswingup-ppo-cccc-s0" in result.output
 
 
+def test_eval_names_the_other_attackers_when_several_match(tmp_path):
+    # Two hybrid attackers of one victim and budget, trained under different attack settings:
+    # the newest is taken, and the line says which and what else could be.
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path)
+    common = dict(task="PendulumSwingup", seed=0, config={}, code_version=None, packages=None, device=None,
+                  num_timesteps=100, eta=0.1, kappa=0.1)
+    reg.claim_run("pendulumswingup-ppo-cccc-s0", kind="train", method="ppo", **{**common, "eta": 0.0, "kappa": 0.0})
+    for rid in ("pendulumswingup-asa-aaaa-s0", "pendulumswingup-asa-bbbb-s0"):
+        reg.claim_run(rid, kind="attack", method="asa", parent="pendulumswingup-ppo-cccc-s0", **common)
+        reg.complete_run(rid, 100)
+        time.sleep(0.01)  # created times order them
+    reg.complete_run("pendulumswingup-ppo-cccc-s0", 100)
+    result = runner.invoke(app, ["eval", "--run", "pendulumswingup-ppo-cccc-s0", "--attack", "hybrid", "--eta", "0.1",
+                                 "--kappa", "0.1", "--results", str(tmp_path)], env={"COLUMNS": "300"})
+    text = " ".join(result.output.split())
+    assert ("pendulumswingup-ppo-cccc-s0: 2 completed 'hybrid' attackers match; using the newest, "
+            "pendulumswingup-asa-bbbb-s0 (--attacker names another: pendulumswingup-asa-aaaa-s0)") in text, text
+    # (the fake runs have no checkpoints, so the evaluation itself is refused, in one line)
+    assert result.exit_code == 2 and "no complete checkpoint" in text, text
+
+
 def test_config_file_values_are_kept_unless_an_option_names_them(tmp_path):
     cfg = tmp_path / "nr.toml"
     cfg.write_text('env = "CartpoleBalance"\nmethod = "nr"\neta = 0.1\nnum_envs = 64\n')
