@@ -519,8 +519,7 @@ def ls(
 
 
 FINAL_GONE = "completed*"
-FINAL_GONE_NOTE = ("* its final checkpoint is gone: it can be neither evaluated nor attacked until "
-                   "`asabench train ... --force` retrains it")
+FINAL_GONE_NOTE = "* its final checkpoint is gone: to evaluate or attack it, retrain it (train --force)"
 
 
 def _final_gone(reg, run: dict) -> bool:
@@ -601,7 +600,7 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
         console.print(f"[bold]{shown}[/bold]: {why}; {how}, or the suite's `asabench sweep`, to carry on from its "
                       "last checkpoint")
     if _final_gone(reg, {**run, "config": cfg}):
-        console.print(f"[bold]{FINAL_GONE}[/bold]{FINAL_GONE_NOTE[1:]}")
+        console.print(f"[bold]{FINAL_GONE}[/bold]:{FINAL_GONE_NOTE[1:]}")
     console.print("[bold]config[/bold]")
     console.print_json(json.dumps(cfg))
     for seg in reg.segments(run["run_id"]):  # who trained which steps, when the run was resumed elsewhere
