@@ -884,3 +884,47 @@ def test_update_draws_entropy_noise_only_when_asked():
         assert abs(x.mean()) < 4 / np.sqrt(x.size) and abs(x.var() - 1.0) < 0.15
     # fresh each epoch, not the same draws reshuffled
     assert not np.allclose(np.sort(per_epoch[0].ravel()), np.sort(per_epoch[1].ravel()))
+
+
+def test_two_head_sample_draws_independent_noise_for_each_head():
+    """raw = loc + scale*z with z ~ N(0, I) jointly over both heads: a key reused for the action
+    head would copy the state head's noise, and the sampled law would not be the one scored."""
+    adv = Adversary("two_head", OBS, ACT, HID, HID)
+    params = randomize_biases(adv.init(jax.random.PRNGKey(20)), 21)
+    obs = jnp.asarray(np.random.default_rng(13).normal(size=(OBS,)), jnp.float32)
+    n = 4000
+    keys = jax.random.split(jax.random.PRNGKey(11), n)
+    _, _, raw, _ = jax.vmap(lambda k: adv.sample(params, obs, k))(keys)
+    raw = np_(raw)
+    raw_s, raw_a = raw[:, :OBS], raw[:, OBS:]
+    _, ls, la = ref_two_head(params, np.broadcast_to(np_(obs), (n, OBS)), np.tanh(raw_s))
+    (mu_s, sd_s), (mu_a, sd_a) = ref_loc_scale(ls), ref_loc_scale(la)
+    z = np.concatenate([(raw_s - mu_s) / sd_s, (raw_a - mu_a) / sd_a], -1)
+    np.testing.assert_allclose(z.mean(0), 0.0, atol=5.0 / np.sqrt(n))
+    np.testing.assert_allclose(np.cov(z.T), np.eye(OBS + ACT), atol=0.08)
+
+
+def test_tanh_entropy_gradient_reaches_loc_and_scale():
+    """The bonus must train both the mean and the scale: dH/dmu = -2 tanh(u),
+    dH/dsigma = 1/sigma - 2 tanh(u) noise, and dsigma/ds = sigmoid(s)."""
+    rng = np.random.default_rng(33)
+    logits = rng.normal(size=(7, 2 * ACT)) * 1.5
+    noise = rng.normal(size=(7, ACT))
+    g = jax.grad(lambda lg: jnp.sum(tanh_gaussian_entropy(lg, jnp.asarray(noise, jnp.float32))))(
+        jnp.asarray(logits, jnp.float32))
+    mu, sigma = ref_loc_scale(logits)
+    s = logits[:, ACT:]
+    u = mu + sigma * noise
+    np.testing.assert_allclose(np_(g)[:, :ACT], -2.0 * np.tanh(u), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np_(g)[:, ACT:], (1.0 / sigma - 2.0 * np.tanh(u) * noise) / (1.0 + np.exp(-s)),
+                               rtol=1e-4, atol=1e-5)
+
+
+def test_small_scale_features_are_normalised_to_unit_scale():
+    """A feature of std 1e-4 is a real signal (a joint near rest), not a constant: the std floor
+    must sit below it, so the normalised feature has unit scale, as in brax."""
+    rng = np.random.default_rng(34)
+    x = rng.normal(size=(500, 2)) * np.array([1e-4, 2.0]) + np.array([0.5, -1.0])
+    stats = update_stats(init_stats(2), jnp.asarray(x, jnp.float32))
+    np.testing.assert_allclose(np_(std(stats)), x.astype(np.float32).astype(np.float64).std(0), rtol=1e-2)
+    np.testing.assert_allclose(np_(normalize(stats, jnp.asarray(x, jnp.float32))).std(0), 1.0, rtol=2e-2)

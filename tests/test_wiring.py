@@ -197,10 +197,11 @@ def test_the_protagonists_time_limit_bootstrap_sees_the_final_state_perturbed():
 def test_an_iteration_bootstraps_the_protagonist_from_the_perturbed_final_state(monkeypatch):
     """The compiled iteration hands the protagonist's update seen_final's view of the final states
     and the adversary's update the true ones (read out of the program by a debug callback)."""
-    finals = {}
+    finals, keys = {}, {}
     real = trainer.Trainer._update
 
     def spy(self, player, net, obs_key, raw_key, logp_key, final_key, traj, *rest):
+        keys[obs_key] = (raw_key, logp_key, final_key)
         record = lambda seen, true: finals.__setitem__(obs_key, (final_key, np.asarray(seen), np.asarray(true)))  # noqa: E731
         jax.debug.callback(record, traj[final_key], traj["final_obs"])
         return real(self, player, net, obs_key, raw_key, logp_key, final_key, traj, *rest)
@@ -217,6 +218,8 @@ def test_an_iteration_bootstraps_the_protagonist_from_the_perturbed_final_state(
     jax.block_until_ready(state)
     (key_p, seen_p, true_p), (key_a, seen_a, true_a) = finals["obs_p"], finals["obs_a"]
     assert (key_p, key_a) == ("final_obs_p", "final_obs")
+    # each player's PPO ratio uses the log-probs and raw actions of its own policy
+    assert keys == {"obs_p": ("raw_p", "log_prob_p", "final_obs_p"), "obs_a": ("raw_a", "log_prob_a", "final_obs")}
     assert np.abs(seen_p - true_p).max() > 1e-4 and np.all(np.abs(seen_p - true_p) <= 0.2 * np.abs(true_p) + 1e-5)
     np.testing.assert_array_equal(seen_a, true_a)
     trainer._trainer_for_shape.cache_clear()
