@@ -8,8 +8,9 @@ is long for CheetahRun), the clean evaluation and the iteration. jit compiles ea
 call, one after another. This compiles them one after another and side by side
 (`compiling.compile_together`), alternating the order `--repeats` times, in one process, with
 JAX's persistent compilation cache off. Each pass traces and lowers them afresh (timed apart: the
-tracing is the same either way). The ratio says whether `Trainer.precompile` (branch
-`precompile`, not merged) is worth having on this machine.
+tracing is the same either way). The ratio says whether compiling a run's programs together
+(a `Trainer.precompile`, written once and not merged: benchmarks/README.md) is worth having on
+this machine.
 """
 
 from __future__ import annotations
