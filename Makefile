@@ -12,7 +12,7 @@ help:
 	@echo "make lock        rewrite constraints.txt from what $(VENV) holds (after changing pyproject.toml)"
 	@echo "make test        run the test suite (CPU, tiny configurations)"
 	@echo "make smoke       sweep + report on suites/smoke.toml (CPU, a few minutes)"
-	@echo "make quick       sweep + report on suites/quick.toml (one GPU, 15-30 min)"
+	@echo "make quick       sweep + report on suites/quick.toml (one GPU: ~21 min on an H200)"
 	@echo "make paper       sweep + report on suites/paper.toml (the paper's full protocol)"
 	@echo "make stability   sweep + report on suites/stability.toml (10 seeds of ppo, nhybrid, asa; one GPU)"
 	@echo "make stability-tanh  the same with the squashed-policy entropy estimator (its own results folder)"
