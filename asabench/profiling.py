@@ -60,12 +60,20 @@ def summarize_trace(trace: dict[str, Any] | list, top: int = 15) -> dict[str, An
     return {"busy_us": _union_us(intervals), "span_us": span, "kernels": len(spans), "top": ranked[:top]}
 
 
-def summary_markdown(s: dict[str, Any], wall_s: float, iterations: int, title: str) -> str:
+def summary_markdown(s: dict[str, Any], wall_s: float, iterations: int, title: str,
+                     provenance: str | None = None) -> str:
     busy = s["busy_us"] / 1e6
+    per_iteration = busy / max(iterations, 1)
     lines = [f"# Profile: {title}", "",
+             *([f"- {provenance}"] if provenance else []),
              f"- wall time per iteration (untraced): {wall_s:.3f}s over {iterations} iteration(s)",
-             f"- traced device span: {s['span_us'] / 1e6:.3f}s; GPU busy (union of kernels): {busy:.3f}s "
-             f"({busy / max(s['span_us'] / 1e6, 1e-12):.0%} of the span); {s['kernels']:,} kernel launches",
+             # Tracing stretches the span, so busy/span understates how busy an untraced iteration is.
+             f"- GPU busy (union of kernels) per iteration: {per_iteration:.3f}s, "
+             f"{per_iteration / max(wall_s, 1e-12):.0%} of the untraced iteration; "
+             f"{s['kernels'] / max(iterations, 1):,.0f} kernel launches per iteration, "
+             f"{1e6 * per_iteration / max(s['kernels'] / max(iterations, 1), 1):.1f} us of GPU time each",
+             f"- traced device span: {s['span_us'] / 1e6:.3f}s for {iterations} iteration(s), "
+             f"busy {busy / max(s['span_us'] / 1e6, 1e-12):.0%} of it (tracing stretches it)",
              "", "| kernel group | device s | launches | share of busy |", "|---|---|---|---|"]
     for name, us, n in s["top"]:
         lines.append(f"| `{name[:90]}` | {us / 1e6:.3f} | {n:,} | {us / max(s['busy_us'], 1e-12):.0%} |")
@@ -100,9 +108,12 @@ def profile_iterate(task: str, method: str, out: Path, iterations: int = 1, seed
     with gzip.open(traces[-1], "rt") as f:
         s = summarize_trace(json.load(f))
     md = out / "summary.md"
+    from asabench import provenance
+
     md.write_text(summary_markdown(s, wall, iterations,
                                    f"{task} {method}, {seeds} seed(s), {jax.devices()[0].device_kind}, "
-                                   f"config {cfg.hash()}"))
+                                   f"config {cfg.hash()}",
+                                   f"code {provenance.code_version()}, jax {jax.__version__}, paper scale"))
     return md
 
 

@@ -44,6 +44,14 @@ def test_summarize_trace_unions_overlapping_kernels_on_device_only():
     assert s["span_us"] == pytest.approx(140)
     assert s["top"][0] == ("gemm", 50.0, 1)
     assert s["top"][1] == ("fusion", 20.0, 2)
+    # Read against the untraced iteration, not the traced span that tracing stretches: 65 us busy
+    # in an iteration of 100 us is 65%, though it is 46% of the 140 us span.
+    from asabench.profiling import summary_markdown
+
+    md = summary_markdown(s, wall_s=100e-6, iterations=1, title="t", provenance="code abc")
+    assert "- code abc" in md
+    assert "per iteration: 0.000s, 65% of the untraced iteration; 3 kernel launches per iteration, 21.7 us" in md, md
+    assert "busy 46% of it" in md, md
 
 
 def test_max_return_is_the_episode_length_of_the_task():
