@@ -38,6 +38,7 @@ import datetime as _dt
 import json
 import math
 import os
+import platform
 import re
 import shlex
 import subprocess
@@ -128,7 +129,19 @@ def _device() -> tuple[str, str]:
 
     d = jax.devices()[0]
     kind = str(getattr(d, "device_kind", d.platform))
-    return kind, f"{len(jax.devices())} x {kind} ({d.platform})"
+    where = f"{d.platform}; {_cpu_model()}, {os.cpu_count()} cores" if d.platform == "cpu" else d.platform
+    return kind, f"{len(jax.devices())} x {kind} ({where})"
+
+
+def _cpu_model() -> str:
+    """The host CPU's name, which a CPU timing is only comparable within."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
 
 
 def _slug(text: str) -> str:
