@@ -528,7 +528,11 @@ def _final_gone(reg, run: dict) -> bool:
         return False
     from asabench import checkpoint, config as config_mod
 
-    return checkpoint.final_is_missing(reg.run_dir(run["run_id"]), config_mod.from_dict(run["config"]).num_iterations)
+    try:
+        final = config_mod.from_dict(run["config"]).num_iterations
+    except config_mod.ConfigError:  # a config this version cannot read: a listing must not fail on it
+        return False
+    return checkpoint.final_is_missing(reg.run_dir(run["run_id"]), final)
 
 
 def _utc(unix_s: float) -> str:

@@ -276,6 +276,22 @@ def test_ls_and_show_name_an_attackers_attack(tmp_path):
     assert "the learned 'hybrid' attack (asa architecture) against pendulumswingup-ppo-cccc-s0" in result.output
 
 
+def test_ls_lists_a_run_whose_stored_config_this_version_cannot_read(tmp_path):
+    # A registry written by another version (a key since removed) still lists; whether its final
+    # checkpoint is there cannot be told from such a config, so the status is shown as stored.
+    from asabench.registry import Registry
+
+    reg = Registry(tmp_path)
+    reg.claim_run("pendulumswingup-ppo-aaaa-s0", kind="train", task="PendulumSwingup", method="ppo", eta=0.0,
+                  kappa=0.0, seed=0, config={"env": "PendulumSwingup", "a_key_since_removed": 1}, code_version=None,
+                  packages=None, device=None, num_timesteps=100)
+    reg.complete_run("pendulumswingup-ppo-aaaa-s0", 100)
+    result = runner.invoke(app, ["ls", "--results", str(tmp_path)], env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    row = next(line for line in result.output.splitlines() if line.startswith("pendulumswingup-ppo-aaaa-s0"))
+    assert " completed " in row and "completed*" not in row, row
+
+
 def test_eval_names_the_other_attackers_when_several_match(tmp_path):
     # Two hybrid attackers of one victim and budget, trained under different attack settings:
     # the newest is taken, and the line says which and what else could be.
