@@ -6,7 +6,7 @@
 #
 # The file starts with the date, the machine (CPU model and cores, GPUs if any), the commit
 # (with -dirty if the tree has changes) and the command, then holds the command's stdout; its
-# stderr goes to benchmarks/results/logs/<date>-<machine>-<name>.log. Exits with the command's code.
+# stderr goes to benchmarks/results/logs/<date>-<machine>-<name>.log (kept if not empty). Exits with the command's code.
 set -uo pipefail
 [ $# -ge 3 ] && [ "$2" = "--" ] || { echo "usage: tools/record.sh NAME -- COMMAND..." >&2; exit 2; }
 name="$1"; shift 2
@@ -32,5 +32,6 @@ start=$(date +%s)
 "$@" >> "$out" 2> "$log"
 rc=$?
 printf '\n- wall: %ss, exit code %s\n' "$(( $(date +%s) - start ))" "$rc" >> "$out"
+[ -s "$log" ] || rm -f "$log"  # nothing on stderr: no log to keep
 echo "$out ($(( $(date +%s) - start ))s, rc $rc)"
 exit $rc
