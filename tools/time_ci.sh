@@ -10,7 +10,8 @@ trap 'rm -rf "$work"' EXIT
 if [ "${1:-}" = "--cold" ]; then export ASABENCH_JAX_CACHE="$work/jax-cache"; fi
 git clone -q "$repo" "$work/clone" || exit 2
 cd "$work/clone"
-echo "clone of $(git rev-parse --short HEAD); compilation cache: ${ASABENCH_JAX_CACHE:-$HOME/.cache/asabench/jax-ci (CI's, as left by earlier runs)}"
+cache="${ASABENCH_JAX_CACHE:-$HOME/.cache/asabench/jax-ci}"
+echo "clone of $(git rev-parse --short HEAD); compilation cache: $cache ($( [ -d "$cache" ] && echo "as earlier runs left it" || echo "empty: a cold run" ))"
 start=$(date +%s)
 .ci/run > "$work/ci.log" 2>&1
 rc=$?
@@ -20,8 +21,10 @@ echo "| stage | minutes |"
 echo "|---|---|"
 # Stage starts are the first line each make target prints; the tests' own time is pytest's.
 tests_s=$(grep -Eo "in [0-9.]+s \([0-9:]+\)" "$work/ci.log" | tail -1 | grep -Eo "[0-9.]+s" | head -1 | tr -d s)
-echo "| tests (pytest's own time) | $(awk -v s="${tests_s:-0}" 'BEGIN{printf "%.1f", s/60}') |"
-echo "| all of .ci/run (install, tests, smoke sweep and report, report check) | $(awk -v s=$((end - start)) 'BEGIN{printf "%.1f", s/60}') |"
+tests_min=$(awk -v s="${tests_s:-0}" 'BEGIN { printf "%.1f", s / 60 }')
+all_min=$(awk -v s="$((end - start))" 'BEGIN { printf "%.1f", s / 60 }')
+echo "| tests (the time pytest reports) | $tests_min |"
+echo "| all of .ci/run (install, tests, smoke sweep and report, report check) | $all_min |"
 echo
 grep -E "(passed|failed).* in [0-9.]+s" "$work/ci.log" | tail -1
 echo ".ci/run exit code: $rc"
