@@ -217,14 +217,13 @@ def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, 
     todo = [r for r in runs if r.claim != "completed"]
     for r in runs:
         if r.claim == "completed":
-            last = checkpoint.latest(registry.run_dir(r.run_id))
-            if last is None:
+            run_dir = registry.run_dir(r.run_id)
+            gone = ""
+            if checkpoint.latest(run_dir) is None:
                 gone = "; its checkpoints are not here, so it cannot be evaluated or attacked"
-            elif int(last.name) < cfg.num_iterations:
+            elif checkpoint.final_is_missing(run_dir, cfg.num_iterations):
                 gone = (f"; its final checkpoint (iteration {cfg.num_iterations}) is not here, so it cannot be "
                         "evaluated or attacked until it is retrained (--force)")
-            else:
-                gone = ""
             log(f"{r.run_id}: already completed, reusing (pass --force to retrain){gone}")
     if not todo:
         return [r.run_id for r in runs]

@@ -19,7 +19,7 @@ end=$(date +%s)
 echo
 echo "| stage | minutes |"
 echo "|---|---|"
-# Stage starts are the first line each make target prints; the tests' own time is pytest's.
+# The tests' time is the one pytest reports; the whole is this script's wall time around .ci/run.
 tests_s=$(grep -Eo "in [0-9.]+s \([0-9:]+\)" "$work/ci.log" | tail -1 | grep -Eo "[0-9.]+s" | head -1 | tr -d s)
 tests_min=$(awk -v s="${tests_s:-0}" 'BEGIN { printf "%.1f", s / 60 }')
 all_min=$(awk -v s="$((end - start))" 'BEGIN { printf "%.1f", s / 60 }')
