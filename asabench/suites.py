@@ -308,13 +308,15 @@ def expected_attackers(suite: Suite, prot: Protagonists) -> dict[tuple, str]:
     return out
 
 
-def eval_cells(suite: Suite, prot: Protagonists, registry) -> tuple[list[EvalCell], int]:
+def eval_cells(suite: Suite, prot: Protagonists, registry,
+               attackers: dict[tuple, str] | None = None) -> tuple[list[EvalCell], int]:
     """Every evaluation cell whose inputs exist, and how many more cells still wait for their
-    protagonist or attacker to be trained (so a dry run before training counts the whole plan)."""
+    protagonist or attacker to be trained (so a dry run before training counts the whole plan).
+    `attackers`: expected_attackers(suite, prot), when the caller has it already."""
     cells, pending = [], set()  # pending: cells a missing protagonist or attacker still blocks
     n = suite.episodes
     ready = False
-    attackers = expected_attackers(suite, prot)
+    attackers = expected_attackers(suite, prot) if attackers is None else attackers
 
     def add(*new):
         (cells.extend if ready else pending.update)(new)
@@ -378,7 +380,7 @@ def runs_still_needed(suite: Suite, registry) -> set[str]:
     for ids, kind, eta, kappa in attacker_jobs(suite, prot):
         if not _attackers_done(registry, ids, kind, eta, kappa, attackers):
             need.update(ids)
-    cells, _ = eval_cells(suite, prot, registry)
+    cells, _ = eval_cells(suite, prot, registry, attackers)
     for c in cells:
         if not registry.has_evaluation(c.spec()):
             need.update(r for r in (c.run_id, c.attacker) if r)
@@ -460,7 +462,7 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
                 diverged.append(f"attack {kind} eta={eta:g} kappa={kappa:g}")
 
     # Stage 3: evaluations.
-    cells, waiting = eval_cells(suite, prot, registry)
+    cells, waiting = eval_cells(suite, prot, registry, attackers)
     missing = [c for c in cells if not registry.has_evaluation(c.spec())]
     log(f"eval: {len(cells) - len(missing)}/{len(cells)} cells done, {waiting} more waiting for protagonists or attackers")
     summary["eval"] = {"cells": len(cells), "todo": len(missing), "waiting": waiting}
@@ -480,7 +482,7 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
 
             evaluate_dmc_cells(registry, dmc, log=log)
     if not dry_run:
-        log(f"[bold]summary[/bold]: {describe_progress(progress_of(suite, registry, prot))}"
+        log(f"[bold]summary[/bold]: {describe_progress(progress_of(suite, registry, prot, jobs, attackers))}"
             + (f"; {busy} cell(s) skipped while another process held them, rerun once it is done" if busy else "")
             + (f"; a seed diverged in {len(diverged)} cell(s) ({', '.join(diverged)}): `asabench ls` names it"
                if diverged else "")
@@ -488,13 +490,14 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
     return summary
 
 
-def progress_of(suite: Suite, registry, prot: Protagonists | None = None) -> dict:
+def progress_of(suite: Suite, registry, prot: Protagonists | None = None, jobs=None, attackers=None) -> dict:
     """How much of the suite the registry holds: (done, total) of its protagonist groups, attacker
-    groups and evaluation cells, and the cells still waiting for a run or an attacker."""
+    groups and evaluation cells, and the cells still waiting for a run or an attacker. `prot`,
+    `jobs` and `attackers` are computed here unless the caller (the sweep) has them already."""
     prot = prot or protagonists(suite)
-    jobs = attacker_jobs(suite, prot)
-    attackers = expected_attackers(suite, prot)
-    cells, waiting = eval_cells(suite, prot, registry)
+    jobs = attacker_jobs(suite, prot) if jobs is None else jobs
+    attackers = expected_attackers(suite, prot) if attackers is None else attackers
+    cells, waiting = eval_cells(suite, prot, registry, attackers)
     return {"train": (sum(_all_completed(registry, runner.run_ids(c[4], suite.seeds)) for c in prot.cells),
                       len(prot.cells)),
             "attackers": (sum(_attackers_done(registry, *j, attackers) for j in jobs), len(jobs)),

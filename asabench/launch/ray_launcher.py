@@ -271,7 +271,7 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
     jobs = attacker_jobs(suite, prot)
     attackers = expected_attackers(suite, prot)
     attack_todo = [j for j in jobs if not _attackers_done(registry, *j, attackers)]
-    cells, waiting = eval_cells(suite, prot, registry)
+    cells, waiting = eval_cells(suite, prot, registry, attackers)
     eval_todo = [c for c in cells if not registry.has_evaluation(c.spec())]
     summary = {"train": {"cells": len(prot.cells), "todo": len(train_todo)},
                "attack": {"groups": len(jobs), "todo": len(attack_todo)},
@@ -314,7 +314,7 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
             stats["attack"]["skipped"] = skipped
 
         if only in (None, "eval"):
-            cells, waiting = eval_cells(suite, prot, registry)
+            cells, waiting = eval_cells(suite, prot, registry, attackers)
             missing = [c for c in cells if not registry.has_evaluation(c.spec())]
             task_of = {rid: t for t, _, _, _, cfg in prot.cells for rid in runner.run_ids(cfg, suite.seeds)}
             refs = [(label, _remote["evaluate_batch"].options(**opts).remote(root, part, label))
@@ -327,7 +327,7 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
 
     prot_done = sum(_all_completed(registry, runner.run_ids(c[4], suite.seeds)) for c in prot.cells)
     att_done = sum(_attackers_done(registry, *j, attackers) for j in jobs)
-    cells, waiting = eval_cells(suite, prot, registry)
+    cells, waiting = eval_cells(suite, prot, registry, attackers)
     ev_done = sum(registry.has_evaluation(c.spec()) for c in cells)
     for stage, st in stats.items():
         summary[stage].update(tasks=st["tasks"], done=st["done"], failed=st["failed"],
