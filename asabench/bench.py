@@ -249,13 +249,25 @@ def _add_ratios(df) -> None:
                                          f"-> saves {float(cold.iloc[0]) - df.at[i, 'compile_s']:.1f}s")
 
 
-def _write(df, header: str, md_path: Path, csv_path: Path) -> None:
+# Columns that only the CSV carries: each row names the device and code that measured it, so a
+# CSV read without its .md (or merged from several runs) still says where its numbers came from.
+SOURCE_COLUMNS = ["device", "commit"]
+
+
+def _write(df, header: str, md_path: Path, csv_path: Path, source: dict[str, str] | None = None) -> None:
+    """source: {'device': ..., 'commit': ...} stamped on every row of the CSV (None: the rows carry their own)."""
     md_path.parent.mkdir(parents=True, exist_ok=True)
     body = (header + "\n## Results\n\n" + markdown_table(df) + "\n\n## Targets\n\n" + _targets_md(df) + "\n")
     tmp = md_path.with_suffix(".md.tmp")
     tmp.write_text(body)
     tmp.replace(md_path)
-    df.to_csv(csv_path, index=False)
+    out = df.copy()
+    for col in SOURCE_COLUMNS:
+        if source is not None:
+            out[col] = source[col]
+        elif col not in out.columns:
+            out[col] = ""
+    out.to_csv(csv_path, index=False)
 
 
 def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir: Path,
@@ -363,6 +375,7 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
     out_dir = Path(out_dir)
     md_path, csv_path = out_dir / f"{name}.md", out_dir / f"{name}.csv"
     cmd = command_line or " ".join(shlex.quote(a) for a in sys.argv)
+    source = {"device": device_desc, "commit": _git_commit()}
 
     cfg_lines = []
     for task in tasks:
@@ -383,7 +396,7 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
         "",
         f"- device: {device_desc}",
         "- versions: " + ", ".join(f"{k} {v}" for k, v in versions.items()),
-        f"- commit: {_git_commit()}",
+        f"- commit: {source['commit']}",
         f"- command: `{cmd}`",
         f"- scale: {scale}; methods: {', '.join(methods)} (eta=kappa={BUDGET} where the method perturbs); "
         f"parts: {', '.join(wanted)}; seeds_list: {seeds_list} for {', '.join(seeds_methods)}",
@@ -432,7 +445,7 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
                 say(f"{task} {row}: FAILED {base['error']}")
                 log(traceback.format_exc())
         rows.append(base)
-        _write(snapshot(), header, md_path, csv_path)
+        _write(snapshot(), header, md_path, csv_path, source)
 
     # Jobs in priority order: with order='priority' every task's floor, ppo, brax and asa rows
     # come before any task's remaining rows, so a run cut short by its deadline still has the
@@ -531,7 +544,7 @@ def _run_bench(tasks, methods, scale, out_dir, seeds_list, wanted, log, seeds_me
         programs.clear()
 
     df = snapshot()
-    _write(df, header, md_path, csv_path)
+    _write(df, header, md_path, csv_path, source)
     df.attrs["md_path"], df.attrs["csv_path"] = str(md_path), str(csv_path)
     log(markdown_table(df))
     log(f"wrote {md_path} and {csv_path}")
@@ -552,28 +565,38 @@ def merge_results(csv_paths: Sequence[str | Path], out_md: str | Path):
     """
     import pandas as pd
 
-    devices = {}
-    for path in csv_paths:
+    devices, commits, frames = {}, {}, []
+    for i, path in enumerate(csv_paths):
+        f = pd.read_csv(path)
         md = Path(path).with_suffix(".md")
         lines = md.read_text().splitlines() if md.is_file() else []
-        devices[str(path)] = next((ln[len("- device:"):].strip() for ln in lines if ln.startswith("- device:")), None)
+
+        def header(key: str, col: str) -> str | None:
+            # The CSV's own column first (files since it existed); older files only have the .md's line.
+            stamped = {str(v) for v in f[col].dropna()} - {""} if col in f.columns else set()
+            if len(stamped) == 1:
+                return stamped.pop()
+            return next((ln[len(key):].strip() for ln in lines if ln.startswith(key)), None)
+
+        devices[str(path)], commits[str(path)] = header("- device:", "device"), header("- commit:", "commit")
+        for col, value in (("device", devices[str(path)]), ("commit", commits[str(path)])):
+            # a merged file's rows keep their own commits; rows without one get the file's
+            own = f[col].fillna("").astype(str) if col in f.columns else pd.Series([""] * len(f), dtype=str)
+            f[col] = own.where(own != "", value or "")
+        f["_file"], f["_i"] = i, range(len(f))
+        frames.append(f)
     unknown = [Path(p).name for p, d in devices.items() if not d]
     if unknown and len(csv_paths) > 1:  # the merged ratios would rest on a device nobody recorded
-        raise ValueError(f"cannot tell which device produced {', '.join(unknown)}: no '- device:' line in the "
-                         ".md beside it; merge only results files the harness wrote")
+        raise ValueError(f"cannot tell which device produced {', '.join(unknown)}: no device column in it and "
+                         "no '- device:' line in the .md beside it; merge only results files the harness wrote")
     if len(set(devices.values())) > 1:  # a ratio across cards compares two machines, which the harness never does
         raise ValueError("cannot merge runs from different devices: "
                          + "; ".join(f"{Path(p).name}: {d}" for p, d in devices.items()))
-    frames = []
-    for i, path in enumerate(csv_paths):
-        f = pd.read_csv(path)
-        f["_file"], f["_i"] = i, range(len(f))
-        frames.append(f)
     df = pd.concat(frames, ignore_index=True)
     for col in COLUMNS:  # files written before a column existed (round_sps came with `interleaved`)
         if col not in df.columns:
             df[col] = np.nan
-    for col in ("notes", "error", "cache", "method"):
+    for col in ("notes", "error", "cache", "method", *SOURCE_COLUMNS):
         df[col] = df[col].fillna("").astype(str)
     df["_ok"] = df["error"] == ""
     df = df.sort_values(["_ok", "_file", "_i"]).drop_duplicates(["task", "row"], keep="last")

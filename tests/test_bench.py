@@ -73,4 +73,9 @@ def test_bench_cpu_rows_ratios_and_files(tmp_path):
     assert "## Targets" in text
     back = pd.read_csv(csv)
     assert list(back["row"]) == list(df["row"])
+    # Every CSV row names its device and commit, the same as the .md's header says.
+    device = next(ln[len("- device: "):] for ln in text.splitlines() if ln.startswith("- device: "))
+    commit = next(ln[len("- commit: "):] for ln in text.splitlines() if ln.startswith("- commit: "))
+    assert set(back["device"]) == {device} and "cpu" in device.lower()
+    assert set(back["commit"].astype(str)) == {commit} and commit
     assert any("ours asa: start" in ln for ln in lines)

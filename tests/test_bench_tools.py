@@ -290,11 +290,23 @@ def test_bench_merge_recomputes_ratios_and_refuses_to_mix_cards(tmp_path):
         for ext in (".csv", ".md"):
             shutil.copy(f.with_suffix(ext), tmp_path / (f.name + ext))
     a, b = tmp_path / (ours.name + ".csv"), tmp_path / (brax.name + ".csv")
+    bmd = b.with_suffix(".md")  # both ran at one commit; tell them apart to see whose each row is
+    bmd.write_text(bmd.read_text().replace("- commit: c027411", "- commit: 1234567"))
     df = merge_results([a, b], tmp_path / "merged.md")
     row = df[(df.task == "CheetahRun") & (df.row == "ours ppo")].iloc[0]
     brax_rate = float(df[(df.task == "CheetahRun") & (df.row == "brax ppo")].iloc[0].env_steps_per_s)
     assert float(row.vs_brax) == pytest.approx(float(row.env_steps_per_s) / brax_rate, rel=1e-6)
     assert "separate commands" in (tmp_path / "merged.md").read_text()
+    # These older CSVs have no device/commit columns: the merged rows take them from each .md,
+    # so every merged row still says which commit measured it, and a re-merge keeps them.
+    merged = pd.read_csv(tmp_path / "merged.csv")
+    commit_of = {f: next(ln[len("- commit: "):] for ln in (tmp_path / (f + ".md")).read_text().splitlines()
+                         if ln.startswith("- commit: ")) for f in (ours.name, brax.name)}
+    assert merged.set_index("row").loc["brax ppo", "commit"] == commit_of[brax.name] == "1234567 (ASABENCH_COMMIT)"
+    assert merged.set_index("row").loc["ours ppo", "commit"] == commit_of[ours.name]
+    assert merged["device"].nunique() == 1 and merged["device"].iloc[0].startswith("1 x NVIDIA H200")
+    again = merge_results([tmp_path / "merged.csv"], tmp_path / "again.md")
+    assert list(again["commit"]) == list(merged["commit"])
 
     md = b.with_suffix(".md")
     md.write_text(md.read_text().replace("- device: 1 x NVIDIA H200 (gpu)", "- device: 1 x NVIDIA H100 80GB HBM3 (gpu)"))

@@ -3,7 +3,9 @@
 The GPU calls run the script on a machine that keeps nothing between cold starts, so what has to
 hold is the hand-over: call 1 trains until its deadline, pauses at a checkpoint and packs the
 registry; call 2, on a fresh results folder, unpacks the carried parts and finishes the run. A
-tiny CartpoleBalance suite keeps this to a couple of minutes.
+tiny CartpoleBalance suite keeps this to a couple of minutes. Both calls share the tests'
+compilation cache (the hand-over of the registry is what is tested, not of the cache), so a warm
+cache spares call 1 its compiles.
 """
 from __future__ import annotations
 
@@ -15,6 +17,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+import conftest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -75,7 +79,7 @@ def _call(repo: Path, results: Path, out: Path, train_minutes: float) -> str:
     env = dict(os.environ, PATH=f"{venv_bin}:{os.environ['PATH']}", OUT=str(out),
                QUICK_SUITE=str(repo / "suite.toml"), QUICK_RESULTS=str(results), QUICK_MINUTES="6",
                QUICK_TRAIN_MINUTES=str(train_minutes), QUICK_CARRY_MB="20", ASABENCH_COMMIT="test",
-               ASABENCH_JAX_CACHE=str(repo / "jax-cache"), JAX_PLATFORMS="cpu")
+               ASABENCH_JAX_CACHE=conftest._CACHE, JAX_PLATFORMS="cpu")
     r = subprocess.run(["bash", str(repo / "tools" / "gpu_quick.sh")], cwd=repo, env=env,
                        capture_output=True, text=True, timeout=900)
     log = r.stdout + r.stderr
