@@ -138,8 +138,11 @@ def test_grid_is_idempotent_and_scales_change_dynamics(registry, monkeypatch):
              evaluation.EvalCell(run_id, "none", mass_scale=2.0, episodes=3),
              evaluation.EvalCell(run_id, "random-hybrid", 0.1, 0.1, episodes=3)]
     # A Ctrl-C that something swallowed stops the grid before its next batch, and stores nothing.
-    interrupt._requested = signal.SIGINT
     try:
+        try:  # the handler records the request; its KeyboardInterrupt is dropped, as JAX's gc callback drops it
+            interrupt._handler(signal.SIGINT, None)
+        except KeyboardInterrupt:
+            pass
         with pytest.raises(KeyboardInterrupt):
             evaluation.evaluate_cells(registry, cells, log=lambda *_: None)
     finally:

@@ -52,7 +52,7 @@ def test_a_swallowed_interrupt_pauses_training_before_its_next_iteration(tmp_pat
 def test_the_command_wrapper_exits_130_and_forgets_the_request():
     @command
     def work():
-        interrupt._requested = signal.SIGINT  # as if the raise had been swallowed after it was recorded
+        _swallowed(signal.SIGINT)  # recorded, and its raise dropped
         raise KeyboardInterrupt
 
     with pytest.raises(typer.Exit) as e:
