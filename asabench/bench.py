@@ -261,13 +261,7 @@ def _write(df, header: str, md_path: Path, csv_path: Path, source: dict[str, str
     tmp = md_path.with_suffix(".md.tmp")
     tmp.write_text(body)
     tmp.replace(md_path)
-    out = df.copy()
-    for col in SOURCE_COLUMNS:
-        if source is not None:
-            out[col] = source[col]
-        elif col not in out.columns:
-            out[col] = ""
-    out.to_csv(csv_path, index=False)
+    (df.assign(**source) if source else df).to_csv(csv_path, index=False)
 
 
 def run_bench(tasks: Sequence[str], methods: Sequence[str], scale: str, out_dir: Path,
@@ -555,6 +549,16 @@ def _raise(e: BaseException):
     raise e
 
 
+def _source_of(frame, md_lines: list[str], col: str) -> str:
+    """What produced a results CSV's rows: its `col` column where that holds one value, else the
+    `- col:` line of the .md beside it (files from before the CSV had the column); '' if neither."""
+    values = set(frame[col].dropna().astype(str)) - {""} if col in frame.columns else set()
+    if len(values) == 1:
+        return values.pop()
+    key = f"- {col}:"
+    return next((ln[len(key):].strip() for ln in md_lines if ln.startswith(key)), "")
+
+
 def merge_results(csv_paths: Sequence[str | Path], out_md: str | Path):
     """Combine the CSVs of several runs (e.g. one per task or per method subset) into one table.
 
@@ -565,24 +569,15 @@ def merge_results(csv_paths: Sequence[str | Path], out_md: str | Path):
     """
     import pandas as pd
 
-    devices, commits, frames = {}, {}, []
+    devices, frames = {}, []
     for i, path in enumerate(csv_paths):
         f = pd.read_csv(path)
         md = Path(path).with_suffix(".md")
         lines = md.read_text().splitlines() if md.is_file() else []
-
-        def header(key: str, col: str) -> str | None:
-            # The CSV's own column first (files since it existed); older files only have the .md's line.
-            stamped = {str(v) for v in f[col].dropna()} - {""} if col in f.columns else set()
-            if len(stamped) == 1:
-                return stamped.pop()
-            return next((ln[len(key):].strip() for ln in lines if ln.startswith(key)), None)
-
-        devices[str(path)], commits[str(path)] = header("- device:", "device"), header("- commit:", "commit")
-        for col, value in (("device", devices[str(path)]), ("commit", commits[str(path)])):
-            # a merged file's rows keep their own commits; rows without one get the file's
-            own = f[col].fillna("").astype(str) if col in f.columns else pd.Series([""] * len(f), dtype=str)
-            f[col] = own.where(own != "", value or "")
+        for col in SOURCE_COLUMNS:  # a merged file's rows keep their own; rows without one get the file's
+            stamp = _source_of(f, lines, col)
+            f[col] = f[col].fillna("").astype(str).replace("", stamp) if col in f.columns else stamp
+        devices[str(path)] = _source_of(f, lines, "device")
         f["_file"], f["_i"] = i, range(len(f))
         frames.append(f)
     unknown = [Path(p).name for p, d in devices.items() if not d]

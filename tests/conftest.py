@@ -33,6 +33,17 @@ def tiny_config(**overrides):
     return config.resolve(values)
 
 
+def swallowed_interrupt(signum) -> None:
+    """A stop request whose KeyboardInterrupt was dropped, as JAX's _xla_gc_callback drops it: the
+    handler records it, and only the loops' `interrupt.check()` can still act on it."""
+    from asabench import interrupt
+
+    try:
+        interrupt._handler(signum, None)
+    except KeyboardInterrupt:
+        pass
+
+
 def params_differ(a, b) -> bool:
     """Whether two pytrees of parameters differ anywhere (a learning step changed something)."""
     import numpy as np

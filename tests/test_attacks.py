@@ -131,7 +131,7 @@ def test_a_grid_plans_each_cell_once_however_the_flags_name_it():
 
 def test_grid_is_idempotent_and_scales_change_dynamics(registry, monkeypatch):
     from asabench import runner
-    from conftest import tiny_config
+    from conftest import swallowed_interrupt, tiny_config
 
     (run_id,) = runner.train(tiny_config(env="CartpoleBalance", method="ppo"), [0], registry, progress=False, log=lambda *_: None)
     cells = [evaluation.EvalCell(run_id, "none", episodes=3),
@@ -139,10 +139,7 @@ def test_grid_is_idempotent_and_scales_change_dynamics(registry, monkeypatch):
              evaluation.EvalCell(run_id, "random-hybrid", 0.1, 0.1, episodes=3)]
     # A Ctrl-C that something swallowed stops the grid before its next batch, and stores nothing.
     try:
-        try:  # the handler records the request; its KeyboardInterrupt is dropped, as JAX's gc callback drops it
-            interrupt._handler(signal.SIGINT, None)
-        except KeyboardInterrupt:
-            pass
+        swallowed_interrupt(signal.SIGINT)
         with pytest.raises(KeyboardInterrupt):
             evaluation.evaluate_cells(registry, cells, log=lambda *_: None)
     finally:

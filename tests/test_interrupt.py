@@ -8,7 +8,7 @@ import typer
 from asabench import interrupt, runner
 from asabench.cli import command
 from asabench.registry import Registry
-from conftest import tiny_config
+from conftest import swallowed_interrupt, tiny_config
 
 
 @pytest.fixture(autouse=True)
@@ -19,28 +19,20 @@ def _no_request_left_behind():
     interrupt._deferring = 0
 
 
-def _swallowed(signum):
-    """The handler runs and its KeyboardInterrupt is dropped, as JAX's _xla_gc_callback drops it."""
-    try:
-        interrupt._handler(signum, None)
-    except KeyboardInterrupt:
-        pass
-
-
 def test_check_raises_once_per_request_and_clear_forgets_it():
     interrupt.check()  # nothing requested: no-op
-    _swallowed(signal.SIGTERM)
+    swallowed_interrupt(signal.SIGTERM)
     with pytest.raises(KeyboardInterrupt, match=f"signal {int(signal.SIGTERM)}"):
         interrupt.check()
     interrupt.check()  # acted on: a later loop in the same process runs
-    _swallowed(signal.SIGINT)
+    swallowed_interrupt(signal.SIGINT)
     interrupt.clear()
     interrupt.check()
 
 
 def test_a_swallowed_interrupt_pauses_training_before_its_next_iteration(tmp_path):
     reg = Registry(tmp_path)
-    _swallowed(signal.SIGINT)
+    swallowed_interrupt(signal.SIGINT)
     with pytest.raises(KeyboardInterrupt):
         runner.train(tiny_config(method="ppo"), [0], reg, progress=False, log=lambda *_: None)
     (run,) = reg.find_runs()
@@ -52,7 +44,7 @@ def test_a_swallowed_interrupt_pauses_training_before_its_next_iteration(tmp_pat
 def test_the_command_wrapper_exits_130_and_forgets_the_request():
     @command
     def work():
-        _swallowed(signal.SIGINT)  # recorded, and its raise dropped
+        swallowed_interrupt(signal.SIGINT)  # recorded, and its raise dropped
         raise KeyboardInterrupt
 
     with pytest.raises(typer.Exit) as e:
@@ -68,7 +60,7 @@ def test_the_dropped_interrupt_prints_no_traceback_but_other_dropped_errors_stil
     monkeypatch.setattr(interrupt, "_previous_hook", shown.append)
     dropped = SimpleNamespace(exc_value=KeyboardInterrupt("signal 2"))
     other = SimpleNamespace(exc_value=ValueError("a real bug"))
-    _swallowed(signal.SIGINT)
+    swallowed_interrupt(signal.SIGINT)
     interrupt._unraisable(dropped)
     interrupt._unraisable(other)
     assert shown == [other]
