@@ -574,10 +574,10 @@ def merge_results(csv_paths: Sequence[str | Path], out_md: str | Path):
         f = pd.read_csv(path)
         md = Path(path).with_suffix(".md")
         lines = md.read_text().splitlines() if md.is_file() else []
-        for col in SOURCE_COLUMNS:  # a merged file's rows keep their own; rows without one get the file's
-            stamp = _source_of(f, lines, col)
+        stamps = {col: _source_of(f, lines, col) for col in SOURCE_COLUMNS}
+        for col, stamp in stamps.items():  # a merged file's rows keep their own; rows without one get the file's
             f[col] = f[col].fillna("").astype(str).replace("", stamp) if col in f.columns else stamp
-        devices[str(path)] = _source_of(f, lines, "device")
+        devices[str(path)] = stamps["device"]
         f["_file"], f["_i"] = i, range(len(f))
         frames.append(f)
     unknown = [Path(p).name for p, d in devices.items() if not d]
