@@ -99,6 +99,11 @@ class TrainConfig:
     """jax_default_matmul_precision. 'highest' is full float32: TF32 breaks Playground training."""
     frozen_protagonist: str = ""
     """Run id of a frozen victim: set by `asabench attack`, where only the adversary learns."""
+    victim_action: str = "sample"
+    """How an attacker's frozen victim acts while the attacker trains: 'sample' draws from its
+    policy, as in its own training (every stored attacker); 'mean' takes its mean action, as every
+    evaluation has it act. Attackers only (`asabench attack --set victim_action=mean`, or a suite's
+    [attack.train])."""
 
     # -- derived quantities (not stored, recomputed) --
     @property
@@ -310,6 +315,7 @@ def from_dict(d: Mapping[str, Any]) -> TrainConfig:
 MAX_INT = 10**15
 MATMUL_PRECISIONS = ("highest", "high", "default", "float32", "tensorfloat32", "bfloat16")
 ENTROPY_ESTIMATORS = ("gaussian", "tanh")
+VICTIM_ACTIONS = ("sample", "mean")
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -361,6 +367,11 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"matmul_precision '{cfg.matmul_precision}' is not one of {', '.join(MATMUL_PRECISIONS)}")
     if cfg.entropy_estimator not in ENTROPY_ESTIMATORS:
         raise ConfigError(f"entropy_estimator '{cfg.entropy_estimator}' is not one of {', '.join(ENTROPY_ESTIMATORS)}")
+    if cfg.victim_action not in VICTIM_ACTIONS:
+        raise ConfigError(f"victim_action '{cfg.victim_action}' is not one of {', '.join(VICTIM_ACTIONS)}")
+    if cfg.victim_action != "sample" and not cfg.frozen_protagonist:
+        raise ConfigError("victim_action applies only to attackers (asabench attack), whose victim is frozen; "
+                          "a protagonist in training always samples")
     for name in ("policy_hidden_layer_sizes", "value_hidden_layer_sizes", "adversary_hidden_layer_sizes"):
         if not getattr(cfg, name) or min(getattr(cfg, name)) <= 0:
             raise ConfigError(f"config key '{name}' must be a non-empty list of positive sizes")

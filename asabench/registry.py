@@ -257,7 +257,7 @@ def _sha256(text: str) -> str:
 
 # Keys added after runs were stored, left out of the hash at the value those runs used, so that
 # their ids (and the registries that hold them) stay valid.
-HASH_OMITTED_AT = {"entropy_estimator": "gaussian"}
+HASH_OMITTED_AT = {"entropy_estimator": "gaussian", "victim_action": "sample"}
 
 
 def identifying(config: dict) -> dict:

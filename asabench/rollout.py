@@ -29,6 +29,8 @@ class Game:
     eta: float
     kappa: float
     normalize_observations: bool = True
+    protagonist_mean: bool = False
+    """A frozen victim that acts with its mean action (config victim_action='mean')."""
 
     def perturbation(self, adv, obs, key, deterministic=False):
         """-> (a_bar_s, a_bar_a, raw, log_prob) for a batch of true observations."""
@@ -42,11 +44,17 @@ class Game:
         return normalize(prot.stats, obs_p, self.normalize_observations)
 
     def act(self, prot, adv, obs, key):
-        """One sampled joint action. -> (transition fields, perturbed action for the env)."""
+        """One joint action (the protagonist's sampled unless protagonist_mean). -> (transition fields,
+        perturbed action for the env)."""
         k_a, k_p = jax.random.split(key)
         a_s, a_a, raw_a, logp_a = self.perturbation(adv, obs, k_a)
         obs_p = perturb_observation(obs, a_s, self.kappa)
-        action, raw_p, logp_p = self.protagonist.sample(prot.params, self.protagonist_input(prot, obs_p), k_p)
+        if self.protagonist_mean:
+            # Only a frozen victim acts so, and it never learns: its raw action and log-prob are unused.
+            action = self.protagonist.mode(prot.params, self.protagonist_input(prot, obs_p))
+            raw_p, logp_p = jnp.zeros_like(action), jnp.zeros(action.shape[:-1], action.dtype)
+        else:
+            action, raw_p, logp_p = self.protagonist.sample(prot.params, self.protagonist_input(prot, obs_p), k_p)
         # How much of each budget the adversary spends (paper: a naive hybrid spends it unevenly).
         used = lambda a: jnp.mean(jnp.abs(jnp.clip(a, -1.0, 1.0)), axis=-1)  # noqa: E731
         fields = {"obs_p": obs_p, "raw_p": raw_p, "log_prob_p": logp_p,

@@ -63,7 +63,8 @@ class Trainer:
         self.protagonist = Protagonist(d_s, d_a, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
         self.adversary = Adversary(self.method.adversary, d_s, d_a, cfg.adversary_hidden_layer_sizes,
                                    cfg.value_hidden_layer_sizes)
-        self.game = Game(self.env, self.protagonist, self.adversary, cfg.eta, cfg.kappa, cfg.normalize_observations)
+        self.game = Game(self.env, self.protagonist, self.adversary, cfg.eta, cfg.kappa, cfg.normalize_observations,
+                         protagonist_mean=bool(cfg.frozen_protagonist) and cfg.victim_action == "mean")
         self.clean_game = Game(self.env, self.protagonist, Adversary("none", d_s, d_a), 0.0, 0.0,
                                cfg.normalize_observations)
         self.optimizer = ppo.make_optimizer(cfg.learning_rate, cfg.max_grad_norm)

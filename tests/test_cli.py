@@ -94,6 +94,8 @@ def test_version_names_the_package_and_the_code_version_results_record(monkeypat
     (["train", "--set", "clipping_epsilon=-1"], "clipping_epsilon must be in (0, 1]"),
     (["train", "--set", "matmul_precision=fast"], "not one of highest, high, default, float32"),
     (["train", "--set", "entropy_estimator=exact"], "entropy_estimator 'exact' is not one of gaussian, tanh"),
+    (["train", "--set", "victim_action=greedy"], "victim_action 'greedy' is not one of sample, mean"),
+    (["train", "--set", "victim_action=mean"], "victim_action applies only to attackers"),
     (["train", "--time-limit", "0"], "--time-limit must be a positive number of minutes (got 0)"),
     (["sweep", "suites/smoke.toml", "--time-limit", "-1"], "--time-limit must be a positive number of minutes (got -1)"),
     (["train", "--env", "CartpoleBalance", "--set", "impl=warp", "--no-progress"], "impl='warp' needs warp-lang installed and a GPU"),
@@ -716,6 +718,18 @@ def test_an_attackers_budget_comes_from_its_flags_not_set(tiny):
         with pytest.raises(AttackError, match=f"config key '{key}' of an attacker is its budget: set it with --{key}"):
             attacker_config(victim, "hybrid", 0.1, 0.1, None, {key: 0.5})
     assert attacker_config(victim, "hybrid", 0.1, 0.1, None, {"num_envs": 16}).eta == 0.1
+
+
+def test_an_attackers_victim_acts_with_its_mean_only_when_asked(tiny):
+    from asabench import trainer
+    from asabench.attacks.learned import attacker_config
+
+    victim = tiny(method="ppo")
+    assert not trainer.Trainer(victim).game.protagonist_mean
+    assert not trainer.Trainer(attacker_config(victim, "hybrid", 0.1, 0.1, None)).game.protagonist_mean
+    mean = attacker_config(victim, "hybrid", 0.1, 0.1, None, {"victim_action": "mean"})
+    assert mean.victim_action == "mean" and trainer.Trainer(mean).game.protagonist_mean
+    assert mean.hash() != attacker_config(victim, "hybrid", 0.1, 0.1, None).hash()  # another attacker's id
 
 
 def test_an_interrupt_says_how_each_command_carries_on(capsys):

@@ -783,6 +783,32 @@ def test_game_act_wiring():
                                rtol=1e-4, atol=1e-4)
 
 
+def test_a_mean_acting_victim_takes_tanh_of_its_policy_mean():
+    """victim_action='mean': the env gets clip(tanh(mu(normalised s_tilde)) + eta a_bar_a), with mu from
+    a numpy forward pass; the adversary's draw is the same as against a sampling victim."""
+    prot_net = Protagonist(OBS, ACT, HID, HID)
+    adv_net = Adversary("two_head", OBS, ACT, HID, HID)
+    rng = np.random.default_rng(23)
+    obs = jnp.asarray(rng.normal(size=(5, OBS)) * 2.0, jnp.float32)
+    prot = PlayerState(params=randomize_biases(prot_net.init(jax.random.PRNGKey(50)), 51),
+                       opt_state=None, stats=_stats_from(jnp.asarray(rng.normal(size=(30, OBS)) * 2 + 1, jnp.float32)))
+    adv = PlayerState(params=randomize_biases(adv_net.init(jax.random.PRNGKey(52)), 53),
+                      opt_state=None, stats=_stats_from(jnp.asarray(rng.normal(size=(30, OBS)), jnp.float32)))
+    kappa, eta, key = 0.3, 0.4, jax.random.PRNGKey(11)
+    sampling = Game(env=None, protagonist=prot_net, adversary=adv_net, eta=eta, kappa=kappa)
+    mean_acting = Game(env=None, protagonist=prot_net, adversary=adv_net, eta=eta, kappa=kappa, protagonist_mean=True)
+    f_s, act_s = sampling.act(prot, adv, obs, key)
+    f_m, act_m = mean_acting.act(prot, adv, obs, key)
+    np.testing.assert_array_equal(np_(f_m["raw_a"]), np_(f_s["raw_a"]))
+    np.testing.assert_array_equal(np_(f_m["obs_p"]), np_(f_s["obs_p"]))
+    p_mean, p_std = np_(prot.stats.mean), np.sqrt(np_(prot.stats.m2) / float(prot.stats.count))
+    logits_p = ref_mlp(prot.params["policy"]["params"], (np_(f_m["obs_p"]) - p_mean) / p_std, len(HID) + 1)
+    a_a = np.tanh(np_(f_m["raw_a"])[:, OBS:])
+    np.testing.assert_allclose(np_(act_m), np.clip(np.tanh(logits_p[:, :ACT]) + eta * a_a, -1, 1),
+                               rtol=1e-5, atol=1e-5)
+    assert not np.allclose(np_(act_m), np_(act_s), atol=1e-3)  # the sampling victim's action differs
+
+
 # ------------------------------------------------------------------------------- 8. normaliser
 def test_update_stats_matches_numpy_over_batches():
     rng = np.random.default_rng(21)

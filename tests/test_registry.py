@@ -588,13 +588,17 @@ def test_a_prefix_resolves_among_the_runs_of_one_kind(tmp_path):
     assert r.resolve_group("t-nr-aa", kind="attack") == ["t-nr-aaaa-s0"]
 
 
-def test_a_key_added_later_keeps_old_ids_at_the_value_old_runs_used():
+@pytest.mark.parametrize("key, old_value, new_value", [("entropy_estimator", "gaussian", "tanh"),
+                                                        ("victim_action", "sample", "mean")])
+def test_a_key_added_later_keeps_old_ids_at_the_value_old_runs_used(key, old_value, new_value):
     from asabench import config
 
     cfg = config.resolve({"env": "PendulumSwingup", "method": "asa", "eta": 0.05, "kappa": 0.05}).to_dict()
-    assert cfg["entropy_estimator"] == "gaussian"
-    old = {k: v for k, v in cfg.items() if k != "entropy_estimator"}  # a run stored before the key existed
+    if key == "victim_action":  # an attacker's key
+        cfg["frozen_protagonist"] = "victims:0123456789ab"
+    assert cfg[key] == old_value
+    old = {k: v for k, v in cfg.items() if k != key}  # a run stored before the key existed
     assert make_run_id("train", cfg, 0) == make_run_id("train", old, 0)
     assert config_hash(cfg) == config_hash(old)
-    tanh = {**cfg, "entropy_estimator": "tanh"}
-    assert make_run_id("train", tanh, 0) != make_run_id("train", cfg, 0) and config_hash(tanh) != config_hash(cfg)
+    changed = {**cfg, key: new_value}
+    assert make_run_id("train", changed, 0) != make_run_id("train", cfg, 0) and config_hash(changed) != config_hash(cfg)
