@@ -665,7 +665,7 @@ def config_cmd(env: Optional[str] = typer.Option(None, "--env", "--task", help="
     table.add_column("value")
     table.add_column("meaning")
     for k, v in cfg.to_dict().items():
-        table.add_row(k, str(v), docs.get(k, ""))
+        table.add_row(k, escape(str(v)), escape(docs.get(k, "")))  # docs quote TOML tables, e.g. [attack.train]
     console.print(table)
 
 

@@ -103,7 +103,7 @@ class TrainConfig:
     """How an attacker's frozen victim acts while the attacker trains: 'sample' draws from its
     policy, as in its own training (every stored attacker); 'mean' takes its mean action, as every
     evaluation has it act. Attackers only (`asabench attack --set victim_action=mean`, or a suite's
-    attack.train table)."""
+    [attack.train])."""
 
     # -- derived quantities (not stored, recomputed) --
     @property

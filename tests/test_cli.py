@@ -326,6 +326,7 @@ def test_config_file_values_are_kept_unless_an_option_names_them(tmp_path):
     cells = [[c.strip() for c in line.split("│")[1:3]] for line in result.output.splitlines() if "│" in line]
     rows = {k: v for k, v in cells if k in ("eta", "num_envs", "method")}
     assert rows == {"method": "nr", "eta": "0.1", "num_envs": "64"}, rows
+    assert "[attack.train]" in result.output  # a key's doc that quotes a TOML table is printed as written
     result = runner.invoke(app, ["config", "--config", str(cfg), "--method", "ppo"], env={"COLUMNS": "300"})
     assert result.exit_code == 2 and "'ppo' does not perturb actions" in " ".join(result.output.split())
     # train resolves the same way: the file's method (nr) meets an observation budget it cannot use
