@@ -805,6 +805,39 @@ def test_figures_6_and_8_draw_no_bar_outside_the_return_range(built, tmp_path, m
         assert (y - down >= -1e-9).all() and (y + up <= 1000.0 + 1e-9).all()
 
 
+def test_figures_6_and_8_of_a_report_cut_bars_at_the_tasks_own_return_range(tmp_path, monkeypatch):
+    # build_report once drew them without the runs, so a 500-step task's bars and captions said [0, 1000].
+    from matplotlib.axes import Axes
+
+    from asabench.report import build_report
+
+    reg = Registry(tmp_path)
+    cfg = {"env": PEND, "method": "ppo", "eta": 0.0, "kappa": 0.0, "seed": 0, "num_timesteps": 4000,
+           "episode_length": 500}
+    rid = make_run_id("train", cfg, 0)
+    reg.claim_run(rid, kind="train", task=PEND, method="ppo", eta=0.0, kappa=0.0, seed=0, config=cfg,
+                  code_version="test-abc", packages={}, device="cpu:test", num_timesteps=4000)
+    reg.complete_run(rid, 4000)
+    _eval(reg, rid, PEND, "ppo", 0, "none", value=(400.0, 300.0))
+    _eval(reg, rid, PEND, "ppo", 0, "random-action", eta=0.05, value=(420.0, 300.0))
+    _eval(reg, rid, PEND, "ppo", 0, "none", mass=2.0, value=(450.0, 300.0))
+    drawn, errorbar = [], Axes.errorbar
+
+    def record(self, x, y, yerr=None, **kw):
+        drawn.append((np.asarray(y, float), np.asarray(yerr, float)))
+        return errorbar(self, x, y, yerr=yerr, **kw)
+
+    monkeypatch.setattr(Axes, "errorbar", record)
+    build_report(tmp_path, tmp_path / "report")
+    index = (tmp_path / "report" / "index.md").read_text()
+    for fig in ("Figure 6", "Figure 8"):
+        caption = next(line for line in index.splitlines() if line.startswith(f"*{fig},"))
+        assert "[0, 500]" in caption, caption
+    assert drawn
+    for y, (down, up) in drawn:
+        assert (y + up <= 500.0 + 1e-9).all()
+
+
 def test_a_cell_short_of_its_trained_seeds_says_so_in_the_table_and_the_warnings(tmp_path):
     # A seed that failed or was never evaluated drops out of the median, which then flatters the
     # method: "n=2" alone would read as if two seeds had been trained.

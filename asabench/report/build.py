@@ -174,9 +174,9 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     ftasks = tasks or None
     fig_files = (figs.fig3_learning_curves(curves, out, ftasks, runs, stamp)
                  + figs.fig4_heatmaps(cells, out, ftasks, runs, stamp)
-                 + figs.fig5_transfer(cells, out, ftasks, stamp=stamp) + figs.fig6_vulnerability(cells, out, ftasks, stamp=stamp)
+                 + figs.fig5_transfer(cells, out, ftasks, runs, stamp) + figs.fig6_vulnerability(cells, out, ftasks, runs, stamp)
                  + figs.fig7_hybrid_curves(curves, out, ftasks, runs, stamp)
-                 + figs.fig8_model_change(cells, out, ftasks, table_budget=tbud, stamp=stamp))
+                 + figs.fig8_model_change(cells, out, ftasks, runs, table_budget=tbud, stamp=stamp))
     empty = [f for f in fig_files if f.empty]
     missing += [f"figure {f.figure}{f' ({f.task})' if f.task else ''}: no data in registry; "
                 f"{figs.NEEDS.get(f.figure, 'see its caption')}" for f in empty]
