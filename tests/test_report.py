@@ -261,7 +261,9 @@ def test_table_budget_override_and_figure_functions_on_raw_frames(built, tmp_pat
     assert "learned in 67% of them." in fig.caption
 
 
-def test_figure8_says_when_a_scale_changes_no_return(built, tmp_path):
+def test_figure8_says_when_a_scale_changes_no_return(built, tmp_path, monkeypatch):
+    from matplotlib.axes import Axes
+
     from asabench.report import figures
 
     root, _, _ = built
@@ -276,9 +278,20 @@ def test_figure8_says_when_a_scale_changes_no_return(built, tmp_path):
         same = nominal[nominal.run_id == flat.at[i, "run_id"]].iloc[0]
         for col in ("mean", "std", "returns"):
             flat.at[i, col] = same[col]
+    kept, errorbar = {}, Axes.errorbar
+
+    def record(self, x, y, yerr=None, **kw):
+        kept.setdefault(id(self), (self, []))[1].append(np.asarray(y, float) + np.asarray(yerr, float)[1])
+        return errorbar(self, x, y, yerr=yerr, **kw)
+
+    monkeypatch.setattr(Axes, "errorbar", record)
     (fig,) = figures.fig8_model_change(flat, tmp_path, tasks=[PEND], runs=runs)
     assert "Scaling the damping changed no method's return by 0.1%: the model may have" in fig.caption
     assert "mass" not in fig.caption.split("Scaling the")[1]
+    # the note spans the top of the damping panel, so the y range leaves room for it above every bar
+    for ax, tops in kept.values():
+        lo, hi = ax.get_ylim()
+        assert max(t.max() for t in tops) <= lo + 0.9 * (hi - lo)
 
 
 def test_the_index_says_what_the_suite_is_and_where_its_numbers_come_from(built):

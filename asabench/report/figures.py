@@ -22,7 +22,7 @@ from asabench.report.common import (as_cells, fmt_budget, label, max_return, ord
 from asabench.report.series import (CROSS_TYPE, PPO_ATTACKS, SAME_TYPE, cross_type_grid, curve_kind,
                                     SEED_LINES_MAX, curve_runs, model_change_points, ppo_attack_points, same_type_grid)
 from asabench.report.style import (ATTACK_STYLE, FigureFile, empty_panel, fig_name, heatmap, method_color,
-                                   new_figure, placeholder, save, shades)
+                                   new_figure, placeholder, save, shades, steps_axis)
 
 PROTOCOL = "median-performing seed, mean ± std over its evaluation episodes"
 # Methods whose adversary learns in its own phases: their curves' steps count both players'.
@@ -157,7 +157,7 @@ def _curves(curves, out_dir, prefix, methods, tasks, runs, title, stamp="") -> l
             ax.set_xlabel("environment steps (both players')" if method in LEARNED_ADVERSARY else "environment steps")
             ax.set_ylabel("episode return" + (" (clean eval)" if kind == "eval" else " (training, attacked)"))
             ax.yaxis.set_tick_params(labelleft=True)
-            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
+            steps_axis(ax)
             # Under the panel: seed lines fill every corner of it, so no spot inside stays clear.
             # Two columns only for many short labels: wider than its panel, a legend runs into the next.
             labels = ax.get_legend_handles_labels()[1]
@@ -370,6 +370,9 @@ def fig8_model_change(evaluations, out_dir, tasks=None, runs=None,
             ax.axvline(1.0, color="#999999", lw=0.8, ls=":")
             ax.set_xlabel(f"{name} scale (× nominal)")
             ax.set_ylabel("episode return")
+        if flat:  # headroom for the note, which would hide the caps of the bars under it
+            lo, hi = axes[0].get_ylim()
+            axes[0].set_ylim(lo, hi + 0.12 * (hi - lo))
         handles, labels_ = [], []
         for ax in axes:
             for h, lab in zip(*ax.get_legend_handles_labels()):
@@ -446,7 +449,7 @@ def diagnostics_figures(curves, out_dir, tasks=None, runs=None, stamp="") -> lis
                         _draw_runs(ax, x, y, color, ls,
                                    seed_legend(fmt_budget(eta, kappa), y) if kind == kinds[0][0] else None)
                 ax.set_ylabel(name, fontsize=8)
-                ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
+                steps_axis(ax)
                 if r == len(rows) - 1:
                     ax.set_xlabel("environment steps (both players')" if method in LEARNED_ADVERSARY
                                   else "environment steps")

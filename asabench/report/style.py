@@ -110,6 +110,14 @@ def placeholder(path: Path, figure: str, task: str | None, title: str, caption: 
     return FigureFile(out.path, figure, task, True, caption or NO_DATA)
 
 
+def steps_axis(ax):
+    """Environment steps as 50k, 1.5M, 200M: a shared "1e5" offset sits under the axis, where the
+    x label of a panel row is, and collided with it."""
+    from matplotlib.ticker import EngFormatter
+
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+
+
 def empty_panel(ax, text: str = "no data"):
     ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", color="#a00000")
     # Per-axis: clearing the ticks themselves would also clear them on panels sharing this y axis.
