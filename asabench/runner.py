@@ -458,7 +458,7 @@ def load_policy(registry: Registry, run_id: str):
         raise checkpoint.CheckpointError(
             f"run {run['run_id']} completed at iteration {cfg.num_iterations}, but its latest checkpoint is "
             f"iteration {int(at)}: its final policy is gone, and an earlier one would stand in for it; retrain the "
-            "run (train --force)")
+            f"run ({retrain_command(run)})")
     d_s, d_a = desc["obs_size"], desc["action_size"]
     prot = Protagonist(d_s, d_a, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
     adv = Adversary(get_method(cfg.method).adversary, d_s, d_a, cfg.adversary_hidden_layer_sizes,
@@ -482,5 +482,10 @@ def _for_completed(error: checkpoint.CheckpointError, run: dict) -> checkpoint.C
     if run["status"] != "completed" or not sep:
         return error
     return checkpoint.CheckpointError(f"{head}; it holds completed run {run['run_id']}'s final policy, so retrain "
-                                      "the run (train --force)")
+                                      f"the run ({retrain_command(run)})")
+
+
+def retrain_command(run: dict) -> str:
+    """What retrains a run from scratch: a protagonist's `train`, an attacker's `attack`."""
+    return "attack --force" if run.get("kind") == "attack" else "train --force"
 
