@@ -22,6 +22,16 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
 PAPER_TASKS = tuple(TASK_DEFAULTS)
 
 
+# The pinned Playground's DM Control names (a test checks each against its registry). Importing
+# Playground to check a name costs ~6 s of MJX imports, which made `ls` and `show` slow; a name
+# not here is still checked against the installed Playground, which may know more.
+KNOWN_TASKS = ("AcrobotSwingup", "AcrobotSwingupSparse", "BallInCup", "CartpoleBalance", "CartpoleBalanceSparse",
+               "CartpoleSwingup", "CartpoleSwingupSparse", "CheetahRun", "FingerSpin", "FingerTurnEasy",
+               "FingerTurnHard", "FishSwim", "HopperHop", "HopperStand", "HumanoidRun", "HumanoidStand", "HumanoidWalk",
+               "PendulumSwingup", "PointMass", "ReacherEasy", "ReacherHard", "SwimmerSwimmer6", "WalkerRun",
+               "WalkerStand", "WalkerWalk")
+
+
 @functools.cache
 def available_tasks() -> tuple[str, ...]:
     from mujoco_playground._src import dm_control_suite
@@ -30,6 +40,8 @@ def available_tasks() -> tuple[str, ...]:
 
 
 def check_task(name: str) -> None:
+    if name in KNOWN_TASKS:
+        return
     valid = available_tasks()
     if name not in valid:
         from asabench.hints import did_you_mean

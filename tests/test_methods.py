@@ -31,8 +31,12 @@ def test_method_trains_and_checkpoint_loads(method, registry):
 
 
 def test_task_defaults_use_registry_spelling():
+    # checked against Playground's registry itself: check_task takes a KNOWN_TASKS name on trust
+    real = set(tasks.available_tasks())
+    assert set(tasks.TASK_DEFAULTS) <= real  # fails on a misspelt key such as PendulumSwingUp
+    assert set(tasks.KNOWN_TASKS) <= real
     for name in tasks.TASK_DEFAULTS:
-        tasks.check_task(name)  # raises on a misspelt key such as PendulumSwingUp
+        tasks.check_task(name)
     assert tiny_config().action_repeat == 4  # Pendulum's Table 1 override applies
     assert tiny_config(env="FingerSpin").discounting == 0.95
 
