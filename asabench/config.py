@@ -251,13 +251,22 @@ def load_toml(path: str | Path) -> dict[str, Any]:
     # Allow either a flat table or a [train] section (a suite file's, whose other sections are the
     # suite's business); beside [train], anything else is a typo (a misspelt key or a [trian]
     # section) that would otherwise be ignored without a word.
-    if isinstance(data.get("train"), dict):
+    section = isinstance(data.get("train"), dict)
+    if section:
         others = [k for k in data if k not in ("train",) + SUITE_SECTIONS]
         if others:
             raise ConfigError(f"config file '{path}' has {', '.join(repr(k) for k in others)} outside its [train] "
                               "section; put every key under [train] (or drop the section header)")
         data = data["train"]
     for key in data:
+        if isinstance(data[key], dict):  # a table: [trian] for [train], or a suite's per-task [train.X]
+            from asabench.hints import did_you_mean
+
+            if section:
+                raise ConfigError(f"config file '{path}' has a table [train.{key}]: a suite's per-task table, which "
+                                  "`asabench sweep` applies; --config reads only the keys directly under [train]")
+            raise ConfigError(f"config file '{path}' has a table [{key}]{did_you_mean(key, ('train',), n=1)}; "
+                              "a config file holds keys at its top level or under [train]")
         if key not in _FIELDS:
             raise unknown_key_error(key)
     return data

@@ -377,6 +377,8 @@ def test_ls_evals_shows_how_many_episodes_diverged(tmp_path):
 @pytest.mark.parametrize("body,expect", [
     ("[train]\nnum_envs = 4\n[trian]\nnum_envs = 8\n", "has 'trian' outside its [train] section"),
     ("num_envz = 3\n[train]\nnum_envs = 4\n", "has 'num_envz' outside its [train] section"),
+    ("num_envs = 4\n[trian]\nnum_envs = 8\n", "has a table [trian] (did you mean train?); a config file holds keys"),
+    ("[train]\nnum_envs = 4\n[train.CheetahRun]\nnum_envs = 8\n", "has a table [train.CheetahRun]: a suite's per-task"),
 ])
 def test_keys_beside_the_train_section_are_refused_not_ignored(body, expect, tmp_path):
     f = tmp_path / "c.toml"
