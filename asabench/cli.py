@@ -519,8 +519,8 @@ def ls(
 
 
 FINAL_GONE = "completed*"
-FINAL_GONE_NOTE = ("* its final checkpoint is gone: to evaluate or attack it, retrain it (train --force; an "
-                   "attacker: attack --force)")
+FINAL_GONE_WHY = "its final checkpoint is gone: to evaluate or attack it, retrain it"
+FINAL_GONE_NOTE = f"* {FINAL_GONE_WHY} (train --force; an attacker: attack --force)"
 
 
 def _final_gone(reg, run: dict) -> bool:
@@ -606,8 +606,7 @@ def show(run_id: str = typer.Argument(..., help="Run id, a unique prefix, or the
         console.print(f"[bold]{shown}[/bold]: {why}; {how}, or the suite's `asabench sweep`, to carry on from its "
                       "last checkpoint")
     if _final_gone(reg, {**run, "config": cfg}):
-        console.print(f"[bold]{FINAL_GONE}[/bold]: its final checkpoint is gone: to evaluate or attack it, retrain "
-                      f"it ({runner.retrain_command(run)})")
+        console.print(f"[bold]{FINAL_GONE}[/bold]: {FINAL_GONE_WHY} ({runner.retrain_command(run)})")
     console.print("[bold]config[/bold]")
     console.print_json(json.dumps(cfg))
     for seg in reg.segments(run["run_id"]):  # who trained which steps, when the run was resumed elsewhere
