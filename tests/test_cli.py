@@ -725,13 +725,12 @@ def test_an_attackers_budget_comes_from_its_flags_not_set(tiny):
 
 def test_a_lost_final_policy_is_retrained_by_the_command_that_trained_it():
     from asabench import checkpoint, runner
+    from asabench.cli import FINAL_GONE_NOTE
 
     corrupt = checkpoint.CheckpointError("checkpoint x/00000040/policy is corrupt; remove x/00000040 to resume")
     for kind, command in (("train", "train --force"), ("attack", "attack --force")):
         run = {"run_id": f"t-{kind}-s0", "kind": kind, "status": "completed"}
         assert str(runner._for_completed(corrupt, run)).endswith(f"final policy, so retrain the run ({command})")
-    from asabench.cli import FINAL_GONE_NOTE
-
     assert "attack --force" in FINAL_GONE_NOTE and "train --force" in FINAL_GONE_NOTE
 
 

@@ -42,8 +42,8 @@ def returns(mean, std, n=20):
     return [mean - std, mean + std] * (n // 2)  # population std is exactly `std`
 
 
-def _train(reg, task, method, eta, kappa, seed):
-    cfg = {"env": task, "method": method, "eta": eta, "kappa": kappa, "seed": seed, "num_timesteps": 4000}
+def _train(reg, task, method, eta, kappa, seed, **config):
+    cfg = {"env": task, "method": method, "eta": eta, "kappa": kappa, "seed": seed, "num_timesteps": 4000, **config}
     rid = make_run_id("train", cfg, seed)
     reg.claim_run(rid, kind="train", task=task, method=method, eta=eta, kappa=kappa, seed=seed, config=cfg,
                   code_version="test-abc", packages={"jax": "x"}, device="cpu:test", num_timesteps=4000)
@@ -69,6 +69,21 @@ def _eval(reg, rid, task, method, seed, attack, eta=0.0, kappa=0.0, mass=1.0, da
     reg.put_evaluation(dict(run_id=rid, attack=attack, eta=eta, kappa=kappa, attacker=attacker, mass_scale=mass,
                             damping_scale=damping, episodes=20, deterministic=True, backend="mjx",
                             returns=returns(m, s), code_version="test-abc", device="cpu:test"))
+
+
+@pytest.fixture
+def errorbars(monkeypatch):
+    """Every error bar drawn while the test runs: [(axes, y, (down, up))]."""
+    from matplotlib.axes import Axes
+
+    drawn, errorbar = [], Axes.errorbar
+
+    def record(self, x, y, yerr=None, **kw):
+        drawn.append((self, np.asarray(y, float), np.asarray(yerr, float)))
+        return errorbar(self, x, y, yerr=yerr, **kw)
+
+    monkeypatch.setattr(Axes, "errorbar", record)
+    return drawn
 
 
 def _train_budgets(method, budgets):
@@ -261,9 +276,7 @@ def test_table_budget_override_and_figure_functions_on_raw_frames(built, tmp_pat
     assert "learned in 67% of them." in fig.caption
 
 
-def test_figure8_says_when_a_scale_changes_no_return(built, tmp_path, monkeypatch):
-    from matplotlib.axes import Axes
-
+def test_figure8_says_when_a_scale_changes_no_return(built, tmp_path, request):
     from asabench.report import figures
 
     root, _, _ = built
@@ -278,20 +291,15 @@ def test_figure8_says_when_a_scale_changes_no_return(built, tmp_path, monkeypatc
         same = nominal[nominal.run_id == flat.at[i, "run_id"]].iloc[0]
         for col in ("mean", "std", "returns"):
             flat.at[i, col] = same[col]
-    kept, errorbar = {}, Axes.errorbar
-
-    def record(self, x, y, yerr=None, **kw):
-        kept.setdefault(id(self), (self, []))[1].append(np.asarray(y, float) + np.asarray(yerr, float)[1])
-        return errorbar(self, x, y, yerr=yerr, **kw)
-
-    monkeypatch.setattr(Axes, "errorbar", record)
+    drawn = request.getfixturevalue("errorbars")  # the flat figure's bars only
     (fig,) = figures.fig8_model_change(flat, tmp_path, tasks=[PEND], runs=runs)
     assert "Scaling the damping changed no method's return by 0.1%: the model may have" in fig.caption
     assert "mass" not in fig.caption.split("Scaling the")[1]
     # the note spans the top of the damping panel, so the y range leaves room for it above every bar
-    for ax, tops in kept.values():
+    assert drawn
+    for ax, y, (_, up) in drawn:
         lo, hi = ax.get_ylim()
-        assert max(t.max() for t in tops) <= lo + 0.9 * (hi - lo)
+        assert (y + up).max() <= lo + 0.9 * (hi - lo)
 
 
 def test_the_index_says_what_the_suite_is_and_where_its_numbers_come_from(built):
@@ -795,59 +803,36 @@ def test_std_bars_stop_at_the_return_range():
     assert np.allclose(dodge([0.05, 0.20], 3, 2, grid, share=0.5), [0.05 + 0.025 / 3, 0.20 + 0.025 / 3])
 
 
-def test_figures_6_and_8_draw_no_bar_outside_the_return_range(built, tmp_path, monkeypatch):
-    from matplotlib.axes import Axes
-
+def test_figures_6_and_8_draw_no_bar_outside_the_return_range(built, tmp_path, errorbars):
     from asabench.report import figures
 
     root, _, _ = built
     reg = Registry(root)
     runs, evals = reg.runs_frame(), reg.evaluations_frame()
     evals["std"] = 700.0  # wider than any mean's distance to 0 or to 1000
-    drawn, errorbar = [], Axes.errorbar
-
-    def record(self, x, y, yerr=None, **kw):
-        drawn.append((np.asarray(y, float), np.asarray(yerr, float)))
-        return errorbar(self, x, y, yerr=yerr, **kw)
-
-    monkeypatch.setattr(Axes, "errorbar", record)
     figures.fig6_vulnerability(evals, tmp_path, runs=runs)
     figures.fig8_model_change(evals, tmp_path, tasks=[PEND], runs=runs)
-    assert drawn
-    for y, (down, up) in drawn:
+    assert errorbars
+    for _, y, (down, up) in errorbars:
         assert (y - down >= -1e-9).all() and (y + up <= 1000.0 + 1e-9).all()
 
 
-def test_figures_6_and_8_of_a_report_cut_bars_at_the_tasks_own_return_range(tmp_path, monkeypatch):
+def test_figures_6_and_8_of_a_report_cut_bars_at_the_tasks_own_return_range(tmp_path, errorbars):
     # build_report once drew them without the runs, so a 500-step task's bars and captions said [0, 1000].
-    from matplotlib.axes import Axes
-
     from asabench.report import build_report
 
     reg = Registry(tmp_path)
-    cfg = {"env": PEND, "method": "ppo", "eta": 0.0, "kappa": 0.0, "seed": 0, "num_timesteps": 4000,
-           "episode_length": 500}
-    rid = make_run_id("train", cfg, 0)
-    reg.claim_run(rid, kind="train", task=PEND, method="ppo", eta=0.0, kappa=0.0, seed=0, config=cfg,
-                  code_version="test-abc", packages={}, device="cpu:test", num_timesteps=4000)
-    reg.complete_run(rid, 4000)
+    rid = _train(reg, PEND, "ppo", 0.0, 0.0, 0, episode_length=500)
     _eval(reg, rid, PEND, "ppo", 0, "none", value=(400.0, 300.0))
     _eval(reg, rid, PEND, "ppo", 0, "random-action", eta=0.05, value=(420.0, 300.0))
     _eval(reg, rid, PEND, "ppo", 0, "none", mass=2.0, value=(450.0, 300.0))
-    drawn, errorbar = [], Axes.errorbar
-
-    def record(self, x, y, yerr=None, **kw):
-        drawn.append((np.asarray(y, float), np.asarray(yerr, float)))
-        return errorbar(self, x, y, yerr=yerr, **kw)
-
-    monkeypatch.setattr(Axes, "errorbar", record)
     build_report(tmp_path, tmp_path / "report")
     index = (tmp_path / "report" / "index.md").read_text()
     for fig in ("Figure 6", "Figure 8"):
         caption = next(line for line in index.splitlines() if line.startswith(f"*{fig},"))
         assert "[0, 500]" in caption, caption
-    assert drawn
-    for y, (down, up) in drawn:
+    assert errorbars
+    for _, y, (down, up) in errorbars:
         assert (y + up <= 500.0 + 1e-9).all()
 
 
