@@ -135,7 +135,12 @@ class CompileMonitor:
 
     backend_s: XLA compile seconds (summed over programs; not nested, unlike trace events);
     hits / requests: persistent-cache hits and lookups. `cache` is 'hit' when every lookup hit,
-    'miss' when none did, 'mixed' otherwise, '' when the persistent cache was not consulted.
+    'miss' when none did, 'mixed' otherwise, '' when the persistent cache was not consulted;
+    ', autotune warm' follows a miss or mix when the autotuning cache was not empty.
+    autotune_before / autotune_after: files in XLA's per-fusion autotuning cache, which JAX keeps
+    inside the persistent cache directory (None without one). On a GPU a program that misses the
+    persistent cache still skips autotuning every fusion an earlier program autotuned, so a
+    'miss' with a non-empty autotuning cache is not a cold compile (benchmarks/README.md, run J).
     """
 
     BACKEND = "/jax/core/compile/backend_compile_duration"
@@ -146,6 +151,8 @@ class CompileMonitor:
         self.hits = 0
         self.requests = 0
         self.saved_s = 0.0
+        self.autotune_before: int | None = None
+        self.autotune_after: int | None = None
 
     def _duration(self, event, duration, **kw):
         if event == self.BACKEND:
@@ -163,6 +170,7 @@ class CompileMonitor:
     def __enter__(self):
         import jax.monitoring as mon
 
+        self.autotune_before = autotune_cache_files()
         mon.register_event_duration_secs_listener(self._duration)
         mon.register_event_listener(self._event)
         return self
@@ -174,6 +182,7 @@ class CompileMonitor:
             mon.unregister_event_duration_listener(self._duration)
         with contextlib.suppress(Exception):
             mon.unregister_event_listener(self._event)
+        self.autotune_after = autotune_cache_files()
         return False
 
     @property
@@ -182,7 +191,8 @@ class CompileMonitor:
             return ""
         if self.hits == self.requests:
             return "hit"
-        return "miss" if self.hits == 0 else f"mixed {self.hits}/{self.requests}"
+        out = "miss" if self.hits == 0 else f"mixed {self.hits}/{self.requests}"
+        return out + ", autotune warm" if self.autotune_before else out
 
     def describe(self) -> str:
         out = f"XLA compile {self.backend_s:.1f}s over {self.programs} program(s)"
@@ -190,6 +200,8 @@ class CompileMonitor:
             out += f"; persistent cache {self.hits}/{self.requests} hits"
             if self.saved_s > 0.05:
                 out += f" (saved {self.saved_s:.1f}s)"
+        if self.autotune_before or self.autotune_after:
+            out += f"; XLA autotuning cache {self.autotune_before} -> {self.autotune_after} file(s)"
         return out
 
 
@@ -204,6 +216,23 @@ def _reset_persistent_cache() -> None:
         _cc.reset_cache()
     except Exception:  # noqa: BLE001 - private API; without it the first directory used wins
         pass
+
+
+AUTOTUNE_CACHE = "xla_gpu_per_fusion_autotune_cache_dir"
+
+
+def autotune_cache_files() -> int | None:
+    """Files in the persistent cache's XLA autotuning subdirectory; None when JAX keeps none."""
+    import jax
+
+    d = current_cache_dir()
+    if d is None or AUTOTUNE_CACHE not in str(getattr(jax.config, "jax_persistent_cache_enable_xla_caches", "")):
+        return None
+    sub = d / AUTOTUNE_CACHE
+    try:
+        return sum(1 for f in sub.rglob("*") if f.is_file()) if sub.is_dir() else 0
+    except OSError:  # a directory another process is writing; the count is advisory
+        return None
 
 
 def current_cache_dir() -> Path | None:

@@ -406,3 +406,32 @@ def test_probe_tools_refuse_bad_input_in_one_line_before_they_compile(tool, args
     lines = [line for line in out.stderr.strip().splitlines() if line.startswith(tool)]
     assert len(lines) == 1 and expect in lines[0] and "Traceback" not in out.stderr, out.stderr
     assert out.stdout == "", out.stdout  # refused before it printed a table or compiled anything
+
+
+def test_compile_monitor_calls_a_miss_with_a_warm_autotuning_cache_so(tmp_path):
+    # On a GPU, JAX keeps XLA's per-fusion autotuning results inside the persistent cache, so a
+    # program that misses that cache can still compile at a fraction of its cold time. The row's
+    # cache column and notes must say so, or a warm compile reads as a cold one.
+    import jax
+    import jax.numpy as jnp
+
+    from asabench.bench_measure import AUTOTUNE_CACHE, CompileMonitor, compilation_cache
+
+    with compilation_cache(tmp_path / "jax"):
+        with CompileMonitor() as cold:
+            jax.jit(lambda x: x * 3.0 + 1.0)(jnp.ones(7)).block_until_ready()
+        assert cold.cache == "miss"
+        assert "autotuning" not in cold.describe()
+
+        sub = tmp_path / "jax" / AUTOTUNE_CACHE / "device-hash"
+        sub.mkdir(parents=True)
+        (sub / "fusion-a").write_text("a")
+        with CompileMonitor() as warm:
+            jax.jit(lambda x: x * 5.0 - 2.0)(jnp.ones(9)).block_until_ready()
+            (sub / "fusion-b").write_text("b")
+        assert warm.cache == "miss, autotune warm"
+        assert warm.describe().endswith("; XLA autotuning cache 1 -> 2 file(s)")
+
+        with CompileMonitor() as again:  # the same program: a hit says nothing about autotuning
+            jax.jit(lambda x: x * 5.0 - 2.0)(jnp.ones(9)).block_until_ready()
+        assert again.cache == "hit"
