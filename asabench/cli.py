@@ -679,7 +679,7 @@ def config_cmd(env: Optional[str] = typer.Option(None, "--env", "--task", help="
 def tasks():
     """List the tasks and methods."""
     from asabench.methods import METHODS
-    from asabench.tasks import PAPER_TASKS, TASK_DEFAULTS, available_tasks
+    from asabench.tasks import KNOWN_TASKS, PAPER_TASKS, TASK_DEFAULTS
 
     def overrides(t):
         d = TASK_DEFAULTS[t]
@@ -687,7 +687,9 @@ def tasks():
 
     console.print("[bold]paper tasks[/bold] (their config defaults, where they differ): "
                   + ", ".join(f"{t}{overrides(t)}" for t in PAPER_TASKS))
-    console.print("[bold]all tasks[/bold]: " + ", ".join(available_tasks()))
+    # The pinned Playground's names (a test keeps them equal to its registry): importing
+    # Playground to list them costs about 6 s.
+    console.print("[bold]all tasks[/bold]: " + ", ".join(KNOWN_TASKS))
     for m in METHODS.values():
         console.print(f"[bold]{m.name}[/bold] ({m.label}): {m.description}")
 

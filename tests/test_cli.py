@@ -764,3 +764,18 @@ def test_an_interrupt_says_how_each_command_carries_on(capsys):
         assert stop.value.exit_code == 130
         err = " ".join(capsys.readouterr().err.split())
         assert err == f"interrupted: completed work is in the registry; {expect}", err
+
+
+def test_tasks_lists_every_task_without_importing_playground():
+    # Importing Playground (and MJX) costs seconds; listing names must not pay it.
+    from asabench.tasks import KNOWN_TASKS
+
+    code = ("import sys; from typer.testing import CliRunner; from asabench.cli import app; "
+            "r = CliRunner().invoke(app, ['tasks'], terminal_width=400); print(r.exit_code); print(r.output); "
+            "print('playground imported' if 'mujoco_playground' in sys.modules else 'playground not imported')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).parent.parent).stdout
+    assert out.splitlines()[0] == "0", out
+    assert out.rstrip().endswith("playground not imported"), out
+    listed = next(line for line in out.splitlines() if line.startswith("all tasks: "))
+    assert listed.removeprefix("all tasks: ").split(", ") == list(KNOWN_TASKS)

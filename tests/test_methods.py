@@ -34,7 +34,7 @@ def test_task_defaults_use_registry_spelling():
     # checked against Playground's registry itself: check_task takes a KNOWN_TASKS name on trust
     real = set(tasks.available_tasks())
     assert set(tasks.TASK_DEFAULTS) <= real  # fails on a misspelt key such as PendulumSwingUp
-    assert set(tasks.KNOWN_TASKS) <= real
+    assert set(tasks.KNOWN_TASKS) == real  # `asabench tasks` lists KNOWN_TASKS as all of them
     for name in tasks.TASK_DEFAULTS:
         tasks.check_task(name)
     assert tiny_config().action_repeat == 4  # Pendulum's Table 1 override applies
