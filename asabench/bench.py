@@ -194,7 +194,8 @@ def _targets_md(df) -> str:
     for _, r in df.iterrows():
         v = r.get("compile_s")
         if r["part"] in ("ours", "seeds", "eval") and isinstance(v, float) and not math.isnan(v):
-            out.append(f"- {r['task']} {r['row']}: compile <= 60 s: {v:.1f} s ({r.get('cache') or '?'})"
+            # an empty cache column: the persistent cache was off or never consulted
+            out.append(f"- {r['task']} {r['row']}: compile <= 60 s: {v:.1f} s ({r.get('cache') or 'no persistent cache'})"
                        f" -> {'met' if v <= 60 else 'NOT met'}")
         w = r.get("first_call_s")
         if r["part"] == "eval" and isinstance(w, float) and not math.isnan(w):

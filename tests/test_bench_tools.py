@@ -435,3 +435,15 @@ def test_compile_monitor_calls_a_miss_with_a_warm_autotuning_cache_so(tmp_path):
         with CompileMonitor() as again:  # the same program: a hit says nothing about autotuning
             jax.jit(lambda x: x * 5.0 - 2.0)(jnp.ones(9)).block_until_ready()
         assert again.cache == "hit"
+
+
+def test_compile_target_lines_say_which_cache_state_each_compile_had():
+    from asabench.bench import _targets_md
+
+    df = pd.DataFrame([
+        {"task": "T", "row": "ours asa", "part": "ours", "method": "asa", "seeds": 1, "compile_s": 68.0, "cache": ""},
+        {"task": "T", "row": "ours nr", "part": "ours", "method": "nr", "seeds": 1, "compile_s": 19.8, "cache": "miss, autotune warm"},
+    ])
+    lines = _targets_md(df).splitlines()
+    assert "- T ours asa: compile <= 60 s: 68.0 s (no persistent cache) -> NOT met" in lines
+    assert "- T ours nr: compile <= 60 s: 19.8 s (miss, autotune warm) -> met" in lines
