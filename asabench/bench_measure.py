@@ -141,6 +141,8 @@ class CompileMonitor:
     inside the persistent cache directory (None without one). On a GPU a program that misses the
     persistent cache still skips autotuning every fusion an earlier program autotuned, so a
     'miss' with a non-empty autotuning cache is not a cold compile (benchmarks/README.md, run J).
+    Nor, strictly, is any program after the first of a process: XLA keeps autotuning results in
+    memory too, which no file count sees.
     """
 
     BACKEND = "/jax/core/compile/backend_compile_duration"
