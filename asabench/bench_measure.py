@@ -224,11 +224,17 @@ AUTOTUNE_CACHE = "xla_gpu_per_fusion_autotune_cache_dir"
 
 
 def autotune_cache_files() -> int | None:
-    """Files in the persistent cache's XLA autotuning subdirectory; None when JAX keeps none."""
+    """Files in the persistent cache's XLA autotuning subdirectory; None when JAX keeps none.
+
+    Only a GPU backend autotunes: a CPU process sharing a cache directory with GPU runs (one home
+    directory) would otherwise call its compiles warm.
+    """
     import jax
 
     d = current_cache_dir()
     if d is None or AUTOTUNE_CACHE not in str(getattr(jax.config, "jax_persistent_cache_enable_xla_caches", "")):
+        return None
+    if jax.default_backend() != "gpu":
         return None
     sub = d / AUTOTUNE_CACHE
     try:

@@ -408,16 +408,23 @@ def test_probe_tools_refuse_bad_input_in_one_line_before_they_compile(tool, args
     assert out.stdout == "", out.stdout  # refused before it printed a table or compiled anything
 
 
-def test_compile_monitor_calls_a_miss_with_a_warm_autotuning_cache_so(tmp_path):
+def test_compile_monitor_calls_a_miss_with_a_warm_autotuning_cache_so(tmp_path, monkeypatch):
     # On a GPU, JAX keeps XLA's per-fusion autotuning results inside the persistent cache, so a
     # program that misses that cache can still compile at a fraction of its cold time. The row's
     # cache column and notes must say so, or a warm compile reads as a cold one.
     import jax
     import jax.numpy as jnp
 
-    from asabench.bench_measure import AUTOTUNE_CACHE, CompileMonitor, compilation_cache
+    from asabench.bench_measure import AUTOTUNE_CACHE, CompileMonitor, autotune_cache_files, compilation_cache
 
     with compilation_cache(tmp_path / "jax"):
+        stale = tmp_path / "jax" / AUTOTUNE_CACHE / "a-gpu-runs-hash"
+        stale.mkdir(parents=True)
+        (stale / "fusion-0").write_text("0")
+        assert autotune_cache_files() is None  # this CPU autotunes nothing: GPU runs' files don't count
+        stale.joinpath("fusion-0").unlink()
+        stale.rmdir()
+        monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # the programs below still run on the CPU
         with CompileMonitor() as cold:
             jax.jit(lambda x: x * 3.0 + 1.0)(jnp.ones(7)).block_until_ready()
         assert cold.cache == "miss"
