@@ -291,6 +291,28 @@ def attacker_jobs(suite: Suite, prot: Protagonists) -> list[tuple[list[str], str
     return [(ids, kind, eta, kappa) for (kind, eta, kappa, _), ids in jobs.items()]
 
 
+def _steps(n: int) -> str:
+    return f"{n:.3g}".replace("e+", "e")  # 3.53e10, as RL papers write step counts
+
+
+def run_steps(cfg) -> int:
+    """Env steps one seed of a run takes: whole iterations, both players' rollouts counted."""
+    return cfg.num_iterations * cfg.env_steps_per_iteration
+
+
+def attacker_steps(suite: Suite, prot: Protagonists, jobs) -> int:
+    """Env steps the attacker groups `jobs` (attacker_jobs entries) take, every seed counted.
+
+    With the protagonists' steps this is what a dry run prints, so that anyone can turn it into
+    time with their own card's rate (benchmarks/README.md does so for one H100)."""
+    from asabench.attacks.learned import attacker_config
+
+    victim_cfgs = {rid: cfg for *_, cfg in prot.cells for rid in runner.run_ids(cfg, suite.seeds)}
+    return sum(len(ids) * run_steps(attacker_config(victim_cfgs[ids[0]], kind, eta, kappa, suite.attack_steps,
+                                                     suite.attack_train))
+               for ids, kind, eta, kappa in jobs)
+
+
 def expected_attackers(suite: Suite, prot: Protagonists) -> dict[tuple, str]:
     """(victim run id, attack kind, eta, kappa) -> the attacker run id this suite trains for it.
 
@@ -417,9 +439,10 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
 
     # Stage 1: protagonists.
     todo = [(t, m, e, k, cfg) for t, m, e, k, cfg in prot.cells if not _all_completed(registry, runner.run_ids(cfg, suite.seeds))]
+    train_steps = sum(len(suite.seeds) * run_steps(cfg) for *_, cfg in todo)
     log(f"[bold]{suite.name}[/bold]: train {len(prot.cells) - len(todo)}/{len(prot.cells)} cells done "
-        f"({len(suite.seeds)} seeds each)")
-    summary["train"] = {"cells": len(prot.cells), "todo": len(todo)}
+        f"({len(suite.seeds)} seeds each); {_steps(train_steps)} env steps in the cells not done")
+    summary["train"] = {"cells": len(prot.cells), "todo": len(todo), "steps_todo": train_steps}
     if not dry_run and only in (None, "train"):
         for t, m, e, k, cfg in todo:
             if out_of_time():
@@ -439,8 +462,10 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
     jobs = attacker_jobs(suite, prot)
     attackers = expected_attackers(suite, prot)
     pending = [j for j in jobs if not _attackers_done(registry, *j, attackers)]
-    log(f"attack: {len(jobs) - len(pending)}/{len(jobs)} attacker groups done")
-    summary["attack"] = {"groups": len(jobs), "todo": len(pending)}
+    attack_steps = attacker_steps(suite, prot, pending)
+    log(f"attack: {len(jobs) - len(pending)}/{len(jobs)} attacker groups done; "
+        f"{_steps(attack_steps)} env steps in the groups not done")
+    summary["attack"] = {"groups": len(jobs), "todo": len(pending), "steps_todo": attack_steps}
     if not dry_run and only in (None, "attack"):
         from asabench.attacks.learned import train_attackers
 

@@ -59,8 +59,10 @@ def test_ray_sweep_survives_a_killed_worker(monkeypatch, tmp_path):
     suite = suites.load_suite(tiny_suite(tmp_path / "tiny.toml"))
     registry = Registry(tmp_path / "results")
     plan = suites.sweep(suite, registry, launcher="ray", dry_run=True, log=lambda *_: None)
-    assert plan["train"] == {"cells": 2, "todo": 2}
-    assert plan["attack"] == {"groups": 2, "todo": 2}
+    local = suites.sweep(suite, registry, dry_run=True, progress=False, log=lambda *_: None)
+    assert plan["train"] == local["train"] and (plan["train"]["cells"], plan["train"]["todo"]) == (2, 2)
+    assert plan["attack"] == local["attack"] and (plan["attack"]["groups"], plan["attack"]["todo"]) == (2, 2)
+    assert plan["train"]["steps_todo"] > 0 and plan["attack"]["steps_todo"] > 0
 
     marker = tmp_path / "killed"
     lines = []

@@ -188,8 +188,8 @@ def test_the_shipped_suite_finds_every_one_of_its_runs_in_the_reference(tmp_path
     shutil.copy(REF / "registry.sqlite", tmp_path / "registry.sqlite")  # a dry run only reads it
     plan = suites.sweep(suites.load_suite(REF / "suite.toml"), Registry(tmp_path), dry_run=True, progress=False,
                         log=lambda *_: None)
-    assert plan["train"] == {"cells": 5, "todo": 0}
-    assert plan["attack"] == {"groups": 26, "todo": 0}
+    assert plan["train"] == {"cells": 5, "todo": 0, "steps_todo": 0}
+    assert plan["attack"] == {"groups": 26, "todo": 0, "steps_todo": 0}
     assert plan["eval"]["todo"] == 0 and plan["eval"]["waiting"] == 0 and plan["eval"]["cells"] == 252
     # and the report's account of the suite agrees
     held = suites.progress_of(suites.load_suite(REF / "suite.toml"), Registry(tmp_path))

@@ -1,5 +1,6 @@
 """Several sweeps on one registry: a cell held by a live process is skipped, not fatal."""
 
+import math
 import re
 from pathlib import Path
 
@@ -117,7 +118,8 @@ def test_every_shipped_suite_loads_and_plans_work(tmp_path):
         suite = suites.load_suite(f)
         plan = suites.sweep(suite, Registry(tmp_path / f.stem), dry_run=True, progress=False, log=lambda *_: None)
         cells = suites.protagonists(suite).cells
-        assert plan["train"] == {"cells": len(cells), "todo": len(cells)} and cells, f.name
+        steps = sum(len(suite.seeds) * c.num_iterations * c.env_steps_per_iteration for *_, c in cells)
+        assert plan["train"] == {"cells": len(cells), "todo": len(cells), "steps_todo": steps} and cells, f.name
         assert {m for _, m, *_ in cells} == set(suite.methods), f.name
         # Before training nothing can be evaluated, but every protagonist seed waits for a clean cell.
         assert plan["eval"]["cells"] == 0 and plan["eval"]["waiting"] >= len(cells) * len(suite.seeds), f.name
@@ -237,8 +239,11 @@ def test_attackers_trained_under_other_attack_settings_are_not_this_suites(tmp_p
                       num_timesteps=1000, parent=v)
         reg.complete_run(made[(v, kind, eta, kappa)], 1000)
     quiet = dict(dry_run=True, progress=False, log=lambda *_: None)
-    assert suites.sweep(short, reg, **quiet)["attack"] == {"groups": 1, "todo": 0}
-    assert suites.sweep(longer, reg, **quiet)["attack"] == {"groups": 1, "todo": 1}
+    assert suites.sweep(short, reg, **quiet)["attack"] == {"groups": 1, "todo": 0, "steps_todo": 0}
+    # the attackers left to train, in whole iterations of the victims' rollout shape, every seed
+    per_iteration = prot.cells[0][4].env_steps_per_iteration
+    steps = len(ids) * math.ceil(2000 / per_iteration) * per_iteration
+    assert suites.sweep(longer, reg, **quiet)["attack"] == {"groups": 1, "todo": 1, "steps_todo": steps}
     assert not set(suites.expected_attackers(longer, prot).values()) & set(made.values())
     # and the evaluation stage waits for the longer attackers instead of taking the short ones
     cells, _ = suites.eval_cells(longer, prot, reg)
