@@ -292,7 +292,12 @@ def attacker_jobs(suite: Suite, prot: Protagonists) -> list[tuple[list[str], str
 
 
 def _steps(n: int) -> str:
-    return f"{n:.3g}".replace("e+", "e")  # 3.53e10, as RL papers write step counts
+    """3.53e10 or 2.62e6, as RL papers write step counts; small counts whole."""
+    text = f"{n:.3g}"
+    if "e" not in text:
+        return f"{n:,}"
+    mantissa, exponent = text.split("e")
+    return f"{mantissa}e{int(exponent)}"
 
 
 def run_steps(cfg) -> int:

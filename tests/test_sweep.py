@@ -248,3 +248,13 @@ def test_attackers_trained_under_other_attack_settings_are_not_this_suites(tmp_p
     # and the evaluation stage waits for the longer attackers instead of taking the short ones
     cells, _ = suites.eval_cells(longer, prot, reg)
     assert cells and not {c.attacker for c in cells} & set(made.values())
+
+
+def test_dry_run_says_how_many_env_steps_each_stage_has_left(tmp_path):
+    suite = suites.load_suite(ROOT / "suites" / "smoke.toml")
+    lines = []
+    plan = suites.sweep(suite, Registry(tmp_path / "reg"), dry_run=True, progress=False, log=lines.append)
+    # smoke: 8 cells x 2 seeds x 160,000 steps, in whole iterations of 32 x 4 x 16 x 2 = 4,096 steps
+    assert plan["train"]["steps_todo"] == 8 * 2 * 40 * 4096
+    assert any(line.endswith("; 2.62e6 env steps in the cells not done") for line in map(str, lines)), lines
+    assert [suites._steps(n) for n in (0, 512, 160_000, 35_323_904_000)] == ["0", "512", "1.6e5", "3.53e10"]
