@@ -136,7 +136,8 @@ class CompileMonitor:
     backend_s: XLA compile seconds (summed over programs; not nested, unlike trace events);
     hits / requests: persistent-cache hits and lookups. `cache` is 'hit' when every lookup hit,
     'miss' when none did, 'mixed' otherwise, '' when the persistent cache was not consulted;
-    ', autotune warm' follows a miss or mix when the autotuning cache was not empty.
+    ', autotune warm' follows a miss or mix when the autotuning cache was not empty and did not
+    grow, ', autotune partly warm' when it grew (some fusions were autotuned afresh).
     autotune_before / autotune_after: files in XLA's per-fusion autotuning cache, which JAX keeps
     inside the persistent cache directory (None without one). On a GPU a program that misses the
     persistent cache still skips autotuning every fusion an earlier program autotuned, so a
@@ -194,7 +195,11 @@ class CompileMonitor:
         if self.hits == self.requests:
             return "hit"
         out = "miss" if self.hits == 0 else f"mixed {self.hits}/{self.requests}"
-        return out + ", autotune warm" if self.autotune_before else out
+        if not self.autotune_before:
+            return out
+        # XLA writes a file for each fusion it had to autotune: growth means part of the row was cold
+        grew = isinstance(self.autotune_after, int) and self.autotune_after > self.autotune_before
+        return out + (", autotune partly warm" if grew else ", autotune warm")
 
     def describe(self) -> str:
         out = f"XLA compile {self.backend_s:.1f}s over {self.programs} program(s)"
@@ -202,8 +207,9 @@ class CompileMonitor:
             out += f"; persistent cache {self.hits}/{self.requests} hits"
             if self.saved_s > 0.05:
                 out += f" (saved {self.saved_s:.1f}s)"
-        if self.autotune_before or self.autotune_after:
-            out += f"; XLA autotuning cache {self.autotune_before} -> {self.autotune_after} file(s)"
+        before, after = self.autotune_before, self.autotune_after
+        if isinstance(before, int) and isinstance(after, int) and (before or after):
+            out += f"; XLA autotuning cache {before} -> {after} file(s)"
         return out
 
 
@@ -232,9 +238,10 @@ def autotune_cache_files() -> int | None:
     import jax
 
     d = current_cache_dir()
-    if d is None or AUTOTUNE_CACHE not in str(getattr(jax.config, "jax_persistent_cache_enable_xla_caches", "")):
+    flags = str(getattr(jax.config, "jax_persistent_cache_enable_xla_caches", ""))
+    if d is None or not (flags == "all" or AUTOTUNE_CACHE in flags):
         return None
-    if jax.default_backend() != "gpu":
+    if not getattr(jax.config, "jax_enable_compilation_cache", True) or jax.default_backend() != "gpu":
         return None
     sub = d / AUTOTUNE_CACHE
     try:

@@ -7,6 +7,7 @@ The compiled iteration runs all seeds at once; this loop only fetches each itera
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 import time
 from dataclasses import dataclass
 import jax
@@ -246,14 +247,23 @@ def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, 
     return [r.run_id for r in runs]
 
 
+def _shared_iteration(found: list[list[Path]]) -> int | None:
+    """The newest iteration every list of complete checkpoints holds; None if some list is empty."""
+    if not found or not all(found):
+        return None
+    shared = set.intersection(*({int(p.name) for p in f} for f in found))
+    return max(shared) if shared else None
+
+
+def resume_iteration(registry: Registry, run_ids: list[str]) -> int:
+    """The iteration `train` resumes these seeds from together: their newest shared checkpoint, else 0."""
+    return _shared_iteration([checkpoint.complete_checkpoints(registry.run_dir(r)) for r in run_ids]) or 0
+
+
 def _initial_state(trainer: Trainer, todo: list[SeedRun], registry: Registry, victim_policy):
     """Fresh or restored per-seed states, stacked; all seeds restart from a common iteration."""
     latest = {r.run_id: checkpoint.complete_checkpoints(registry.run_dir(r.run_id)) for r in todo}
-    common = None
-    if all(latest[r.run_id] for r in todo):
-        sets = [{int(p.name) for p in latest[r.run_id]} for r in todo]
-        shared = set.intersection(*sets)
-        common = max(shared) if shared else None
+    common = _shared_iteration(list(latest.values()))
     if common is not None:
         template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))  # tracing init costs seconds: only here
         states = [checkpoint.restore_state(registry.run_dir(r.run_id) / "checkpoints" / f"{common:08d}", template)

@@ -292,30 +292,35 @@ def attacker_jobs(suite: Suite, prot: Protagonists) -> list[tuple[list[str], str
 
 
 def _steps(n: int) -> str:
-    """3.53e10 or 2.62e6, as RL papers write step counts; small counts whole."""
-    text = f"{n:.3g}"
-    if "e" not in text:
-        return f"{n:,}"
-    mantissa, exponent = text.split("e")
-    return f"{mantissa}e{int(exponent)}"
+    """3.53e10 or 2.62e6, as RL papers write step counts; under 1000, whole."""
+    mantissa, _, exponent = f"{n:.3g}".partition("e")
+    return f"{mantissa}e{int(exponent)}" if exponent else str(n)
 
 
-def run_steps(cfg) -> int:
-    """Env steps one seed of a run takes: whole iterations, both players' rollouts counted."""
-    return cfg.num_iterations * cfg.env_steps_per_iteration
+def steps_left(registry, cfg, run_ids) -> int:
+    """Env steps these seeds of one cell still train for, as `runner.train` would run them:
+    completed seeds are skipped and the others resume together from their newest shared
+    checkpoint. One joint rollout per iteration serves both players; the periodic evaluations'
+    episodes are not counted."""
+    open_ids = [r for r in run_ids if not _all_completed(registry, [r])]
+    if not open_ids:
+        return 0
+    left = cfg.num_iterations - runner.resume_iteration(registry, open_ids)
+    return len(open_ids) * max(0, left) * cfg.env_steps_per_iteration
 
 
-def attacker_steps(suite: Suite, prot: Protagonists, jobs) -> int:
-    """Env steps the attacker groups `jobs` (attacker_jobs entries) take, every seed counted.
-
-    With the protagonists' steps this is what a dry run prints, so that anyone can turn it into
-    time with their own card's rate (benchmarks/README.md does so for one H100)."""
+def attacker_steps(suite: Suite, prot: Protagonists, jobs, registry, attackers: dict[tuple, str]) -> int:
+    """`steps_left` summed over the attacker groups `jobs` (attacker_jobs entries); `attackers`:
+    expected_attackers(suite, prot). With the protagonists' count, what a dry run prints, so that a
+    card's steps/s turns a plan into hours (benchmarks/README.md does so for one H100)."""
     from asabench.attacks.learned import attacker_config
 
     victim_cfgs = {rid: cfg for *_, cfg in prot.cells for rid in runner.run_ids(cfg, suite.seeds)}
-    return sum(len(ids) * run_steps(attacker_config(victim_cfgs[ids[0]], kind, eta, kappa, suite.attack_steps,
-                                                     suite.attack_train))
-               for ids, kind, eta, kappa in jobs)
+    total = 0
+    for ids, kind, eta, kappa in jobs:
+        cfg = attacker_config(victim_cfgs[ids[0]], kind, eta, kappa, suite.attack_steps, suite.attack_train)
+        total += steps_left(registry, cfg, [attackers[(v, kind, eta, kappa)] for v in ids])
+    return total
 
 
 def expected_attackers(suite: Suite, prot: Protagonists) -> dict[tuple, str]:
@@ -444,9 +449,9 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
 
     # Stage 1: protagonists.
     todo = [(t, m, e, k, cfg) for t, m, e, k, cfg in prot.cells if not _all_completed(registry, runner.run_ids(cfg, suite.seeds))]
-    train_steps = sum(len(suite.seeds) * run_steps(cfg) for *_, cfg in todo)
+    train_steps = sum(steps_left(registry, cfg, runner.run_ids(cfg, suite.seeds)) for *_, cfg in todo)
     log(f"[bold]{suite.name}[/bold]: train {len(prot.cells) - len(todo)}/{len(prot.cells)} cells done "
-        f"({len(suite.seeds)} seeds each); {_steps(train_steps)} env steps in the cells not done")
+        f"({len(suite.seeds)} seeds each); {_steps(train_steps)} env steps left to train")
     summary["train"] = {"cells": len(prot.cells), "todo": len(todo), "steps_todo": train_steps}
     if not dry_run and only in (None, "train"):
         for t, m, e, k, cfg in todo:
@@ -467,9 +472,9 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
     jobs = attacker_jobs(suite, prot)
     attackers = expected_attackers(suite, prot)
     pending = [j for j in jobs if not _attackers_done(registry, *j, attackers)]
-    attack_steps = attacker_steps(suite, prot, pending)
+    attack_steps = attacker_steps(suite, prot, pending, registry, attackers)
     log(f"attack: {len(jobs) - len(pending)}/{len(jobs)} attacker groups done; "
-        f"{_steps(attack_steps)} env steps in the groups not done")
+        f"{_steps(attack_steps)} env steps left to train")
     summary["attack"] = {"groups": len(jobs), "todo": len(pending), "steps_todo": attack_steps}
     if not dry_run and only in (None, "attack"):
         from asabench.attacks.learned import train_attackers

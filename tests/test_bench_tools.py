@@ -433,11 +433,15 @@ def test_compile_monitor_calls_a_miss_with_a_warm_autotuning_cache_so(tmp_path, 
         sub = tmp_path / "jax" / AUTOTUNE_CACHE / "device-hash"
         sub.mkdir(parents=True)
         (sub / "fusion-a").write_text("a")
-        with CompileMonitor() as warm:
+        with CompileMonitor() as partly:  # XLA autotunes one new fusion and stores it
             jax.jit(lambda x: x * 5.0 - 2.0)(jnp.ones(9)).block_until_ready()
             (sub / "fusion-b").write_text("b")
+        assert partly.cache == "miss, autotune partly warm"
+        assert partly.describe().endswith("; XLA autotuning cache 1 -> 2 file(s)")
+        with CompileMonitor() as warm:  # every fusion autotuned before: nothing written
+            jax.jit(lambda x: x * 7.0 - 4.0)(jnp.ones(11)).block_until_ready()
         assert warm.cache == "miss, autotune warm"
-        assert warm.describe().endswith("; XLA autotuning cache 1 -> 2 file(s)")
+        assert warm.describe().endswith("; XLA autotuning cache 2 -> 2 file(s)")
 
         with CompileMonitor() as again:  # the same program: a hit says nothing about autotuning
             jax.jit(lambda x: x * 5.0 - 2.0)(jnp.ones(9)).block_until_ready()

@@ -118,8 +118,11 @@ def test_every_shipped_suite_loads_and_plans_work(tmp_path):
         suite = suites.load_suite(f)
         plan = suites.sweep(suite, Registry(tmp_path / f.stem), dry_run=True, progress=False, log=lambda *_: None)
         cells = suites.protagonists(suite).cells
-        steps = sum(len(suite.seeds) * c.num_iterations * c.env_steps_per_iteration for *_, c in cells)
-        assert plan["train"] == {"cells": len(cells), "todo": len(cells), "steps_todo": steps} and cells, f.name
+        assert plan["train"]["cells"] == plan["train"]["todo"] == len(cells) and cells, f.name
+        # every run trains at least its num_timesteps, in whole iterations: less than one more
+        low = sum(len(suite.seeds) * c.num_timesteps for *_, c in cells)
+        high = sum(len(suite.seeds) * (c.num_timesteps + c.env_steps_per_iteration) for *_, c in cells)
+        assert low <= plan["train"]["steps_todo"] < high, f.name
         assert {m for _, m, *_ in cells} == set(suite.methods), f.name
         # Before training nothing can be evaluated, but every protagonist seed waits for a clean cell.
         assert plan["eval"]["cells"] == 0 and plan["eval"]["waiting"] >= len(cells) * len(suite.seeds), f.name
@@ -256,5 +259,29 @@ def test_dry_run_says_how_many_env_steps_each_stage_has_left(tmp_path):
     plan = suites.sweep(suite, Registry(tmp_path / "reg"), dry_run=True, progress=False, log=lines.append)
     # smoke: 8 cells x 2 seeds x 160,000 steps, in whole iterations of 32 x 4 x 16 x 2 = 4,096 steps
     assert plan["train"]["steps_todo"] == 8 * 2 * 40 * 4096
-    assert any(line.endswith("; 2.62e6 env steps in the cells not done") for line in map(str, lines)), lines
-    assert [suites._steps(n) for n in (0, 512, 160_000, 35_323_904_000)] == ["0", "512", "1.6e5", "3.53e10"]
+    assert any(line.endswith("; 2.62e6 env steps left to train") for line in map(str, lines)), lines
+    assert [suites._steps(n) for n in (0, 512, 1000, 160_000, 35_323_904_000)] == ["0", "512", "1e3", "1.6e5", "3.53e10"]
+
+
+def test_dry_run_counts_only_what_a_resumed_cell_has_left(tmp_path):
+    """A completed seed is skipped and the others resume from their newest shared checkpoint
+    (runner.train), so a half-done cell must not be counted from zero."""
+    from asabench.checkpoint import DESCRIPTION
+
+    suite = suites.load_suite(ROOT / "suites" / "smoke.toml")
+    reg = Registry(tmp_path / "reg")
+    quiet = dict(dry_run=True, progress=False, log=lambda *_: None)
+    before = suites.sweep(suite, reg, **quiet)["train"]["steps_todo"]
+    *_, cfg = suites.protagonists(suite).cells[0]
+    done, running = runner.run_ids(cfg, suite.seeds)
+    for seed, run_id in enumerate((done, running)):
+        reg.claim_run(run_id, kind="train", task="CartpoleBalance", method=cfg.method, eta=cfg.eta, kappa=cfg.kappa,
+                      seed=seed, config={}, code_version=None, packages=None, device=None, num_timesteps=160_000)
+    reg.complete_run(done, 160_000)
+    for it in (20, 39):  # the running seed checkpointed at iterations 20 and 39 of 40
+        d = reg.run_dir(running) / "checkpoints" / f"{it:08d}"
+        d.mkdir(parents=True)
+        (d / DESCRIPTION).write_text("{}")
+    after = suites.sweep(suite, reg, **quiet)["train"]["steps_todo"]
+    # smoke: 40 iterations of 4,096 env steps per seed; this cell now needs one seed's last iteration
+    assert before - after == 2 * 40 * 4096 - 1 * 4096

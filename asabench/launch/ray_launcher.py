@@ -263,7 +263,7 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
     from asabench import runner
     from asabench.registry import group_of
     from asabench.suites import (_all_completed, _attackers_done, _steps, attacker_jobs, attacker_steps, eval_cells,
-                                 expected_attackers, protagonists, run_steps)
+                                 expected_attackers, protagonists, steps_left)
 
     root = str(Path(registry.root).expanduser().resolve())
     prot = protagonists(suite)
@@ -273,14 +273,14 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
     attack_todo = [j for j in jobs if not _attackers_done(registry, *j, attackers)]
     cells, waiting = eval_cells(suite, prot, registry, attackers)
     eval_todo = [c for c in cells if not registry.has_evaluation(c.spec())]
-    train_steps = sum(len(suite.seeds) * run_steps(c[4]) for c in train_todo)
-    attack_steps = attacker_steps(suite, prot, attack_todo)
+    train_steps = sum(steps_left(registry, c[4], runner.run_ids(c[4], suite.seeds)) for c in train_todo)
+    attack_steps = attacker_steps(suite, prot, attack_todo, registry, attackers)
     summary = {"train": {"cells": len(prot.cells), "todo": len(train_todo), "steps_todo": train_steps},
                "attack": {"groups": len(jobs), "todo": len(attack_todo), "steps_todo": attack_steps},
                "eval": {"cells": len(cells), "todo": len(eval_todo), "waiting": waiting}}
     log(f"[bold]{suite.name}[/bold] (ray): train {len(prot.cells) - len(train_todo)}/{len(prot.cells)} cells done "
-        f"({len(suite.seeds)} seeds each; {_steps(train_steps)} env steps to go); "
-        f"attack {len(jobs) - len(attack_todo)}/{len(jobs)} groups done ({_steps(attack_steps)} env steps to go); "
+        f"({len(suite.seeds)} seeds each; {_steps(train_steps)} env steps left to train); "
+        f"attack {len(jobs) - len(attack_todo)}/{len(jobs)} groups done ({_steps(attack_steps)} env steps left to train); "
         f"eval {len(cells) - len(eval_todo)}/{len(cells)} cells done, {waiting} more waiting for protagonists or attackers")
     if dry_run:
         return summary
