@@ -7,9 +7,9 @@ The compiled iteration runs all seeds at once; this loop only fetches each itera
 from __future__ import annotations
 
 import shutil
-from pathlib import Path
 import time
 from dataclasses import dataclass
+from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -187,7 +187,6 @@ def _parse_suite(p: Path, raw: dict) -> Suite:
 def _check_stages(suite: Suite) -> None:
     """Resolve every stage's settings now, so that a dry run (or the first stage of a long sweep)
     rejects a value that only the attack or eval stage would otherwise read, hours later."""
-    from asabench.attacks.learned import attacker_config
     from asabench.evaluation import check_cell
 
     if suite.attack_steps is not None and suite.attack_steps <= 0:
@@ -198,7 +197,7 @@ def _check_stages(suite: Suite) -> None:
             for eta, kappa in method_budgets(suite, t, m):
                 victim = train_config(suite, t, m, eta, kappa)
         b = suite.table_budget[t]
-        attacker_config(victim, "hybrid", b, b, suite.attack_steps, suite.attack_train)
+        _attacker_config(suite, victim, "hybrid", b, b)
     if suite.episodes <= 0:
         raise SuiteError(f"[eval] episodes must be positive (got {suite.episodes})")
     for m in suite.mass_scales or (1.0,):
@@ -309,18 +308,32 @@ def steps_left(registry, cfg, run_ids) -> int:
     return len(open_ids) * max(0, left) * cfg.env_steps_per_iteration
 
 
+def protagonist_steps(suite: Suite, registry, cells) -> int:
+    """`steps_left` summed over protagonist cells (Protagonists.cells entries). With
+    `attacker_steps`, what a dry run prints, so that a card's steps/s turns a plan into hours
+    (benchmarks/README.md does so for one H100)."""
+    return sum(steps_left(registry, cfg, runner.run_ids(cfg, suite.seeds)) for *_, cfg in cells)
+
+
 def attacker_steps(suite: Suite, prot: Protagonists, jobs, registry, attackers: dict[tuple, str]) -> int:
     """`steps_left` summed over the attacker groups `jobs` (attacker_jobs entries); `attackers`:
-    expected_attackers(suite, prot). With the protagonists' count, what a dry run prints, so that a
-    card's steps/s turns a plan into hours (benchmarks/README.md does so for one H100)."""
+    expected_attackers(suite, prot)."""
+    victim_cfgs = _victim_configs(suite, prot)
+    return sum(steps_left(registry, _attacker_config(suite, victim_cfgs[ids[0]], kind, eta, kappa),
+                          [attackers[(v, kind, eta, kappa)] for v in ids])
+               for ids, kind, eta, kappa in jobs)
+
+
+def _victim_configs(suite: Suite, prot: Protagonists) -> dict:
+    """Protagonist run id -> its config."""
+    return {rid: cfg for *_, cfg in prot.cells for rid in runner.run_ids(cfg, suite.seeds)}
+
+
+def _attacker_config(suite: Suite, victim_cfg, kind: str, eta: float, kappa: float):
+    """The config this suite trains an attacker of `kind` under, against `victim_cfg`'s runs."""
     from asabench.attacks.learned import attacker_config
 
-    victim_cfgs = {rid: cfg for *_, cfg in prot.cells for rid in runner.run_ids(cfg, suite.seeds)}
-    total = 0
-    for ids, kind, eta, kappa in jobs:
-        cfg = attacker_config(victim_cfgs[ids[0]], kind, eta, kappa, suite.attack_steps, suite.attack_train)
-        total += steps_left(registry, cfg, [attackers[(v, kind, eta, kappa)] for v in ids])
-    return total
+    return attacker_config(victim_cfg, kind, eta, kappa, suite.attack_steps, suite.attack_train)
 
 
 def expected_attackers(suite: Suite, prot: Protagonists) -> dict[tuple, str]:
@@ -330,12 +343,10 @@ def expected_attackers(suite: Suite, prot: Protagonists) -> dict[tuple, str]:
     the same kind and budget trained under other settings is not this suite's, and a changed
     `steps` trains new attackers instead of reusing the old ones unremarked.
     """
-    from asabench.attacks.learned import attacker_config
-
-    victim_cfgs = {rid: cfg for *_, cfg in prot.cells for rid in runner.run_ids(cfg, suite.seeds)}
+    victim_cfgs = _victim_configs(suite, prot)
     out = {}
     for ids, kind, eta, kappa in attacker_jobs(suite, prot):
-        cfg = attacker_config(victim_cfgs[ids[0]], kind, eta, kappa, suite.attack_steps, suite.attack_train)
+        cfg = _attacker_config(suite, victim_cfgs[ids[0]], kind, eta, kappa)
         out.update({(v, kind, eta, kappa): a for v, a in zip(ids, runner.run_ids(cfg, suite.seeds))})
     return out
 
@@ -449,7 +460,7 @@ def sweep(suite: Suite, registry, *, dry_run=False, only=None, progress=True, la
 
     # Stage 1: protagonists.
     todo = [(t, m, e, k, cfg) for t, m, e, k, cfg in prot.cells if not _all_completed(registry, runner.run_ids(cfg, suite.seeds))]
-    train_steps = sum(steps_left(registry, cfg, runner.run_ids(cfg, suite.seeds)) for *_, cfg in todo)
+    train_steps = protagonist_steps(suite, registry, todo)
     log(f"[bold]{suite.name}[/bold]: train {len(prot.cells) - len(todo)}/{len(prot.cells)} cells done "
         f"({len(suite.seeds)} seeds each); {_steps(train_steps)} env steps left to train")
     summary["train"] = {"cells": len(prot.cells), "todo": len(todo), "steps_todo": train_steps}

@@ -263,7 +263,7 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
     from asabench import runner
     from asabench.registry import group_of
     from asabench.suites import (_all_completed, _attackers_done, _steps, attacker_jobs, attacker_steps, eval_cells,
-                                 expected_attackers, protagonists, steps_left)
+                                 expected_attackers, protagonist_steps, protagonists)
 
     root = str(Path(registry.root).expanduser().resolve())
     prot = protagonists(suite)
@@ -273,7 +273,7 @@ def ray_sweep(suite, registry, *, dry_run: bool = False, only: str | None = None
     attack_todo = [j for j in jobs if not _attackers_done(registry, *j, attackers)]
     cells, waiting = eval_cells(suite, prot, registry, attackers)
     eval_todo = [c for c in cells if not registry.has_evaluation(c.spec())]
-    train_steps = sum(steps_left(registry, c[4], runner.run_ids(c[4], suite.seeds)) for c in train_todo)
+    train_steps = protagonist_steps(suite, registry, train_todo)
     attack_steps = attacker_steps(suite, prot, attack_todo, registry, attackers)
     summary = {"train": {"cells": len(prot.cells), "todo": len(train_todo), "steps_todo": train_steps},
                "attack": {"groups": len(jobs), "todo": len(attack_todo), "steps_todo": attack_steps},
