@@ -95,6 +95,11 @@ class TrainConfig:
     bound with the scale and so pulls toward saturated outputs (every stored result so far). 'tanh':
     brax's sampled estimate for the tanh-squashed policy (bounded by log 2 per dimension); on the
     CPU learning test it learned more slowly (README design notes)."""
+    adversary_head_reduction: str = "mean"
+    """How ASA-PPO's two-head adversary combines its heads' log-probabilities and entropies: 'mean',
+    the paper's Eqs. 20-21, or 'sum', the joint policy's exact log-probability. The mean halves the
+    PPO log-ratio, so the clip bounds the joint ratio about twice as loosely as for any other
+    adversary (issue 43's ablation). Other adversaries have one head and ignore it."""
     matmul_precision: str = "highest"
     """jax_default_matmul_precision. 'highest' is full float32: TF32 breaks Playground training."""
     frozen_protagonist: str = ""
@@ -325,6 +330,7 @@ MAX_INT = 10**15
 MATMUL_PRECISIONS = ("highest", "high", "default", "float32", "tensorfloat32", "bfloat16")
 ENTROPY_ESTIMATORS = ("gaussian", "tanh")
 VICTIM_ACTIONS = ("sample", "mean")
+HEAD_REDUCTIONS = ("mean", "sum")  # networks.HEAD_REDUCTIONS; config imports no JAX
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -376,6 +382,9 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"matmul_precision '{cfg.matmul_precision}' is not one of {', '.join(MATMUL_PRECISIONS)}")
     if cfg.entropy_estimator not in ENTROPY_ESTIMATORS:
         raise ConfigError(f"entropy_estimator '{cfg.entropy_estimator}' is not one of {', '.join(ENTROPY_ESTIMATORS)}")
+    if cfg.adversary_head_reduction not in HEAD_REDUCTIONS:
+        raise ConfigError(f"adversary_head_reduction '{cfg.adversary_head_reduction}' is not one of "
+                          f"{', '.join(HEAD_REDUCTIONS)}")
     if cfg.victim_action not in VICTIM_ACTIONS:
         raise ConfigError(f"victim_action '{cfg.victim_action}' is not one of {', '.join(VICTIM_ACTIONS)}")
     if cfg.victim_action != "sample" and not cfg.frozen_protagonist:

@@ -521,17 +521,18 @@ def evaluate_dmc(registry, cell: EvalCell, log=print, *, policies: PolicyCache |
 
     A cell whose backend is still the default 'mjx' is run (and stored) as 'dm_control'.
     """
-    from asabench import provenance
+    from asabench import precision, provenance
 
     policies = policies or PolicyCache(registry)
     cell, cfg, protagonist, adv_net, prot_state, adv_state = _prepare(registry, cell, policies)
     settings = parse_backend(cell.backend)
     stats: dict = {}
-    returns = dmc_episode_returns(
-        cfg.env, protagonist, adv_net, prot_state, adv_state, _key_for(cell.run_id, cell.episodes), cell.episodes,
-        action_repeat=cfg.action_repeat, episode_length=cfg.episode_length, eta=cell.eta, kappa=cell.kappa,
-        deterministic=cell.deterministic, mass_scale=cell.mass_scale, damping_scale=cell.damping_scale,
-        settings=settings, stats=stats)
+    with precision.scoped(cfg.matmul_precision):  # the run's own, as in its training
+        returns = dmc_episode_returns(
+            cfg.env, protagonist, adv_net, prot_state, adv_state, _key_for(cell.run_id, cell.episodes),
+            cell.episodes, action_repeat=cfg.action_repeat, episode_length=cfg.episode_length, eta=cell.eta,
+            kappa=cell.kappa, deterministic=cell.deterministic, mass_scale=cell.mass_scale,
+            damping_scale=cell.damping_scale, settings=settings, stats=stats)
     returns = [float(x) for x in returns]
     if store:
         registry.put_evaluation({**cell.spec(), "returns": returns, "diverged": stats["diverged"],

@@ -16,7 +16,14 @@ Adversary architectures (`kind`):
 - naive:    one head of size d_s + d_a, split into (a_bar_s, a_bar_a) (N-HYBRID-PPO).
 - two_head: shared trunk; a state head; an action head whose input is the trunk features and the
             sampled a_bar_s. log pi = (log pi_s + log pi_a) / 2 and H = (H_s + H_a) / 2 (paper
-            Eqs. 20-21) (ASA-PPO).
+            Eqs. 20-21) (ASA-PPO). With head_reduction 'sum' (config adversary_head_reduction) they
+            are summed instead: the joint policy's exact log-probability, whose PPO ratio the clip
+            bounds as tightly as any other adversary's (the mean halves the log-ratio, so a clip of
+            0.3 lets the joint ratio move within [0.49, 1.69]).
+
+`distribution` gives every policy's Gaussian (loc, scale) over its whole raw vector, from which the
+trainer measures the exact KL between the policies before and after an update and the adversary's
+log-std (the two-head action head's is conditioned on the rollout's a_bar_s).
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ import jax.numpy as jnp
 
 MIN_STD = 1e-3
 ADVERSARY_KINDS = ("none", "random", "action", "obs", "naive", "two_head")
+HEAD_REDUCTIONS = ("mean", "sum")
 
 
 class MLP(nn.Module):
@@ -87,6 +95,13 @@ def gaussian_mode(logits):
     return _loc_scale(logits)[0]
 
 
+def gaussian_kl(loc_p, scale_p, loc_q, scale_q):
+    """KL(p || q) of diagonal Gaussians, summed over the last axis. tanh is a bijection, so this is
+    also the KL of the squashed policies."""
+    return jnp.sum(jnp.log(scale_q / scale_p) + (scale_p**2 + (loc_p - loc_q) ** 2) / (2 * scale_q**2) - 0.5,
+                   axis=-1)
+
+
 # -- protagonist ---------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -121,6 +136,10 @@ class Protagonist:
 
     def mode(self, params, obs):
         return jnp.tanh(gaussian_mode(self._policy.apply(params["policy"], obs)))
+
+    def distribution(self, params, obs, raw=None):
+        """-> (loc, scale) of the Gaussian over raw actions (``raw`` is unused: one head)."""
+        return _loc_scale(self._policy.apply(params["policy"], obs))
 
     def value(self, params, obs):
         return self._value.apply(params["value"], obs)[..., 0]
@@ -161,10 +180,19 @@ class Adversary:
     value_hidden: tuple[int, ...] = (256, 256)
     target: str = "hybrid"
     """For kind 'random' only: obs, action or hybrid."""
+    head_reduction: str = "mean"
+    """For kind 'two_head' only: how the heads' log-probabilities and entropies combine, 'mean'
+    (paper Eqs. 20-21) or 'sum' (the joint policy's)."""
 
     def __post_init__(self):
         if self.kind not in ADVERSARY_KINDS:
             raise ValueError(f"unknown adversary kind {self.kind!r}; valid: {ADVERSARY_KINDS}")
+        if self.head_reduction not in HEAD_REDUCTIONS:
+            raise ValueError(f"unknown head_reduction {self.head_reduction!r}; valid: {HEAD_REDUCTIONS}")
+
+    @property
+    def _head_weight(self) -> float:
+        return 0.5 if self.head_reduction == "mean" else 1.0
 
     @property
     def learned(self) -> bool:
@@ -237,24 +265,35 @@ class Adversary:
             a_s = jnp.tanh(raw_s)
             logits_a = self._two.apply(params["policy"], f, a_s, method=TwoHeadPolicy.action_head)
             raw_a = gaussian_sample(logits_a, ka)
-            logp = 0.5 * (gaussian_log_prob(logits_s, raw_s) + gaussian_log_prob(logits_a, raw_a))
+            logp = self._head_weight * (gaussian_log_prob(logits_s, raw_s) + gaussian_log_prob(logits_a, raw_a))
             return a_s, jnp.tanh(raw_a), jnp.concatenate([raw_s, raw_a], -1), logp
         logits = self._single.apply(params["policy"], obs)
         raw = gaussian_sample(logits, key)
         return (*self.split(jnp.tanh(raw)), raw, gaussian_log_prob(logits, raw))
 
     def log_prob_entropy(self, params, obs, raw, noise=None):
-        """As Protagonist.log_prob_entropy; the two-head adversary's are the means over its heads."""
+        """As Protagonist.log_prob_entropy; the two-head adversary's are the means (or, with
+        head_reduction 'sum', the sums) over its heads."""
         if self.kind == "two_head":
             raw_s, raw_a = raw[..., : self.obs_size], raw[..., self.obs_size:]
             noise_s, noise_a = (None, None) if noise is None else (noise[..., : self.obs_size],
                                                                    noise[..., self.obs_size:])
             logits_s, logits_a = self._two.apply(params["policy"], obs, jnp.tanh(raw_s))
-            logp = 0.5 * (gaussian_log_prob(logits_s, raw_s) + gaussian_log_prob(logits_a, raw_a))
-            ent = 0.5 * (policy_entropy(logits_s, noise_s) + policy_entropy(logits_a, noise_a))
+            w = self._head_weight
+            logp = w * (gaussian_log_prob(logits_s, raw_s) + gaussian_log_prob(logits_a, raw_a))
+            ent = w * (policy_entropy(logits_s, noise_s) + policy_entropy(logits_a, noise_a))
             return logp, ent
         logits = self._single.apply(params["policy"], obs)
         return gaussian_log_prob(logits, raw), policy_entropy(logits, noise)
+
+    def distribution(self, params, obs, raw):
+        """-> (loc, scale) of the Gaussian over the whole raw vector (learned kinds only). The
+        two-head action head's is conditioned on tanh of ``raw``'s state part, as in the rollout."""
+        if self.kind == "two_head":
+            logits_s, logits_a = self._two.apply(params["policy"], obs, jnp.tanh(raw[..., : self.obs_size]))
+            (loc_s, scale_s), (loc_a, scale_a) = _loc_scale(logits_s), _loc_scale(logits_a)
+            return jnp.concatenate([loc_s, loc_a], -1), jnp.concatenate([scale_s, scale_a], -1)
+        return _loc_scale(self._single.apply(params["policy"], obs))
 
     def mode(self, params, obs, key=None):
         """Deterministic perturbation (the means); a random adversary stays random (needs key)."""

@@ -90,12 +90,17 @@ def is_paused(status: str, message: str | None) -> bool:
     return status == "failed" and str(message or "").startswith(PAUSED_MESSAGE_PREFIXES)
 # Per-player PPO diagnostics, stored as curves on the iterations where that player learned
 # (the README's metric table documents them).
-PLAYER_METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "total_loss", "grad_norm")
+# kl is the exact KL between the policies before and after the update, log_std the updated policy's
+# mean log-std (trainer._policy_change); the adversary's is also given per perturbed part.
+PLAYER_METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "total_loss", "grad_norm", "kl", "log_std")
+ADVERSARY_METRICS = ("adversary/log_std_obs", "adversary/log_std_action")
 # attack/*: the mean |a_bar| of the adversary's state and action outputs (the fraction of kappa and
-# eta it used), every iteration of a run whose budget of that kind is above 0.
-ATTACK_METRICS = ("attack/obs_budget_used", "attack/action_budget_used")
+# eta it used) and the fraction of them above 0.95 (saturated), every iteration of a run whose
+# budget of that kind is above 0.
+ATTACK_METRICS = ("attack/obs_budget_used", "attack/action_budget_used",
+                  "attack/obs_saturation", "attack/action_saturation")
 CURVE_KINDS = ("train", "eval", "diverged") + tuple(f"{player}/{m}" for player in ("protagonist", "adversary")
-                                        for m in PLAYER_METRICS) + ATTACK_METRICS
+                                        for m in PLAYER_METRICS) + ADVERSARY_METRICS + ATTACK_METRICS
 
 # The fields that make two evaluations "the same measurement".  make_eval_id,
 # put_evaluation and has_evaluation all derive the id from exactly these, so a
@@ -257,7 +262,7 @@ def _sha256(text: str) -> str:
 
 # Keys added after runs were stored, left out of the hash at the value those runs used, so that
 # their ids (and the registries that hold them) stay valid.
-HASH_OMITTED_AT = {"entropy_estimator": "gaussian", "victim_action": "sample"}
+HASH_OMITTED_AT = {"entropy_estimator": "gaussian", "victim_action": "sample", "adversary_head_reduction": "mean"}
 
 
 def identifying(config: dict) -> dict:

@@ -14,9 +14,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asabench import checkpoint, interrupt, provenance, sharding
+from asabench import checkpoint, interrupt, precision, provenance, sharding
 from asabench.config import TrainConfig
-from asabench.registry import CURVE_KINDS, Registry, make_run_id
+from asabench.registry import ATTACK_METRICS, CURVE_KINDS, Registry, make_run_id
 from asabench.trainer import ADVERSARY, PROTAGONIST, Trainer, make_train
 
 
@@ -283,9 +283,15 @@ def _initial_state(trainer: Trainer, todo: list[SeedRun], registry: Registry, vi
     return state, 0
 
 
-def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, progress: bool, victim_policy, log,
-                 deadline: float | None = None, max_iterations: int | None = None):
-    jax.config.update("jax_default_matmul_precision", cfg.matmul_precision)
+def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, **kwargs):
+    # Scoped, not process-wide: a later evaluation in this process must not inherit it by accident
+    # (each path sets its own, precision.scoped), and jit keys its caches on the scope.
+    with precision.scoped(cfg.matmul_precision):
+        return _train_group_scoped(cfg, todo, registry, **kwargs)
+
+
+def _train_group_scoped(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, progress: bool, victim_policy,
+                        log, deadline: float | None = None, max_iterations: int | None = None):
     trainer = make_train(cfg)
     seeds = [r.seed for r in todo]
     state, start = _initial_state(trainer, todo, registry, victim_policy)
@@ -350,7 +356,8 @@ def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, *, p
                 for kind in CURVE_KINDS:
                     if kind in m and kind.split("/")[0] in learned:
                         pending[r.run_id].setdefault(kind, []).append((steps, float(m[kind][i])))
-                for kind, budget in (("attack/obs_budget_used", cfg.kappa), ("attack/action_budget_used", cfg.eta)):
+                for kind in ATTACK_METRICS:
+                    budget = cfg.kappa if kind.startswith("attack/obs_") else cfg.eta
                     if budget > 0:  # with no budget of that kind, the adversary's output does nothing
                         pending[r.run_id].setdefault(kind, []).append((steps, float(m[kind][i])))
             done = it + 1 == cfg.num_iterations

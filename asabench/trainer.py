@@ -23,12 +23,13 @@ from asabench import evaluation, ppo, tasks
 from asabench.config import TrainConfig
 from asabench.envs import EnvState, TaskEnv
 from asabench.methods import get_method
-from asabench.networks import Adversary, Protagonist
+from asabench.networks import Adversary, Protagonist, gaussian_kl
 from asabench.normalizer import init_stats, normalize, update_stats
 from asabench.ppo import PlayerState
 from asabench.rollout import Game, seen_final, unroll
 
 PROTAGONIST, ADVERSARY = 0, 1
+SATURATED = 0.95  # |a_bar| above this counts as spending the whole budget (attack/*_saturation)
 
 # CPU backends cannot donate buffers; the donation still pays on GPU, so only silence the notice.
 warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
@@ -62,7 +63,7 @@ class Trainer:
         d_s, d_a = self.env.obs_size, self.env.action_size
         self.protagonist = Protagonist(d_s, d_a, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
         self.adversary = Adversary(self.method.adversary, d_s, d_a, cfg.adversary_hidden_layer_sizes,
-                                   cfg.value_hidden_layer_sizes)
+                                   cfg.value_hidden_layer_sizes, head_reduction=cfg.adversary_head_reduction)
         self.game = Game(self.env, self.protagonist, self.adversary, cfg.eta, cfg.kappa, cfg.normalize_observations,
                          protagonist_mean=bool(cfg.frozen_protagonist) and cfg.victim_action == "mean")
         self.clean_game = Game(self.env, self.protagonist, Adversary("none", d_s, d_a), 0.0, 0.0,
@@ -158,9 +159,42 @@ class Trainer:
             p, b, log_prob_entropy=net.log_prob_entropy, value=net.value,
             clipping_epsilon=cfg.clipping_epsilon, vf_cost=cfg.vf_cost, entropy_cost=cfg.entropy_cost,
             normalize_advantage=cfg.normalize_advantage)
-        return ppo.update(player, data, key, optimizer=self.optimizer, loss_fn=loss_fn,
-                          num_epochs=cfg.num_updates_per_batch, num_minibatches=cfg.num_minibatches,
-                          entropy_noise=cfg.entropy_estimator == "tanh")
+        updated, metrics = ppo.update(player, data, key, optimizer=self.optimizer, loss_fn=loss_fn,
+                                      num_epochs=cfg.num_updates_per_batch, num_minibatches=cfg.num_minibatches,
+                                      entropy_noise=cfg.entropy_estimator == "tanh")
+        metrics.update(self._policy_change(net, player.params, updated.params, data))
+        return updated, metrics
+
+    def _policy_change(self, net, old_params, new_params, data):
+        """The exact KL(before || after) of this update over the iteration's batch, and the updated
+        policy's mean log-std. PPO's approx_kl is a minibatch estimate taken during the epochs and,
+        for the two-head adversary with the paper's mean, of half the joint log-ratio; this is the
+        trust region the update actually moved (issue 43). The adversary's log-std is also given
+        per perturbed part: a std far above 1 means its tanh outputs saturate at the budget's edge."""
+        obs = data["obs"].reshape((-1,) + data["obs"].shape[2:])
+        raw = data["raw"].reshape((-1,) + data["raw"].shape[2:])
+        loc0, scale0 = net.distribution(old_params, obs, raw)
+        loc1, scale1 = net.distribution(new_params, obs, raw)
+        log_std = jnp.log(scale1)
+        out = {"kl": jnp.mean(gaussian_kl(loc0, scale0, loc1, scale1)), "log_std": jnp.mean(log_std)}
+        if net is self.adversary:
+            part_s, part_a = net.split(log_std)
+            if net.perturbs_obs:
+                out["log_std_obs"] = jnp.mean(part_s)
+            if net.kind != "obs":
+                out["log_std_action"] = jnp.mean(part_a)
+        return out
+
+    def _saturation(self, raw_a):
+        """The fraction of the adversary's outputs with |a_bar| > 0.95, per part: how often it spends
+        its whole budget (a learned adversary's raw output is pre-tanh, a random one's is a_bar)."""
+        if not self.adversary.learned and self.adversary.kind != "random":
+            z = jnp.zeros(())
+            return z, z
+        a_bar = raw_a if self.adversary.kind == "random" else jnp.tanh(raw_a)
+        a_s, a_a = self.adversary.split(a_bar)
+        frac = lambda x: jnp.mean(jnp.abs(x) > SATURATED) if x.shape[-1] else jnp.zeros(())  # noqa: E731
+        return frac(a_s), frac(a_a)
 
     def _maybe(self, pred, fn, player):
         out_shape = jax.eval_shape(fn, player)
@@ -214,9 +248,11 @@ class Trainer:
         for tree in (prot.params, adv.params, metrics):
             for leaf in jax.tree_util.tree_leaves(tree):
                 finite = finite & jnp.all(jnp.isfinite(leaf))
+        sat_s, sat_a = self._saturation(traj["raw_a"])
         metrics.update(train_return=last_return, episodes=episodes, finite=finite, diverged=traj["diverged"].sum(),
                        **{"attack/obs_budget_used": traj["obs_budget_used"].mean(),
-                          "attack/action_budget_used": traj["action_budget_used"].mean()})
+                          "attack/action_budget_used": traj["action_budget_used"].mean(),
+                          "attack/obs_saturation": sat_s, "attack/action_saturation": sat_a})
         new = TrainState(protagonist=prot, adversary=adv, env_state=env_state, reset_pool=state.reset_pool, key=key,
                          iteration=state.iteration + 1, last_return=last_return)
         return new, metrics
