@@ -11,7 +11,9 @@
 # before the deadline pause at a checkpoint and resume on the next call (from the folder left on a
 # warm machine, or from the carried parts in results/stability-carry/<suite name>/).
 #
-# Environment: STAB_MINUTES (9), STAB_ARMS (the order below), ASABENCH_COMMIT.
+# Environment: STAB_MINUTES (9), STAB_ARMS (the order below), STAB_RESULTS (where the results
+# folders live: results/, or a folder outside a carried copy of the tree, which a call replaces),
+# ASABENCH_COMMIT.
 set -uo pipefail
 T0=$(date +%s)
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
@@ -19,6 +21,7 @@ cd "$REPO"
 MINUTES="${STAB_MINUTES:-9}"
 ARMS="${STAB_ARMS:-stability:asa stability-tanh:asa stability-sum:asa stability:nhybrid stability-tanh:nhybrid stability:ppo stability-tanh:ppo}"
 OUTDIR="${OUT:-/tmp/stability-out}"
+RESROOT="${STAB_RESULTS:-results}"
 mkdir -p "$OUTDIR"
 exec > >(tee -a "$OUTDIR/stability.log") 2>&1
 stamp() { echo "[$(date +%H:%M:%S) +$(( $(date +%s) - T0 ))s] $*"; }
@@ -36,7 +39,7 @@ stamp "arms: $ARMS"
 
 for arm in $ARMS; do
   suite="${arm%%:*}"; method="${arm##*:}"
-  res="results/$suite-gpu"
+  res="$RESROOT/$suite-gpu"
   if [ ! -f "$res/registry.sqlite" ] && ls "results/stability-carry/$suite/registry.tar.gz.part"* >/dev/null 2>&1; then
     mkdir -p "$res" && cat "results/stability-carry/$suite/registry.tar.gz.part"* | tar -xzf - -C "$res" \
       && stamp "unpacked the carried registry of $suite"
@@ -51,7 +54,7 @@ for arm in $ARMS; do
   stamp "train $arm rc=${PIPESTATUS[0]}"
 done
 
-for res in results/stability*-gpu; do
+for res in "$RESROOT"/stability*-gpu; do
   name="$(basename "$res" -gpu)"
   [ -f "$res/registry.sqlite" ] || continue
   python3 -m asabench.cli ls --results "$res" 2>&1 | tail -12
