@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from asabench.normalizer import init_stats
-from asabench.perturbation import perturb_action, perturb_observation
+from asabench.perturbation import check_threat, perturb_action
 from asabench.ppo import PlayerState
 from asabench.rollout import Game
 
@@ -21,10 +21,11 @@ from asabench.rollout import Game
 def evaluation_action(game: Game, prot, adv, obs, key, deterministic: bool = True):
     """The action that reaches the environment in an evaluation step: the adversary perturbs the
     observation, the protagonist acts on it (its mean action if `deterministic`), the adversary
-    perturbs the action. Both backends step with it (dm_control's outside JAX)."""
+    perturbs the action. Both backends step with it (dm_control's outside JAX). The observation is
+    perturbed under the game's threat model (`Game.perceive`)."""
     k_a, k_p = jax.random.split(key)
     a_s, a_a, _, _ = game.perturbation(adv, obs, k_a)
-    x = game.protagonist_input(prot, perturb_observation(obs, a_s, game.kappa))
+    x = game.protagonist_input(prot, game.perceive(prot, obs, a_s))
     if deterministic:
         action = game.protagonist.mode(prot.params, x)
     else:
@@ -113,6 +114,8 @@ class GridKey(NamedTuple):
     adversary: object  # an Adversary or a WhiteBoxAdversary network
     episodes: int
     deterministic: bool
+    threat: str = "multiplicative"
+    """The observation threat model (`perturbation.THREAT_MODELS`); the default is the programs' of old."""
 
     def reset(self) -> tuple:
         """What the reset program depends on: all attack kinds of a task share it."""
@@ -121,7 +124,7 @@ class GridKey(NamedTuple):
     def rollout(self) -> tuple:
         """What the rollout program depends on (the episode count comes with the reset's state)."""
         return (self.task, self.impl, self.action_repeat, self.episode_length, self.protagonist, self.adversary,
-                self.deterministic)
+                self.deterministic, self.threat)
 
 
 @dataclass(frozen=True)
@@ -185,15 +188,19 @@ def _reset_program(task: str, impl: str, action_repeat: int, episode_length: int
 
 @functools.lru_cache(maxsize=64)
 def _rollout_program(task: str, impl: str, action_repeat: int, episode_length: int, protagonist: Protagonist,
-                     adversary, deterministic: bool):
-    """jit(vmap over cells) of `outcomes_from`: one attack kind's episodes from their resets."""
+                     adversary, deterministic: bool, threat: str = "multiplicative"):
+    """jit(vmap over cells) of `outcomes_from`: one attack kind's episodes from their resets, the
+    observations perturbed under `threat` (a white-box attacker searches the same threat model)."""
+    check_threat(threat)
     env = _grid_env(task, impl, action_repeat, episode_length)
     whitebox = isinstance(adversary, WhiteBoxAdversary)
+    if whitebox:
+        adversary = replace(adversary, threat=threat)
 
     def cell(prot, adv, eta, kappa, mass, damping, state, key):
         if whitebox:
             adv = whitebox_state(prot, kappa, env.obs_size)
-        game = Game(env, protagonist, adversary, eta, kappa)
+        game = Game(env, protagonist, adversary, eta, kappa, threat=threat)
         with scaled_model(env, mass, damping):
             return outcomes_from(game, prot, adv, state, key, deterministic)
 

@@ -1,7 +1,8 @@
 """One joint rollout of protagonist and adversary (a `lax.scan` over agent steps).
 
 Each step: the adversary observes the true state s and samples a_bar; the protagonist sees
-s_tilde = s (1 + kappa a_bar_s) and samples a; the environment receives
+s_tilde = s (1 + kappa a_bar_s) (or, under the additive threat model, s + kappa sigma a_bar_s: see
+`asabench.perturbation`) and samples a; the environment receives
 clip(a + eta a_bar_a). The same transitions train both players (the adversary's reward is -r),
 so no second rollout is needed.
 """
@@ -15,8 +16,8 @@ import jax.numpy as jnp
 
 from asabench.envs import EnvState, TaskEnv, select
 from asabench.networks import Adversary, Protagonist
-from asabench.normalizer import normalize
-from asabench.perturbation import perturb_action, perturb_observation
+from asabench.normalizer import normalize, std
+from asabench.perturbation import check_threat, observation_bounds, perceived_observation, perturb_action
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,31 @@ class Game:
     normalize_observations: bool = True
     protagonist_mean: bool = False
     """A frozen victim that acts with its mean action (config victim_action='mean')."""
+    threat: str = "multiplicative"
+    """The observation threat model (`perturbation.THREAT_MODELS`). Training always uses the paper's
+    multiplicative one; the additive one scales the ball by the victim protagonist's normaliser std."""
+
+    def __post_init__(self):
+        check_threat(self.threat)
+        # A white-box attacker searches its own copy of the ball: it must be this game's.
+        searched = getattr(self.adversary, "threat", self.threat)
+        if searched != self.threat:
+            raise ValueError(f"the adversary searches the {searched} threat model but the game is {self.threat}; "
+                             f"build it with threat={self.threat!r}")
+
+    def observation_scale(self, prot):
+        """The additive threat model's per-feature sigma: the victim's running normaliser std (1 where
+        its statistics are empty, as with normalize_observations off). None for the multiplicative."""
+        return None if self.threat == "multiplicative" else std(prot.stats)
+
+    def perceive(self, prot, obs, a_s):
+        """What the protagonist `prot` sees of the true observations `obs` under a_bar_s: every place
+        that perturbs an observation goes through here."""
+        return perceived_observation(obs, a_s, self.kappa, self.threat, self.observation_scale(prot))
+
+    def observation_bounds(self, prot, obs):
+        """-> (lo, hi): the elementwise box of everything `perceive` can return for `obs`."""
+        return observation_bounds(obs, self.kappa, self.threat, self.observation_scale(prot))
 
     def perturbation(self, adv, obs, key, deterministic=False):
         """-> (a_bar_s, a_bar_a, raw, log_prob) for a batch of true observations."""
@@ -48,7 +74,7 @@ class Game:
         perturbed action for the env)."""
         k_a, k_p = jax.random.split(key)
         a_s, a_a, raw_a, logp_a = self.perturbation(adv, obs, k_a)
-        obs_p = perturb_observation(obs, a_s, self.kappa)
+        obs_p = self.perceive(prot, obs, a_s)
         if self.protagonist_mean:
             # Only a frozen victim acts so, and it never learns: its raw action and log-prob are unused.
             action = self.protagonist.mode(prot.params, self.protagonist_input(prot, obs_p))
@@ -87,11 +113,14 @@ def unroll(game: Game, prot, adv, env_state: EnvState, first_state: EnvState, ke
 
     keys = jax.random.split(key, length + 1)
     env_state, traj = jax.lax.scan(step, env_state, keys[:-1])
-    return env_state, traj, seen_final(game, adv, env_state.obs, keys[-1])
+    return env_state, traj, seen_final(game, adv, env_state.obs, keys[-1], prot)
 
 
-def seen_final(game: Game, adv, final_obs, key):
+def seen_final(game: Game, adv, final_obs, key, prot=None):
     """The protagonist's view of true states it has not acted on ([..., obs]: where an unroll or an
-    episode ended), drawn from the adversary as at every step it acted on; the identity where kappa = 0."""
+    episode ended), drawn from the adversary as at every step it acted on; the identity where kappa = 0.
+    `prot` (the protagonist's PlayerState) is needed only by the additive threat model's sigma."""
+    if prot is None and game.threat != "multiplicative":
+        raise ValueError(f"seen_final under the {game.threat} threat model needs the protagonist (prot=)")
     a_s, _, _, _ = game.perturbation(adv, final_obs, key)
-    return perturb_observation(final_obs, a_s, game.kappa)
+    return game.perceive(prot, final_obs, a_s)
