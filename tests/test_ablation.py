@@ -40,7 +40,7 @@ def _registry(tmp_path, train_values, eval_values):
     con = sqlite3.connect(path)
     con.execute("create table runs (run_id, kind, method, seed, status, config_json)")
     con.execute("create table curves (run_id, step, kind, value)")
-    cfg = {"batch_size": 2, "num_minibatches": 1, "unroll_length": 5, "action_repeat": 1,
+    cfg = {"method": "asa", "batch_size": 2, "num_minibatches": 1, "unroll_length": 5, "action_repeat": 1,
            "protagonist_phase": 1, "adversary_phase": 1}
     con.execute("insert into runs values ('r', 'train', 'asa', 0, 'completed', ?)", (json.dumps(cfg),))
     per_iter = 10

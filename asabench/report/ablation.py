@@ -11,7 +11,9 @@ run stores:
 * the exact KL(before || after) of each player's updates (median over its updates);
 * collapses: iterations whose training return fell by at least COLLAPSE below the one before,
   with the player whose update came just before the rollout that showed the fall. Players
-  alternate every iteration, so with no link between the two about half of the falls follow each.
+  alternate every iteration, so with no link between the two about half of the falls follow each;
+* trust-region blow-ups: protagonist updates whose exact KL exceeded BLOWUP_KL (the median update
+  moves by about 0.02), and how many falls had one in the two iterations before.
 
 `compute` returns tables (pandas), `plot` draws them, `write` puts both beside a results folder:
     python -m asabench.report.ablation OUT LABEL=RESULTS:METHOD [LABEL=RESULTS:METHOD ...]
@@ -27,11 +29,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from asabench.methods import get_method
 from asabench.stats import iqm, stratified_bootstrap_ci
 
 LEARNED = 700.0  # issue 43's bar: the paper's PendulumSwingup returns are 800-930
 COLLAPSE = 150.0  # a fall of the training return within one iteration
 SECOND_HALF = 0.5
+BLOWUP_KL = 1.0  # nats: fifty times a typical protagonist update's exact KL
 
 
 def _read(registry: Path, method: str) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -54,6 +58,8 @@ def _phase_before(step: float, cfg: dict) -> str:
     prev = it - 1
     if prev < 0:
         return "none"
+    if not get_method(cfg["method"]).learned:  # no adversary: the protagonist learns every iteration
+        return "protagonist"
     cycle = cfg["protagonist_phase"] + cfg["adversary_phase"]
     return "protagonist" if prev % cycle < cfg["protagonist_phase"] else "adversary"
 
@@ -84,11 +90,15 @@ def per_seed(registry: Path, method: str, arm: str) -> pd.DataFrame:
             return float(how(g["value"].to_numpy(float))) if g is not None and not g.empty else np.nan
 
         falls = {"protagonist": 0, "adversary": 0, "none": 0}
+        kl = series.get("protagonist/kl")
+        kl = dict(zip(kl["step"].to_numpy(float), kl["value"].to_numpy(float))) if kl is not None else {}
+        blown = 0
         tr = series.get("train")
         if tr is not None and len(tr) > 1:
             v, s = tr["value"].to_numpy(float), tr["step"].to_numpy(float)
             for i in np.nonzero(v[1:] <= v[:-1] - COLLAPSE)[0] + 1:
                 falls[_phase_before(s[i], cfg)] += 1
+                blown += any(kl.get(s[j], 0.0) > BLOWUP_KL for j in (i - 1, i - 2) if j >= 0)
         rows.append({
             "arm": arm, "seed": int(r.seed), "run_id": r.run_id, "status": r.status,
             "final": float(ev[-1]), "peak": float(ev.max()),
@@ -100,6 +110,7 @@ def per_seed(registry: Path, method: str, arm: str) -> pd.DataFrame:
             "kl_protagonist": overall("protagonist/kl", np.median), "kl_adversary": overall("adversary/kl", np.median),
             "approx_kl_adversary": overall("adversary/approx_kl", np.median),
             "falls_after_protagonist": falls["protagonist"], "falls_after_adversary": falls["adversary"],
+            "kl_blowups": int(sum(x > BLOWUP_KL for x in kl.values())), "falls_after_blowup": int(blown),
         })
     return pd.DataFrame(rows)
 
@@ -113,7 +124,8 @@ def summarise(seeds: pd.DataFrame) -> pd.DataFrame:
                "iqm_final": fin[0], "iqm_final_lo": fin[1], "iqm_final_hi": fin[2],
                "iqm_peak": peak[0], "iqm_peak_lo": peak[1], "iqm_peak_hi": peak[2],
                "falls_after_protagonist": int(g["falls_after_protagonist"].sum()),
-               "falls_after_adversary": int(g["falls_after_adversary"].sum())}
+               "falls_after_adversary": int(g["falls_after_adversary"].sum()),
+               "kl_blowups": int(g["kl_blowups"].sum()), "falls_after_blowup": int(g["falls_after_blowup"].sum())}
         for col in ("adv_log_std_obs", "adv_log_std_action", "adv_log_std_max", "obs_budget_used",
                     "action_budget_used", "obs_saturation", "action_saturation", "kl_protagonist", "kl_adversary",
                     "approx_kl_adversary"):
@@ -187,8 +199,9 @@ def markdown(summary: pd.DataFrame) -> str:
 
     lines = ["| arm | seeds | learned (peak >= 700) | ended >= 700 | IQM final [95% CI] | IQM peak [95% CI] | "
              "adv. log-std obs / action | max adv. log-std | saturated obs / action | budget used obs / action | "
-             "KL prot. / adv. (median) | adv. approx_kl | falls after prot. / adv. update |",
-             "|" + "---|" * 13]
+             "KL prot. / adv. (median) | adv. approx_kl | falls after prot. / adv. update | prot. updates with KL > 1 | "
+             "falls after one |",
+             "|" + "---|" * 15]
     for r in summary.to_dict("records"):
         def pair(a, b, f="{:.2f}"):
             return " / ".join("-" if not np.isfinite(r[k]) else f.format(r[k]) for k in (a, b))
@@ -199,7 +212,8 @@ def markdown(summary: pd.DataFrame) -> str:
             f"{pair('obs_saturation', 'action_saturation')} | {pair('obs_budget_used', 'action_budget_used')} | "
             f"{pair('kl_protagonist', 'kl_adversary', '{:.4f}')} | "
             f"{'-' if not np.isfinite(r['approx_kl_adversary']) else format(r['approx_kl_adversary'], '.4f')} | "
-            f"{r['falls_after_protagonist']} / {r['falls_after_adversary']} |")
+            f"{r['falls_after_protagonist']} / {r['falls_after_adversary']} | {r['kl_blowups']} | "
+            f"{r['falls_after_blowup']} |")
     return "\n".join(lines) + "\n"
 
 
