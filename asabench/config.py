@@ -92,9 +92,9 @@ class TrainConfig:
     """Save a checkpoint every this many iterations (and always at the end)."""
     entropy_estimator: str = "gaussian"
     """The entropy in both players' bonus. 'gaussian': the unsquashed Gaussian's, which grows without
-    bound with the scale and so pulls toward saturated outputs (every stored result so far). 'tanh':
-    brax's sampled estimate for the tanh-squashed policy (bounded by log 2 per dimension); on the
-    CPU learning test it learned more slowly (README design notes)."""
+    bound with the scale and so pulls toward saturated outputs. 'tanh': brax's sampled estimate for
+    the tanh-squashed policy (bounded by log 2 per dimension); at paper scale it trained PPO,
+    N-HYBRID-PPO and ASA-PPO worse (results/reference/stability-h200/, README design notes)."""
     adversary_head_reduction: str = "mean"
     """How ASA-PPO's two-head adversary combines its heads' log-probabilities and entropies: 'mean',
     the paper's Eqs. 20-21, or 'sum', the joint policy's exact log-probability. The mean halves the

@@ -7,6 +7,7 @@ networks (hidden (8, 8)), CPU only.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -954,3 +955,50 @@ def test_small_scale_features_are_normalised_to_unit_scale():
     stats = update_stats(init_stats(2), jnp.asarray(x, jnp.float32))
     np.testing.assert_allclose(np_(std(stats)), x.astype(np.float32).astype(np.float64).std(0), rtol=1e-2)
     np.testing.assert_allclose(np_(normalize(stats, jnp.asarray(x, jnp.float32))).std(0), 1.0, rtol=2e-2)
+
+
+def test_two_head_sum_reduction_is_the_joint_log_prob_and_entropy(two_head):
+    # adversary_head_reduction = "sum": the joint policy's exact log-probability, log pi_s + log pi_a
+    # (the action head conditioned on the sampled a_bar_s), against the same numpy reference.
+    adv, params, obs = two_head
+    summed = dataclasses.replace(adv, head_reduction="sum")
+    rng = np.random.default_rng(26)
+    raw = rng.normal(size=(6, OBS + ACT)) * 1.5
+    _, ls, la = ref_two_head(params, np_(obs), np.tanh(raw[:, :OBS]))
+    lp_s, lp_a = ref_normal_log_prob(ls, raw[:, :OBS]), ref_normal_log_prob(la, raw[:, OBS:])
+    lp, ent = summed.log_prob_entropy(params, obs, jnp.asarray(raw, jnp.float32))
+    np.testing.assert_allclose(np_(lp), lp_s + lp_a, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np_(ent), ref_normal_entropy(ls) + ref_normal_entropy(la), rtol=1e-5, atol=1e-5)
+    a_s, a_a, raw_drawn, logp = summed.sample(params, obs, jax.random.PRNGKey(9))
+    np.testing.assert_allclose(np_(logp), np_(summed.log_prob_entropy(params, obs, raw_drawn)[0]), rtol=1e-5, atol=1e-5)
+    # the perturbation itself does not depend on the reduction
+    b_s, b_a, raw_mean, _ = adv.sample(params, obs, jax.random.PRNGKey(9))
+    np.testing.assert_array_equal(np_(a_s), np_(b_s))
+    np.testing.assert_array_equal(np_(raw_drawn), np_(raw_mean))
+    with pytest.raises(ValueError, match="valid"):
+        Adversary("two_head", OBS, ACT, HID, HID, head_reduction="max")
+
+
+def test_distribution_and_exact_kl_vs_numpy(two_head):
+    # The trainer's exact KL(before || after): closed form over the whole raw vector, the two-head
+    # action part conditioned on the sample's a_bar_s; checked against a Monte-Carlo estimate.
+    from asabench.networks import gaussian_kl
+
+    adv, params, obs = two_head
+    other = randomize_biases(params, 27)
+    rng = np.random.default_rng(28)
+    raw = jnp.asarray(rng.normal(size=(6, OBS + ACT)), jnp.float32)
+    loc0, s0 = adv.distribution(params, obs, raw)
+    _, ls, la = ref_two_head(params, np_(obs), np.tanh(np_(raw)[:, :OBS]))
+    ref_loc = np.concatenate([ls[:, :OBS], la[:, :ACT]], -1)
+    ref_scale = np.concatenate([np.logaddexp(0, ls[:, OBS:]), np.logaddexp(0, la[:, ACT:])], -1) + 1e-3
+    np.testing.assert_allclose(np_(loc0), ref_loc, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np_(s0), ref_scale, rtol=1e-5, atol=1e-5)
+    loc1, s1 = adv.distribution(other, obs, raw)
+    kl = np_(gaussian_kl(loc0, s0, loc1, s1))
+    x = np_(loc0)[None] + np_(s0)[None] * rng.normal(size=(200_000,) + loc0.shape)
+    logp = lambda m, s: np.sum(-0.5 * ((x - m) / s) ** 2 - np.log(s) - 0.5 * np.log(2 * np.pi), -1)  # noqa: E731
+    mc = (logp(np_(loc0), np_(s0)) - logp(np_(loc1), np_(s1))).mean(0)
+    np.testing.assert_allclose(kl, mc, rtol=0.05, atol=0.01)
+    assert np.all(kl > 0)
+    np.testing.assert_allclose(np_(gaussian_kl(loc0, s0, loc0, s0)), 0.0, atol=1e-6)
