@@ -286,7 +286,10 @@ def attacker_jobs(suite: Suite, prot: Protagonists) -> list[tuple[list[str], str
                     for b in suite.budgets:
                         add(ids, kind, b)
         if suite.fig5 and method in ("nr", "atla"):
-            add(ids, "obs" if method == "nr" else "action", eta or kappa)
+            # One fresh cross-type attacker per evaluated budget: an attacker trained at 0.05 and
+            # evaluated at 0.25 never learned to use the larger budget (issue 42).
+            for b in suite.budgets:
+                add(ids, "obs" if method == "nr" else "action", b)
     return [(ids, kind, eta, kappa) for (kind, eta, kappa, _), ids in jobs.items()]
 
 
@@ -364,9 +367,8 @@ def eval_cells(suite: Suite, prot: Protagonists, registry,
     def add(*new):
         (cells.extend if ready else pending.update)(new)
 
-    def learned(run_id, kind, eta, kappa, attacker_budget=None):
-        ae, ak = attacker_budget or (eta, kappa)
-        who = attackers.get((run_id, kind, ae, ak)) if ready else None
+    def learned(run_id, kind, eta, kappa):
+        who = attackers.get((run_id, kind, eta, kappa)) if ready else None
         if who is not None and not _all_completed(registry, [who]):
             who = None
         if who is None:
@@ -397,10 +399,9 @@ def eval_cells(suite: Suite, prot: Protagonists, registry,
                     add(EvalCell(run_id, "co-trained", e, k, episodes=n))
             if method in ("nr", "atla") and suite.fig5:
                 other = "obs" if method == "nr" else "action"
-                trained_at = grids.budget_pair(other, method, eta or kappa)
                 for b in suite.budgets:
                     e, k = grids.budget_pair(other, method, b)
-                    learned(run_id, other, e, k, attacker_budget=trained_at)
+                    learned(run_id, other, e, k)  # the attacker of that budget
             if method == "ppo":
                 for kind in suite.fig6_attacks:
                     for b in suite.budgets:

@@ -189,8 +189,12 @@ def test_the_shipped_suite_finds_every_one_of_its_runs_in_the_reference(tmp_path
     plan = suites.sweep(suites.load_suite(REF / "suite.toml"), Registry(tmp_path), dry_run=True, progress=False,
                         log=lambda *_: None)
     assert plan["train"] == {"cells": 5, "todo": 0, "steps_todo": 0}
-    assert plan["attack"] == {"groups": 26, "todo": 0, "steps_todo": 0}
-    assert plan["eval"]["todo"] == 0 and plan["eval"]["waiting"] == 0 and plan["eval"]["cells"] == 252
+    # Figure 5's cross-type attackers are now trained at each evaluated budget (issue 42): the
+    # reference holds them at 0.05 only, so NR-PPO's observation and ATLA-PPO's action attackers at
+    # 0.15 and 0.25 (2 x 2 groups of 3 seeds x 2e7 steps) are still to train, and their 12 cells wait.
+    cfg_steps = 3 * 7 * 32 * 1024 * 25 * 4  # seeds x iterations x env steps per iteration of 2e7
+    assert plan["attack"] == {"groups": 30, "todo": 4, "steps_todo": 4 * cfg_steps}
+    assert plan["eval"]["todo"] == 0 and plan["eval"]["waiting"] == 12 and plan["eval"]["cells"] == 240
     # and the report's account of the suite agrees
     held = suites.progress_of(suites.load_suite(REF / "suite.toml"), Registry(tmp_path))
-    assert held == {"train": (5, 5), "attackers": (26, 26), "evaluations": (252, 252), "waiting": 0}
+    assert held == {"train": (5, 5), "attackers": (26, 30), "evaluations": (240, 240), "waiting": 12}
