@@ -177,7 +177,22 @@ def _coerce(name: str, value: Any) -> Any:
             return tuple(_whole(v) for v in value)
         return str(value)
     except (TypeError, ValueError, OverflowError):  # OverflowError: int(float('inf'))
-        raise ConfigError(f"config key '{name}' expects {kind.__name__}, got {value!r}") from None
+        shown = value if not isinstance(value, list) or len(value) != 1 else value[0]
+        raise ConfigError(f"config key '{name}' expects {_EXPECTS.get(kind, kind.__name__)}, got {shown!r}"
+                          f" (e.g. {name}={_example(name)})") from None
+
+
+_EXPECTS = {tuple: "a comma-separated list of whole numbers", int: "a whole number", float: "a number",
+            bool: "true or false", str: "text"}
+
+
+def _example(name: str) -> str:
+    default = _FIELDS[name].default
+    if isinstance(default, tuple):  # --set's syntax; a TOML file writes the list, [256, 256]
+        return ",".join(str(v) for v in default) or "256,256"
+    if isinstance(default, bool):
+        return "true" if not default else "false"
+    return str(default)
 
 
 def _whole(value: Any) -> int:

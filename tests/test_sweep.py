@@ -186,9 +186,9 @@ _OK = '[suite]\ntasks = ["CartpoleBalance"]\ntable_budget = { CartpoleBalance = 
     ('[eval]\nepisodes = "20"\n', "[eval] episodes must be a number (got '20')"),
     ('[attack]\nsteps = inf\n', "[attack] steps must be a whole number (got inf)"),
     # TOML values of the wrong type are errors, not coerced (true as 1, 32.7 as 32, 2 as true)
-    ('[train]\nnum_envs = true\n', "config key 'num_envs' expects int, got True"),
-    ('[train]\npolicy_hidden_layer_sizes = [32.7, 32]\n', "config key 'policy_hidden_layer_sizes' expects tuple"),
-    ('[train]\nnormalize_observations = 2\n', "config key 'normalize_observations' expects bool, got 2"),
+    ('[train]\nnum_envs = true\n', "config key 'num_envs' expects a whole number, got True"),
+    ('[train]\npolicy_hidden_layer_sizes = [32.7, 32]\n', "config key 'policy_hidden_layer_sizes' expects a comma-separated list"),
+    ('[train]\nnormalize_observations = 2\n', "config key 'normalize_observations' expects true or false, got 2"),
     ('[eval]\nepisodes = 8.7\n', "[eval] episodes must be a whole number (got 8.7)"),
     ('[attack]\ntrain = 5\n', "[attack] train must be a table of config keys"),
     # each list feeds one stage, which would otherwise fail only when it came
