@@ -169,7 +169,10 @@ def _stopped_at_a_checkpoint(registry: Registry, run_id: str) -> str | None:
 
 
 def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, force: bool,
-                victims: dict[int, str] | None = None) -> list[SeedRun]:
+                victims: dict[int, str] | None = None, busy: dict[int, str] | None = None) -> list[SeedRun]:
+    """Claim every seed this process can; `busy` collects {seed: why} for those another live
+    process holds (RunBusyError if that is every seed)."""
+    busy = {} if busy is None else busy
     if not (resume or force):
         # Refuse before claiming: a claim records who ran it and overwrites the row's status, and
         # a refused command should leave a stale or paused run reading as it did.
@@ -178,10 +181,17 @@ def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, fo
             if status is not None:
                 raise RunStoppedError(f"run {run_id} was stopped part-way ({status}); pass --resume to continue it "
                                       "or --force to restart it")
+    from asabench.registry import RunBusyError
+
     runs: list[SeedRun] = []
     for seed, run_id in zip(seeds, run_ids(cfg, seeds)):
         try:
             claim = _claim(registry, cfg, seed, run_id, victims, force)
+        except RunBusyError as e:
+            # Another process trains this seed: leave it to that process and train the others, so
+            # overlapping seed groups (0-1 beside 1-2) still train every seed (issue 44).
+            busy[int(seed)] = str(e)
+            continue
         except BaseException:
             for r in runs:  # release the seeds this call already holds, so a retry is not blocked
                 if r.claim != "completed":
@@ -199,6 +209,9 @@ def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, fo
                     registry.fail_run(r.run_id, "not started: another seed of the group needs --resume")
             raise RunStoppedError(f"run {run_id} was stopped part-way; pass --resume to continue it or --force to restart it")
         runs.append(SeedRun(int(seed), run_id, claim, (victims or {}).get(int(seed))))
+    if busy and not runs:
+        raise RunBusyError(next(iter(busy.values())) if len(busy) == 1 else
+                           f"every seed is being trained by another process: {'; '.join(busy.values())}")
     return runs
 
 
@@ -214,7 +227,10 @@ def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, 
     """
     if bool(victims) != bool(cfg.frozen_protagonist):
         raise ValueError("victims and cfg.frozen_protagonist go together")
-    runs = claim_seeds(registry, cfg, seeds, resume=resume, force=force, victims=victims)
+    busy: dict[int, str] = {}
+    runs = claim_seeds(registry, cfg, seeds, resume=resume, force=force, victims=victims, busy=busy)
+    for seed, why in busy.items():
+        log(f"seed {seed} is left to the process that holds it: {why}")
     todo = [r for r in runs if r.claim != "completed"]
     for r in runs:
         if r.claim == "completed":
@@ -227,6 +243,7 @@ def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, 
                         "evaluated or attacked until it is retrained (--force)")
             log(f"{r.run_id}: already completed, reusing (pass --force to retrain){gone}")
     if not todo:
+        _raise_busy(busy, runs)
         return [r.run_id for r in runs]
     try:
         victim_policy = None if not victims else (lambda seed: load_policy(registry, victims[seed])[1])
@@ -244,7 +261,20 @@ def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, 
             except Exception:  # the registry itself may be what failed
                 pass
         raise
+    _raise_busy(busy, runs)
     return [r.run_id for r in runs]
+
+
+def _raise_busy(busy: dict[int, str], runs: list[SeedRun]) -> None:
+    """After the free seeds are stored: a non-zero exit that names the seeds another process holds,
+    so a script does not go on to evaluate them before that process has finished."""
+    if busy:
+        from asabench.registry import RunBusyError
+
+        done = ",".join(str(r.seed) for r in runs) or "none"
+        raise RunBusyError(f"seeds {','.join(map(str, sorted(busy)))} are being trained by another process "
+                           f"({'; '.join(busy.values())}); this command trained or found seeds {done}; "
+                           "wait for that process, then rerun")
 
 
 def _shared_iteration(found: list[list[Path]]) -> int | None:
