@@ -21,7 +21,9 @@ def _handler(signum, frame):
     first = _requested is None
     _requested = signum
     if _deferring and first:
-        return  # the first request waits for the block; a second (the user insisting) raises now
+        # The first request waits for the block; a second (the user insisting) raises now.
+        sys.stderr.write("stop requested: finishing the step in progress (again to stop at once)\n")
+        return
     raise KeyboardInterrupt(f"signal {signum}")
 
 
@@ -31,7 +33,13 @@ def deferred():
 
     For writes that must finish once begun: a checkpoint stopped half-way leaves orbax's writer
     threads running into interpreter shutdown (a traceback at exit), and the registry without
-    the curve points of a checkpoint that is on disk.
+    the curve points of a checkpoint that is on disk. And for JAX's tracing, lowering and
+    compiling: a KeyboardInterrupt raised in the middle of them (between two bytecodes of JAX's
+    Python, or in a callback XLA makes into Python) unwinds through MLIR and XLA objects that are
+    not built for it, and the process then died at exit with a segmentation fault, "double free
+    or corruption" or "pure virtual method called" after its clean message (issue 44: 3 of 8
+    SIGTERMs during a cold CartpoleBalance compile on the 2-core CPU). Training runs inside this
+    block and polls `check()` at every iteration, where raising is safe.
     """
     global _deferring
     _deferring += 1

@@ -316,7 +316,9 @@ def _initial_state(trainer: Trainer, todo: list[SeedRun], registry: Registry, vi
 def _train_group(cfg: TrainConfig, todo: list[SeedRun], registry: Registry, **kwargs):
     # Scoped, not process-wide: a later evaluation in this process must not inherit it by accident
     # (each path sets its own, precision.scoped), and jit keys its caches on the scope.
-    with precision.scoped(cfg.matmul_precision):
+    # A stop request is acted on only where the loop polls for it (interrupt.check, every
+    # iteration): raised inside JAX's tracing or compiling it crashed the process at exit.
+    with precision.scoped(cfg.matmul_precision), interrupt.deferred():
         return _train_group_scoped(cfg, todo, registry, **kwargs)
 
 

@@ -86,3 +86,51 @@ def test_a_request_during_a_deferred_write_waits_for_its_end_and_a_second_one_do
     with interrupt.deferred():  # no request: nothing raised
         done.append("quiet")
     assert done == ["written", "quiet"]
+
+
+def test_a_stop_during_training_setup_is_held_until_a_loop_boundary(monkeypatch, tmp_path):
+    # Issue 44: a KeyboardInterrupt raised inside JAX's tracing or compiling crashed the process at
+    # exit. Training is one deferred block: the handler only records a stop, and the training loop
+    # acts on it where it polls. Here the "compile" receives the signal and must run to its end.
+    reached = []
+
+    def setup_then_loop(cfg, todo, registry, **kwargs):
+        interrupt._handler(signal.SIGTERM, None)  # during tracing/compiling: must not raise here
+        reached.append("compiled")
+        interrupt.check()  # the loop's boundary: acts on it
+        reached.append("not reached")
+
+    monkeypatch.setattr(runner, "_train_group_scoped", setup_then_loop)
+    with pytest.raises(KeyboardInterrupt, match=f"signal {int(signal.SIGTERM)}"):
+        runner._train_group(tiny_config(method="ppo"), [], None, progress=False, victim_policy=None, log=print)
+    assert reached == ["compiled"]
+
+
+@pytest.mark.slow
+def test_sigterm_during_a_cold_compile_exits_130_without_a_native_crash(tmp_path):
+    # The issue's reproduction: an empty compile cache, SIGTERM while the first programs trace and
+    # compile. Before the fix 3 of 6 such trials (20-50 s in) died with a segmentation fault
+    # (rc 139) after the clean message; this CPU's cold compile of this command takes ~40-60 s.
+    import os
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    for delay in (12.0, 20.0):
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "asabench.cli", "train", "--config", str(root / "suites" / "smoke.toml"),
+             "--env", "CartpoleBalance", "--method", "ppo", "--steps", "1000", "--results",
+             str(tmp_path / f"r{delay:g}"), "--no-progress"],
+            cwd=root, env={**env, "ASABENCH_JAX_CACHE": str(tmp_path / f"cache{delay:g}")},
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 130, (proc.returncode, err[-2000:])
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert lines[-1].startswith("interrupted:"), err[-2000:]
+        for bad in ("Segmentation", "double free", "pure virtual", "terminate called", "Traceback"):
+            assert bad not in err, err[-2000:]
