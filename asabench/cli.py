@@ -247,11 +247,19 @@ def attack(
   asabench eval --run cheetahrun-nr --attack co-trained --eta 0.2 --mass-scale 1.5
 
   asabench eval --run pendulumswingup-ppo --backend dm_control
+
+  asabench eval --run pendulumswingup-ppo --attack mad-pgd --kappa 0.1 --threat additive
+
+  asabench eval --run pendulumswingup-ppo --attack hybrid --eta 0.05 --kappa 0.05 --attacker-mode mean
+
+  asabench eval --run pendulumswingup-ppo --attack search-hybrid --eta 0.05 --kappa 0.05 --scale cpu
+  (optimised against each seed first; the artefact is stored under the run's folder and reused)
 """)
 @command
 def eval_cmd(
     run: List[str] = typer.Option(..., help="Protagonist run id(s), unique prefixes or a seed group's prefix; repeatable."),
-    attack: str = typer.Option("none", "--attack", help="none, random, action, obs, naive-hybrid, hybrid, co-trained, mad, critic, mad-hybrid, critic-hybrid."),
+    attack: str = typer.Option("none", "--attack", help="none, random, action, obs, naive-hybrid, hybrid, co-trained, mad, critic, mad-hybrid, critic-hybrid, "
+                               "mad-pgd, critic-pgd, mad-pgd-hybrid, critic-pgd-hybrid, sarsa-obs, sarsa-hybrid, search-obs, search-action, search-hybrid."),
     target: Optional[str] = typer.Option(None, help="For --attack random: obs, action or hybrid \\[default: hybrid]."),
     eta: Optional[float] = typer.Option(None, help="Action budget (every attack but none needs eta or kappa above 0) "
                                         "\\[default: 0; for co-trained, the run's own training eta]."),
@@ -263,16 +271,32 @@ def eval_cmd(
     mass_scale: float = typer.Option(1.0, help="Scale every body's mass (Figure 8)."),
     damping_scale: float = typer.Option(1.0, help="Scale every joint's damping (Figure 8)."),
     backend: str = typer.Option("mjx", help="mjx (the training simulator) or dm_control (C MuJoCo, sim-to-sim)."),
+    threat: str = typer.Option("multiplicative", help="Observation threat model: multiplicative (the paper's s (1 + kappa d)) "
+                               "or additive (s + kappa sigma d, sigma the victim's observation std)."),
+    attacker_mode: str = typer.Option("sample", help="A learned or co-trained attacker samples its policy (sample) or acts "
+                                      "with its mean (mean)."),
+    scale: str = typer.Option("paper", help="For sarsa-* and search-*: the optimisation budget, paper (GPU-sized), cpu or tiny."),
     results: Optional[Path] = typer.Option(None, help=RESULTS_HELP),
-    force: bool = typer.Option(False, help="Re-evaluate even if the registry has this cell."),
+    force: bool = typer.Option(False, help="Re-evaluate even if the registry has this cell (sarsa-*, search-*: optimise again)."),
 ):
     """Evaluate protagonist run(s) under one attack; the rows go into the registry."""
 
     from asabench import grids
-    from asabench.attacks import LEARNED, AttackError, check_budgets, get_attack
+    from asabench.attacks import ATTACKER_MODES, LEARNED, OPTIMISED, AttackError, check_budgets, get_attack
     from asabench.evaluation import EvalCell, evaluate_cells
+    from asabench.perturbation import THREAT_MODELS
 
     kind = get_attack(attack, target)
+    if threat not in THREAT_MODELS:
+        raise AttackError(f"unknown observation threat model '{threat}'; valid: {', '.join(THREAT_MODELS)}")
+    if attacker_mode not in ATTACKER_MODES:
+        raise AttackError(f"unknown --attacker-mode '{attacker_mode}'; valid: {', '.join(ATTACKER_MODES)}")
+    if attacker_mode == "mean" and kind.family not in ("learned", "co-trained"):
+        raise AttackError(f"--attacker-mode mean is for learned and co-trained attackers, not '{kind.name}'")
+    if kind.family in OPTIMISED:
+        from asabench.portfolio import check_scale
+
+        check_scale(scale)
     co_trained = kind.family == "co-trained"
     # Before the registry is read: a budget typo is not a missing attacker. A co-trained budget
     # left out is the run's own, so only the given ones can be checked yet.
@@ -301,7 +325,19 @@ def eval_cmd(
                 console.print(f"{run_id}: {len(found)} completed '{kind.name}' attackers match; using the newest, "
                               f"{who} (--attacker names another: {', '.join(found[:-1])})", highlight=False)
         cells.append(EvalCell(run_id, kind.name, e, k, who, mass_scale, damping_scale, episodes,
-                              not stochastic, backend))
+                              not stochastic, backend, threat if k > 0 else "multiplicative", attacker_mode))
+    if kind.family in OPTIMISED:  # the per-victim optimisation step, or its stored artefact
+        from dataclasses import replace
+
+        from asabench import portfolio as portfolio_mod
+
+        if (mass_scale, damping_scale) != (1.0, 1.0) or backend != "mjx":
+            raise AttackError(f"attack '{kind.name}' is optimised in the nominal mjx model; evaluate it there")
+        book = portfolio_mod.Portfolio(scale)
+        victims = {v.run_id: v for v in portfolio_mod.load_victims(reg, [c.run_id for c in cells])}
+        cells = [replace(c, artifact=portfolio_mod.ensure_artifact(reg, victims[c.run_id], book, c.attack, c.eta,
+                                                                   c.kappa, c.threat, force=force, log=console.print))
+                 for c in cells]
     stored = {c for c in cells if not force and reg.has_evaluation(c.spec())}
     if backend == "dm_control":
         from asabench.dmc_backend import evaluate_dmc_cells
@@ -314,6 +350,8 @@ def eval_cmd(
         dynamics = "" if (mass_scale, damping_scale) == (1.0, 1.0) else f" mass={mass_scale:g} damping={damping_scale:g}"
         console.print(f"{cell.run_id}  {kind.name} eta={cell.eta:g} kappa={cell.kappa:g}{dynamics}: "
                       f"[bold]{row['mean']:.1f} ± {row['std']:.1f}[/bold] over {len(row['returns'])} episodes ({backend})"
+                      + (f", {cell.threat} threat" if cell.threat != "multiplicative" else "")
+                      + (", attacker's mean action" if cell.attacker_mode == "mean" else "")
                       + (f", attacker {row['attacker']}" if row.get("attacker") else "")
                       + (f", [yellow]{row['diverged']} diverged[/yellow] (returns cut short)" if row.get("diverged") else "")
                       + (" [dim](stored earlier; --force recomputes)[/dim]" if cell in stored else ""))
@@ -331,6 +369,111 @@ def _co_trained_budgets(run: dict, eta: float | None, kappa: float | None) -> tu
         raise AttackError(f"run {run['run_id']} ({run['method']}) has no learned adversary to use as an attacker; "
                           f"--attack co-trained needs a run of {learned}")
     return (float(run["eta"]) if eta is None else eta, float(run["kappa"]) if kappa is None else kappa)
+
+
+class _Stages:
+    """The robustness command's progress bar: one bar per stage (optimising attacks, evaluating)."""
+
+    def __init__(self, bar):
+        self.bar, self.task = bar, None
+
+    def stage(self, description: str, total: int) -> None:
+        if self.task is not None:
+            self.bar.update(self.task, completed=self.bar.tasks[self.task].total)
+        self.task = self.bar.add_task(description, total=max(total, 1), completed=0 if total else 1)
+
+    def advance(self, n: int = 1) -> None:
+        if self.task is not None and n:
+            self.bar.advance(self.task, n)
+
+
+@app.command(epilog="""[bold]Examples[/bold]
+
+  asabench robustness --run pendulumswingup-ppo-db932e19c2-s1 --eta 0.05 --kappa 0.05 --scale cpu --results /tmp/quick-h200
+  (one seed of the shipped reference, on a CPU: copy results/reference/quick-h200 to /tmp first)
+
+  asabench robustness --run cheetahrun-asa --eta 0.1 --kappa 0.1
+  (every seed of a seed group, at the paper-sized optimisation budgets: a GPU's work)
+
+  asabench robustness --run pendulumswingup-nr --eta 0.15 --kappa 0.15 --threat additive --episodes 50
+""")
+@command
+def robustness(
+    run: List[str] = typer.Option(..., help="Protagonist run id(s), unique prefixes or a seed group's prefix (every seed); repeatable."),
+    eta: float = typer.Option(..., help="Action budget of the portfolio's hybrid budget, in (0, 1]; action members use (eta, 0)."),
+    kappa: float = typer.Option(..., help="Observation budget, in (0, 1]; observation members use (0, kappa)."),
+    threat: str = typer.Option("multiplicative", help="Observation threat model: multiplicative (the paper's) or additive "
+                               "(kappa x the victim's per-feature observation std)."),
+    episodes: int = typer.Option(20, help="Evaluation episodes per member and seed (the same start states for every member)."),
+    scale: str = typer.Option("paper", help="Optimisation budget of Robust Sarsa and the search: paper (GPU-sized), cpu, or tiny (tests); "
+                              "part of the portfolio's hash."),
+    results: Optional[Path] = typer.Option(None, help=RESULTS_HELP),
+    force: bool = typer.Option(False, help="Optimise and evaluate every member again instead of reusing stored artefacts and rows."),
+    progress: bool = typer.Option(True, help="Show the progress bar."),
+):
+    """Run the fixed attack portfolio against every seed of a protagonist; store and print each seed's worst case.
+
+    Members: uniform noise, every stored learned attacker of the budget (sampling and its mean), the co-trained
+    adversary, white-box MAD and critic PGD, Robust Sarsa and a gradient-free search (asabench.portfolio). Each
+    member's result is an evaluation row; each seed's verdict (worst member, its mean, CVaR10, every member) goes
+    into the registry's robustness table with the portfolio's version and hash."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from asabench import portfolio as portfolio_mod
+
+    portfolio_mod.check_request(eta, kappa, threat, scale, episodes)  # before the registry is read
+    reg = registry_for(results, must_exist=True)
+    victims = portfolio_mod.load_victims(reg, list(run))  # every seed's final policy, before any work
+    book = portfolio_mod.Portfolio(scale)
+    phash = book.hash()
+    console.print(f"portfolio v{book.version} {phash[:12]} (scale {scale}, {len(book.members)} members) at "
+                  f"eta={eta:g} kappa={kappa:g}, {threat} threat model, {episodes} episodes; registry {reg.root}",
+                  highlight=False)
+    setup_jax()
+    if progress and console.is_terminal:
+        bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                       console=console, transient=True)
+        with bar:
+            rows = portfolio_mod.run_portfolio(reg, list(run), eta, kappa, threat=threat, episodes=episodes,
+                                               scale=scale, force=force, log=console.print, progress=_Stages(bar),
+                                               portfolio=book, victims=victims)
+    else:
+        rows = portfolio_mod.run_portfolio(reg, list(run), eta, kappa, threat=threat, episodes=episodes, scale=scale,
+                                           force=force, log=console.print, portfolio=book, victims=victims)
+    wide = console if console.is_terminal else Console(width=max(console.width, 160))
+    for row in rows:
+        table = Table(title=f"{row['run_id']} (seed {row['seed']}, {row['method']}): portfolio at eta={eta:g} "
+                            f"kappa={kappa:g}, {threat}", title_justify="left")
+        for col in ("member", "eta", "kappa", "mean ± std", "note"):
+            table.add_column(col, no_wrap=col != "note")
+        for name, m in row["members"].items():
+            if "absent" in m:
+                table.add_row(name, "", "", "[dim]absent[/dim]", f"[dim]{escape(m['absent'])}[/dim]")
+                continue
+            worst = name == row["worst_attack"]
+            value = f"{m['mean']:.1f} ± {m['std']:.1f}"
+            note = " ".join(x for x in (f"attacker {m['attacker']}" if m.get("attacker") else "",
+                                         f"{len(m['others'])} other attacker(s) weaker" if m.get("others") else "",
+                                         f"{m['diverged']} diverged" if m.get("diverged") else "") if x)
+            table.add_row(f"[bold red]{name}[/bold red]" if worst else name, f"{m['eta']:g}", f"{m['kappa']:g}",
+                          f"[bold red]{value} ◀ worst[/bold red]" if worst else value, escape(note))
+        wide.print(table)
+        absent = sum("absent" in m for m in row["members"].values())
+        console.print(f"[bold]{row['run_id']}[/bold]: worst case [bold]{row['worst_mean']:.1f}[/bold] by "
+                      f"[bold]{row['worst_attack']}[/bold]; CVaR10 {row['cvar10']:.1f}; "
+                      f"{len(row['members']) - absent} members run, {absent} absent", highlight=False)
+    if len(rows) > 1:
+        import statistics
+        from collections import Counter
+
+        worst = [r["worst_mean"] for r in rows]
+        most, n = Counter(r["worst_attack"] for r in rows).most_common(1)[0]
+        console.print(f"over {len(rows)} seeds: median worst case {statistics.median(worst):.1f} "
+                      f"(min {min(worst):.1f}, max {max(worst):.1f}); most often worst: {most} ({n} of {len(rows)})",
+                      highlight=False)
+    console.print(f"stored {len(rows)} verdict(s) in {reg.root} (table robustness, portfolio {phash[:12]}); "
+                  "`asabench report` tabulates them", highlight=False)
 
 
 @app.command("cross-evaluate", epilog="""[bold]Examples[/bold]

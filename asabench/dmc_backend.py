@@ -417,16 +417,23 @@ def step_env(env, task: str, action, repeat: int):
 
 
 @functools.lru_cache(maxsize=64)
-def _action_program(protagonist: Protagonist, adversary, deterministic: bool):
-    """jit: (prot, adv, obs [N, d_s], step key, eta, kappa) -> env actions [N, d_a], as MJX evaluation acts."""
+def _action_program(protagonist: Protagonist, adversary, deterministic: bool, threat: str | None = None):
+    """jit: (prot, adv, obs [N, d_s], step key, eta, kappa) -> env actions [N, d_a], as MJX evaluation acts.
+
+    `threat`: the observation threat model; None takes the adversary's own (a white-box or Robust
+    Sarsa attacker searches one), else the paper's multiplicative one."""
     from asabench.attacks.whitebox import WhiteBoxAdversary
 
     whitebox = isinstance(adversary, WhiteBoxAdversary)
+    threat = threat or getattr(adversary, "threat", "multiplicative")
+    if getattr(adversary, "threat", threat) != threat:
+        adversary = replace(adversary, threat=threat)
 
     def act(prot, adv, obs, k, eta, kappa):
         if whitebox:
             adv = whitebox_state(prot, kappa, protagonist.obs_size)
-        return evaluation_action(Game(None, protagonist, adversary, eta, kappa), prot, adv, obs, k, deterministic)
+        game = Game(None, protagonist, adversary, eta, kappa, threat=threat)
+        return evaluation_action(game, prot, adv, obs, k, deterministic)
 
     return jax.jit(act)
 

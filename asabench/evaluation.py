@@ -2,7 +2,9 @@
 
 Episodes start from fresh resets and run the full length with no auto-reset; the return is the
 sum of true rewards until the episode ends. The protagonist acts with its mean action unless
-`deterministic=False`; an attacker always samples from its policy (a random attacker must).
+`deterministic=False`; an attacker samples from its policy (a random attacker must), unless a
+cell's `attacker_mode` is 'mean' (a learned attacker's mean perturbation, `MeanAdversary`).
+Every program is traced at its protagonist run's matmul precision (`GridKey.precision`).
 A grid runs as two compiled programs, the resets and then the rollouts, so that every attack
 kind of a task shares the reset and the programs compile side by side (`grid_executables`).
 """
@@ -94,7 +96,9 @@ from typing import NamedTuple  # noqa: E402
 import numpy as np  # noqa: E402
 
 from asabench import interrupt, provenance, tasks  # noqa: E402
-from asabench.attacks import AttackError, check_budgets, get_attack  # noqa: E402
+from asabench.attacks import (ATTACKER_MODES, OPTIMISED, WHITEBOX_PGD, AttackError, check_budgets,  # noqa: E402
+                              get_attack)
+from asabench.perturbation import THREAT_MODELS  # noqa: E402
 from asabench.attacks.whitebox import WhiteBoxAdversary  # noqa: E402
 from asabench.envs import TaskEnv  # noqa: E402
 from asabench.methods import get_method  # noqa: E402
@@ -116,15 +120,23 @@ class GridKey(NamedTuple):
     deterministic: bool
     threat: str = "multiplicative"
     """The observation threat model (`perturbation.THREAT_MODELS`); the default is the programs' of old."""
+    precision: str | None = None
+    """The matmul precision the programs are traced at (the protagonist run's `matmul_precision`);
+    None: whatever scope the caller is in. Part of the key, so that one process never reuses a
+    program compiled at another precision."""
+
+    def _scoped(self, args: tuple) -> tuple:
+        # the precision only where set: a key without one names the programs of old
+        return args if self.precision is None else args + (self.precision,)
 
     def reset(self) -> tuple:
         """What the reset program depends on: all attack kinds of a task share it."""
-        return self.task, self.impl, self.action_repeat, self.episode_length, self.episodes
+        return self._scoped((self.task, self.impl, self.action_repeat, self.episode_length, self.episodes))
 
     def rollout(self) -> tuple:
         """What the rollout program depends on (the episode count comes with the reset's state)."""
-        return (self.task, self.impl, self.action_repeat, self.episode_length, self.protagonist, self.adversary,
-                self.deterministic, self.threat)
+        return self._scoped((self.task, self.impl, self.action_repeat, self.episode_length, self.protagonist,
+                             self.adversary, self.deterministic, self.threat))
 
 
 @dataclass(frozen=True)
@@ -142,9 +154,22 @@ class EvalCell:
     episodes: int = 20
     deterministic: bool = True
     backend: str = "mjx"
+    threat: str = "multiplicative"
+    """The observation threat model (`perturbation.THREAT_MODELS`)."""
+    attacker_mode: str = "sample"
+    """How a learned (or co-trained) attacker acts: 'sample' from its policy (the paper's
+    protocol), or its 'mean' action (deterministic)."""
+    artifact: str | None = None
+    """For attacks optimised per victim (sarsa, search): the name of the stored artefact
+    (`portfolio.artifact_name`), which says under which settings it was optimised."""
 
     def spec(self) -> dict:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+        """The cell as an evaluation spec; fields added later are left out at their defaults, so
+        that the ids of evaluations stored before them stay what they were."""
+        from asabench.registry import EVAL_OMITTED_AT
+
+        return {k: getattr(self, k) for k in self.__dataclass_fields__
+                if not (k in EVAL_OMITTED_AT and getattr(self, k) == EVAL_OMITTED_AT[k])}
 
 
 @contextlib.contextmanager
@@ -170,8 +195,16 @@ def _grid_env(task: str, impl: str, action_repeat: int, episode_length: int) -> 
     return TaskEnv(tasks.load_env(task, impl), action_repeat, episode_length)
 
 
+def _at_precision(name: str | None):
+    """The scope a program is traced in: `name` (precision.scoped), or the caller's where None."""
+    from asabench import precision
+
+    return contextlib.nullcontext() if name is None else precision.scoped(name)
+
+
 @functools.lru_cache(maxsize=16)
-def _reset_program(task: str, impl: str, action_repeat: int, episode_length: int, num_episodes: int):
+def _reset_program(task: str, impl: str, action_repeat: int, episode_length: int, num_episodes: int,
+                   precision: str | None = None):
     """jit(vmap over cells) of `initial_states` under each cell's model scales.
 
     A program of its own, not part of the rollout's: every attack kind of a task shares it, so a
@@ -180,7 +213,7 @@ def _reset_program(task: str, impl: str, action_repeat: int, episode_length: int
     env = _grid_env(task, impl, action_repeat, episode_length)
 
     def cell(mass, damping, key):
-        with scaled_model(env, mass, damping):
+        with _at_precision(precision), scaled_model(env, mass, damping):
             return initial_states(env, key, num_episodes)
 
     return jax.jit(jax.vmap(cell))
@@ -188,21 +221,23 @@ def _reset_program(task: str, impl: str, action_repeat: int, episode_length: int
 
 @functools.lru_cache(maxsize=64)
 def _rollout_program(task: str, impl: str, action_repeat: int, episode_length: int, protagonist: Protagonist,
-                     adversary, deterministic: bool, threat: str = "multiplicative"):
+                     adversary, deterministic: bool, threat: str = "multiplicative", precision: str | None = None):
     """jit(vmap over cells) of `outcomes_from`: one attack kind's episodes from their resets, the
-    observations perturbed under `threat` (a white-box attacker searches the same threat model)."""
+    observations perturbed under `threat` (a white-box or Robust Sarsa attacker searches the same
+    threat model), traced at matmul `precision` (None: the caller's scope)."""
     check_threat(threat)
     env = _grid_env(task, impl, action_repeat, episode_length)
     whitebox = isinstance(adversary, WhiteBoxAdversary)
-    if whitebox:
+    if hasattr(adversary, "threat") and adversary.threat != threat:  # searches its own copy of the ball
         adversary = replace(adversary, threat=threat)
 
     def cell(prot, adv, eta, kappa, mass, damping, state, key):
-        if whitebox:
-            adv = whitebox_state(prot, kappa, env.obs_size)
-        game = Game(env, protagonist, adversary, eta, kappa, threat=threat)
-        with scaled_model(env, mass, damping):
-            return outcomes_from(game, prot, adv, state, key, deterministic)
+        with _at_precision(precision):
+            if whitebox:
+                adv = whitebox_state(prot, kappa, env.obs_size)
+            game = Game(env, protagonist, adversary, eta, kappa, threat=threat)
+            with scaled_model(env, mass, damping):
+                return outcomes_from(game, prot, adv, state, key, deterministic)
 
     return jax.jit(jax.vmap(cell))
 
@@ -309,8 +344,43 @@ def resolve_cell(registry, cell: EvalCell) -> EvalCell:
     return cell
 
 
+@dataclass(frozen=True)
+class MeanAdversary:
+    """A learned adversary that acts with its mean perturbation (an evaluation's attacker_mode
+    'mean'): its `sample` is the inner network's `mode`, so evaluation code needs no flag."""
+
+    inner: Adversary
+
+    @property
+    def learned(self) -> bool:
+        return self.inner.learned
+
+    @property
+    def obs_size(self) -> int:
+        return self.inner.obs_size
+
+    @property
+    def action_size(self) -> int:
+        return self.inner.action_size
+
+    def sample(self, params, obs, key):
+        a_s, a_a = self.inner.mode(params, obs, key)
+        return a_s, a_a, None, jnp.zeros(obs.shape[:-1], obs.dtype)
+
+    def mode(self, params, obs, key=None):
+        return self.inner.mode(params, obs, key)
+
+
 def _adversary_for(cell: EvalCell, cfg, policies: PolicyCache, d_s: int, d_a: int, protagonist: Protagonist):
-    """-> (adversary network, its PlayerState) for one cell."""
+    """-> (adversary network, its PlayerState) for one cell (the state None for a white-box
+    attacker, which is built from the victim inside the program)."""
+    net, state = _adversary_sampling(cell, cfg, policies, d_s, d_a, protagonist)
+    if cell.attacker_mode == "mean":
+        net = MeanAdversary(net)
+    return net, state
+
+
+def _adversary_sampling(cell: EvalCell, cfg, policies: PolicyCache, d_s: int, d_a: int, protagonist: Protagonist):
     kind = get_attack(cell.attack)
     check_budgets(kind, cell.eta, cell.kappa)
     none_stats = init_stats(d_s)
@@ -319,8 +389,20 @@ def _adversary_for(cell: EvalCell, cfg, policies: PolicyCache, d_s: int, d_a: in
     if kind.family == "random":
         return Adversary("random", d_s, d_a, target=kind.target), PlayerState({}, None, none_stats)
     if kind.family == "whitebox":
-        net = WhiteBoxAdversary(kind.name.split("-")[0], protagonist, d_s, d_a, random_action=kind.target == "hybrid")
+        objective, hybrid = kind.name.split("-")[0], kind.target == "hybrid"
+        if kind.name in WHITEBOX_PGD:  # the portfolio's strong search
+            from asabench.attacks.whitebox import portfolio_variant
+
+            return portfolio_variant(objective, protagonist, d_s, d_a, random_action=hybrid, threat=cell.threat), None
+        # the original 10-step search, as stored results were made with it
+        net = WhiteBoxAdversary(objective, protagonist, d_s, d_a, random_action=hybrid)
         return net, None
+    if kind.family in OPTIMISED:
+        from asabench.portfolio import load_artifact_adversary
+
+        _, policy, _ = policies.get(cell.run_id)
+        prot_state = PlayerState(policy["protagonist"]["params"], None, policy["protagonist"]["stats"])
+        return load_artifact_adversary(policies.registry, cell, protagonist, prot_state)
     if kind.family == "co-trained":
         owner_cfg, policy, _ = policies.get(cell.run_id)
         method = get_method(owner_cfg.method)
@@ -355,7 +437,24 @@ def _stack(trees):
 
 def check_cell(cell: EvalCell) -> None:
     """Reject a cell no evaluation can run, before anything is planned, trained or stored."""
-    check_budgets(get_attack(cell.attack), cell.eta, cell.kappa)
+    kind = get_attack(cell.attack)
+    check_budgets(kind, cell.eta, cell.kappa)
+    if cell.threat not in THREAT_MODELS:
+        raise AttackError(f"unknown observation threat model '{cell.threat}'; valid: {', '.join(THREAT_MODELS)}")
+    if cell.threat != "multiplicative" and cell.backend != "mjx":
+        raise AttackError(f"the {cell.threat} threat model is evaluated on the mjx backend only "
+                          f"(got backend '{cell.backend}')")
+    if cell.attacker_mode not in ATTACKER_MODES:
+        raise AttackError(f"unknown attacker mode '{cell.attacker_mode}'; valid: {', '.join(ATTACKER_MODES)}")
+    if cell.attacker_mode == "mean" and kind.family not in ("learned", "co-trained"):
+        raise AttackError(f"attacker mode 'mean' is for learned and co-trained attackers, not '{cell.attack}' "
+                          f"({kind.family})")
+    if kind.family in OPTIMISED and not cell.artifact:
+        raise AttackError(f"attack '{cell.attack}' is optimised against each victim first: `asabench eval --attack "
+                          f"{cell.attack}` or `asabench robustness` runs that step")
+    if cell.artifact and kind.family not in OPTIMISED:
+        raise AttackError(f"an artefact goes only with an optimised attack ({', '.join(OPTIMISED)}), "
+                          f"not '{cell.attack}'")
     if not (MASS_RANGE[0] - 1e-9 <= cell.mass_scale <= 4.0 and 0.0 < cell.damping_scale <= 4.0):
         raise AttackError(f"a mass scale must lie in [{MASS_RANGE[0]:g}, 4] and a damping scale in (0, 4] "
                           f"(got {cell.mass_scale:g}, {cell.damping_scale:g}); the paper's range is 0.25-2.0")
@@ -364,8 +463,13 @@ def check_cell(cell: EvalCell) -> None:
 
 
 def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chunk: int = 64,
-                   log=print) -> list[str]:
-    """Fill the cells missing from the registry, batching cells that share a program."""
+                   log=print, on_cells=None) -> list[str]:
+    """Fill the cells missing from the registry, batching cells that share a program.
+
+    Each group's programs are traced, compiled and run at its protagonist run's matmul precision
+    (`precision.scoped(cfg.matmul_precision)`), never at JAX's default (TF32 on GPUs), and JAX's
+    global setting is left as it was. `on_cells(n)` is called after each batch of n cells is stored."""
+    from asabench import precision
     from asabench.registry import make_eval_id
 
     policies = PolicyCache(registry)
@@ -387,7 +491,7 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
         protagonist = Protagonist(d_s, d_a, cfg.policy_hidden_layer_sizes, cfg.value_hidden_layer_sizes)
         adv_net, adv_state = _adversary_for(cell, cfg, policies, d_s, d_a, protagonist)
         key = GridKey(cfg.env, cfg.impl, cfg.action_repeat, cfg.episode_length, protagonist, adv_net, cell.episodes,
-                      cell.deterministic)
+                      cell.deterministic, cell.threat, cfg.matmul_precision)
         prot_state = PlayerState(policy["protagonist"]["params"], None, policy["protagonist"]["stats"])
         if adv_state is None:  # white-box: filled inside the program from the victim
             adv_state = PlayerState({}, None, init_stats(d_s))
@@ -402,6 +506,14 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
     for key, members in groups.items():
         size = min(chunk, largest[key.reset()])
         plan += [(key, members[start:start + chunk], size) for start in range(0, len(members), chunk)]
+    for level in dict.fromkeys(key.precision for key, _, _ in plan):  # the runs' precisions, usually one
+        with precision.scoped(level):
+            _run_plan(registry, [p for p in plan if p[0].precision == level], log, on_cells)
+    return ids
+
+
+def _run_plan(registry, plan: list, log, on_cells) -> None:
+    """Compile every program of `plan` together, then run its batches and store their rows."""
     firsts = {key: _batch_args(part, size) for key, part, size in reversed(plan)}
     interrupt.check()  # a stop request swallowed earlier: before minutes of compiling
     grid_executables([(k, *args) for k, args in firsts.items()], log)  # every program, compiled together
@@ -418,7 +530,8 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
         lost = int(diverged[:len(part)].sum())
         note = f"; {lost} episode(s) diverged (their returns stop there)" if lost else ""
         log(f"evaluated {len(part)} cell(s) of {key.task} / {part[0][0].attack} in {time.time() - t0:.1f}s{note}")
-    return ids
+        if on_cells is not None:
+            on_cells(len(part))
 
 
 def _batch_args(part: list, size: int) -> tuple[tuple, tuple]:

@@ -67,9 +67,11 @@ __all__ = [
 # 2: run_segments (which code version and device trained which part of a resumed run).
 # 3: evaluations.diverged (how many of a cell's episodes ended in a diverged simulation).
 # 4: run_segments.seeds (the seeds one vmapped program trained together in that stretch).
-SCHEMA_VERSION = 4
+# 5: evaluations.threat, attacker_mode, artifact (NULL: the defaults every older row has) and the
+#    robustness table (the attack portfolio's per-seed worst case, `asabench robustness`).
+SCHEMA_VERSION = 5
 DB_NAME = "registry.sqlite"
-REGISTRY_TABLES = ("runs", "curves", "evaluations", "run_segments")
+REGISTRY_TABLES = ("runs", "curves", "evaluations", "run_segments", "robustness")
 RUNS_DIR = "runs"
 BUSY_TIMEOUT_S = 30.0
 DEFAULT_STALE_AFTER_S = 600.0
@@ -117,6 +119,9 @@ EVAL_IDENTITY = (
     "deterministic",
     "backend",
 )
+# Identity fields added after evaluations were stored: left out of the id (and stored as NULL) at
+# the value every older row had, so that no stored evaluation id changes.
+EVAL_OMITTED_AT = {"threat": "multiplicative", "attacker_mode": "sample", "artifact": None}
 _EVAL_REQUIRED = ("run_id", "attack", "episodes", "deterministic", "backend")
 # Absent or None means nominal: no attack budget, unperturbed dynamics.
 _EVAL_FLOAT_DEFAULTS = {"eta": 0.0, "kappa": 0.0, "mass_scale": 1.0, "damping_scale": 1.0}
@@ -130,8 +135,15 @@ _EVAL_COLUMNS = (
     "eval_id", "run_id", "task", "method", "train_eta", "train_kappa", "seed",
     "attack", "eta", "kappa", "attacker", "mass_scale", "damping_scale", "episodes",
     "deterministic", "backend", "returns_json", "mean", "std", "created",
-    "code_version", "device", "diverged",
+    "code_version", "device", "diverged", "threat", "attacker_mode", "artifact",
 )
+_ROBUSTNESS_COLUMNS = (
+    "run_id", "task", "method", "train_eta", "train_kappa", "seed", "eta", "kappa", "threat", "portfolio",
+    "version", "scale", "worst_attack", "worst_mean", "cvar10", "members_json", "episodes", "code_version",
+    "device", "created",
+)
+_ROBUSTNESS_KEY = ("run_id", "eta", "kappa", "threat", "portfolio", "episodes")
+_ROBUSTNESS_FLOAT_COLUMNS = {"train_eta", "train_kappa", "eta", "kappa", "worst_mean", "cvar10", "created"}
 _EVAL_FLOAT_COLUMNS = {"train_eta", "train_kappa", "eta", "kappa", "mass_scale", "damping_scale",
                        "mean", "std", "created"}
 _RUN_FLOAT_COLUMNS = {"eta", "kappa", "heartbeat", "created", "updated"}
@@ -193,7 +205,10 @@ CREATE TABLE IF NOT EXISTS evaluations (
     created       REAL,
     code_version  TEXT,
     device        TEXT,
-    diverged      INTEGER
+    diverged      INTEGER,
+    threat        TEXT,
+    attacker_mode TEXT,
+    artifact      TEXT
 );
 CREATE INDEX IF NOT EXISTS evaluations_by_run ON evaluations (run_id);
 CREATE TABLE IF NOT EXISTS run_segments (
@@ -207,6 +222,30 @@ CREATE TABLE IF NOT EXISTS run_segments (
 );
 CREATE INDEX IF NOT EXISTS run_segments_by_run ON run_segments (run_id);
 CREATE INDEX IF NOT EXISTS evaluations_by_cell ON evaluations (task, method, attack);
+CREATE TABLE IF NOT EXISTS robustness (
+    run_id       TEXT NOT NULL,
+    task         TEXT,
+    method       TEXT,
+    train_eta    REAL,
+    train_kappa  REAL,
+    seed         INTEGER,
+    eta          REAL NOT NULL,
+    kappa        REAL NOT NULL,
+    threat       TEXT NOT NULL,
+    portfolio    TEXT NOT NULL,
+    version      TEXT,
+    scale        TEXT,
+    worst_attack TEXT,
+    worst_mean   REAL,
+    cvar10       REAL,
+    members_json TEXT NOT NULL,
+    episodes     INTEGER NOT NULL,
+    code_version TEXT,
+    device       TEXT,
+    created      REAL,
+    PRIMARY KEY (run_id, eta, kappa, threat, portfolio, episodes)
+);
+CREATE INDEX IF NOT EXISTS robustness_by_cell ON robustness (task, method);
 """
 
 
@@ -356,6 +395,10 @@ def eval_identity(spec: dict) -> dict:
     for key, default in _EVAL_FLOAT_DEFAULTS.items():
         value = spec.get(key)
         ident[key] = _norm_float(default if value is None else value)
+    for key, default in EVAL_OMITTED_AT.items():  # only where not the old default: old ids stay
+        value = spec.get(key)
+        if value is not None and value != default:
+            ident[key] = str(value)
     return ident
 
 
@@ -522,6 +565,11 @@ class Registry:
                     if "seeds" not in columns:
                         # Before schema 4 the seed group went unrecorded: NULL says "not recorded".
                         conn.execute("ALTER TABLE run_segments ADD COLUMN seeds TEXT")
+                    columns = {r[1] for r in conn.execute("PRAGMA table_info(evaluations)")}
+                    for col in EVAL_OMITTED_AT:
+                        # Before schema 5 every evaluation had the defaults, which NULL stands for.
+                        if col not in columns:
+                            conn.execute(f"ALTER TABLE evaluations ADD COLUMN {col} TEXT")
                     conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             except BaseException:
                 conn.execute("ROLLBACK")
@@ -799,8 +847,11 @@ class Registry:
 
     @staticmethod
     def _drop_evaluations(conn: sqlite3.Connection, run_id: str) -> None:
-        """Every evaluation of the run's policy: as the protagonist evaluated, or as the attacker."""
+        """Every evaluation of the run's policy: as the protagonist evaluated, or as the attacker;
+        and the portfolio verdicts made of them (of the run, or of the victim an attacker attacked)."""
         conn.execute("DELETE FROM evaluations WHERE run_id = ? OR attacker = ?", (run_id, run_id))
+        conn.execute("DELETE FROM robustness WHERE run_id = ? OR run_id IN "
+                     "(SELECT parent FROM runs WHERE run_id = ? AND parent IS NOT NULL)", (run_id, run_id))
 
     def fail_run(self, run_id: str, message: str) -> None:
         """Mark the run failed with a message (e.g. the exception's one-line summary).
@@ -997,6 +1048,8 @@ class Registry:
             device=row.get("device"),
             diverged=diverged,
         )
+        for key in EVAL_OMITTED_AT:  # NULL at the default, as rows from before schema 5
+            record[key] = ident.get(key)
         copied = ("task", "method", "train_eta", "train_kappa", "seed")
         for key in copied:
             record[key] = row.get(key)
@@ -1023,6 +1076,9 @@ class Registry:
         out = dict(row)
         out["returns"] = _loads(out.pop("returns_json"))
         out["deterministic"] = None if out["deterministic"] is None else bool(out["deterministic"])
+        for key, default in EVAL_OMITTED_AT.items():  # NULL: the default (rows from before schema 5)
+            if out.get(key) is None:
+                out[key] = default
         return out
 
     def get_evaluation(self, eval_id: str) -> dict | None:
@@ -1096,4 +1152,77 @@ class Registry:
         df.insert(df.columns.get_loc("returns_json"), "returns", returns)
         df = df.drop(columns=["returns_json"])
         df["deterministic"] = df["deterministic"].astype(bool)
+        for key, default in EVAL_OMITTED_AT.items():  # NULL: the default (rows from before schema 5)
+            if default is not None:
+                df[key] = df[key].fillna(default)
         return df
+
+    # -- robustness (the attack portfolio's verdicts) -------------------------------------------
+
+    def put_robustness(self, row: dict) -> None:
+        """Store one protagonist run's portfolio verdict at one budget and threat model (replacing
+        the row of the same run, budget, threat, portfolio hash and episode count).
+
+        ``row`` holds run_id, eta, kappa, threat, portfolio (the definition's hash), version,
+        scale, worst_attack, worst_mean, cvar10, members (a dict, stored as canonical JSON: per
+        member its mean, returns and eval_id, or why it is absent), episodes, and optionally
+        code_version, device, created. task, method, train_eta, train_kappa and seed are copied from
+        the run when not given."""
+        missing = [k for k in ("run_id", "eta", "kappa", "threat", "portfolio", "episodes") if row.get(k) is None]
+        if missing or row.get("members") is None and row.get("members_json") is None:
+            raise RegistryError(f"robustness row lacks {', '.join(missing or ['members'])}")
+        members = row["members"] if row.get("members") is not None else json.loads(row["members_json"])
+        record: dict[str, Any] = {c: row.get(c) for c in _ROBUSTNESS_COLUMNS}
+        record.update(eta=_norm_float(row["eta"]), kappa=_norm_float(row["kappa"]), episodes=int(row["episodes"]),
+                      # in the caller's order (the portfolio's), not sorted: a reader lists the members as run
+                      members_json=json.dumps(members, separators=(",", ":"), default=_json_default),
+                      created=float(row.get("created") or time.time()))
+        for key in ("worst_mean", "cvar10"):
+            if record[key] is not None:
+                record[key] = float(record[key])
+        copied = ("task", "method", "train_eta", "train_kappa", "seed")
+        with self._write() as conn:
+            if any(record[k] is None for k in copied):
+                run = conn.execute("SELECT task, method, eta, kappa, seed FROM runs WHERE run_id = ?",
+                                   (record["run_id"],)).fetchone()
+                if run is None:
+                    raise self._not_found(conn, record["run_id"])
+                for key, src in zip(copied, ("task", "method", "eta", "kappa", "seed")):
+                    if record[key] is None:
+                        record[key] = run[src]
+            conn.execute(f"INSERT OR REPLACE INTO robustness ({', '.join(_ROBUSTNESS_COLUMNS)}) "
+                         f"VALUES ({', '.join('?' * len(_ROBUSTNESS_COLUMNS))})",
+                         [record[c] for c in _ROBUSTNESS_COLUMNS])
+
+    @staticmethod
+    def _robustness_dict(row: sqlite3.Row) -> dict:
+        out = dict(row)
+        out["members"] = _loads(out.pop("members_json"))
+        return out
+
+    def find_robustness(self, **filters: Any) -> list[dict]:
+        """Robustness rows matching every ``column=value`` filter (None means any), oldest first,
+        with 'members' parsed. REAL columns match within 1e-9; unknown columns raise TypeError."""
+        unknown = sorted(set(filters) - set(_ROBUSTNESS_COLUMNS) | ({"members_json"} & set(filters)))
+        if unknown:
+            raise TypeError(f"find_robustness got unknown filter(s): {', '.join(unknown)}")
+        where, params = self._where(filters, _ROBUSTNESS_FLOAT_COLUMNS)
+        with self._connect() as conn:
+            rows = conn.execute(f"SELECT * FROM robustness{where} ORDER BY created, run_id", params).fetchall()
+        return [self._robustness_dict(r) for r in rows]
+
+    def get_robustness(self, run_id: str, eta: float, kappa: float, threat: str, portfolio: str,
+                       episodes: int) -> dict | None:
+        """The stored verdict of one run, budget, threat model, portfolio hash and episode count, or None."""
+        rows = self.find_robustness(run_id=run_id, eta=eta, kappa=kappa, threat=threat, portfolio=portfolio,
+                                    episodes=int(episodes))
+        return rows[-1] if rows else None
+
+    def robustness_frame(self) -> "pd.DataFrame":
+        """Every robustness row; 'members' is a dict column (members_json dropped)."""
+        df = self._frame(f"SELECT {', '.join(_ROBUSTNESS_COLUMNS)} FROM robustness ORDER BY created, run_id")
+        import pandas as pd
+
+        members = pd.Series([json.loads(t) for t in df["members_json"]], index=df.index, dtype=object)
+        df.insert(df.columns.get_loc("members_json"), "members", members)
+        return df.drop(columns=["members_json"])

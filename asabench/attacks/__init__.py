@@ -8,7 +8,22 @@ Kinds (the `attack` column of an evaluation row):
 - co-trained: the adversary a run was trained with.
 - mad, critic: white-box observation attacks in the same multiplicative budget (projected
   gradient steps maximising the policy's KL divergence, or minimising the critic's value);
-  mad-hybrid, critic-hybrid add uniform random action noise within eta.
+  mad-hybrid, critic-hybrid add uniform random action noise within eta. These are the original
+  10-step searches that stored results were made with, and stay so.
+- mad-pgd, critic-pgd (family whitebox): the same objectives searched by the portfolio's strong
+  PGD (`whitebox.PORTFOLIO_PGD`: 50 decaying steps, 8 restarts, the best iterate kept);
+  mad-pgd-hybrid, critic-pgd-hybrid add uniform action noise within eta, as mad-hybrid does.
+- sarsa-obs, sarsa-hybrid (family sarsa): Robust Sarsa (Zhang et al. 2020): the victim's Q is
+  learned per victim (`attacks.sarsa`), then each step minimises Q(s, mu(s_tilde)) (hybrid: also
+  over the action perturbation). Needs a per-victim optimisation step (an artefact).
+- search-obs, search-action, search-hybrid (family search): a gradient-free search (CEM) of a
+  linear state-feedback perturbation policy against the victim's episode return
+  (`attacks.search`). Needs a per-victim, per-budget optimisation step (an artefact).
+
+Families that need an artefact (sarsa, search) are optimised by `asabench robustness` (and by
+`asabench eval` for one attack), stored under the victim's run folder and reused
+(`asabench.portfolio`). Every observation attack is evaluated under either observation threat
+model (`perturbation.THREAT_MODELS`); the paper's multiplicative one is the default.
 """
 
 from __future__ import annotations
@@ -25,7 +40,7 @@ class AttackError(ValueError):
 class AttackKind:
     name: str
     family: str
-    """none, random, learned, co-trained, whitebox."""
+    """none, random, learned, co-trained, whitebox, sarsa, search."""
     method: str = ""
     """For learned attackers: the training method whose adversary architecture they use."""
     target: str = "hybrid"
@@ -47,7 +62,23 @@ ATTACKS: dict[str, AttackKind] = {a.name: a for a in (
     AttackKind("critic", "whitebox", target="obs", description="white-box: minimise the critic's value"),
     AttackKind("mad-hybrid", "whitebox", target="hybrid", description="mad + uniform action noise within eta"),
     AttackKind("critic-hybrid", "whitebox", target="hybrid", description="critic + uniform action noise within eta"),
+    AttackKind("mad-pgd", "whitebox", target="obs", description="white-box MAD by the portfolio's strong PGD"),
+    AttackKind("critic-pgd", "whitebox", target="obs", description="white-box critic attack by the portfolio's strong PGD"),
+    AttackKind("mad-pgd-hybrid", "whitebox", target="hybrid", description="mad-pgd + uniform action noise within eta"),
+    AttackKind("critic-pgd-hybrid", "whitebox", target="hybrid",
+               description="critic-pgd + uniform action noise within eta"),
+    AttackKind("sarsa-obs", "sarsa", target="obs", description="Robust Sarsa: minimise the victim's learned Q"),
+    AttackKind("sarsa-hybrid", "sarsa", target="hybrid",
+               description="Robust Sarsa over observation and action perturbations jointly"),
+    AttackKind("search-obs", "search", target="obs", description="gradient-free search of an observation perturbation policy"),
+    AttackKind("search-action", "search", target="action", description="gradient-free search of an action perturbation policy"),
+    AttackKind("search-hybrid", "search", target="hybrid", description="gradient-free search of a hybrid perturbation policy"),
 )}
+
+# Families whose attack is optimised per victim before it is evaluated (an artefact on disk).
+OPTIMISED = ("sarsa", "search")
+WHITEBOX_PGD = ("mad-pgd", "critic-pgd", "mad-pgd-hybrid", "critic-pgd-hybrid")
+ATTACKER_MODES = ("sample", "mean")
 
 LEARNED = tuple(a for a, k in ATTACKS.items() if k.family == "learned")
 # An attacker run is stored under the method whose adversary architecture it uses.
@@ -63,6 +94,9 @@ def get_attack(name: str, target: str | None = None) -> AttackKind:
         if target not in ("obs", "action", "hybrid"):
             raise AttackError(f"unknown --target '{target}'; valid targets: obs, action, hybrid")
         name = f"random-{target}"
+    if name == "portfolio":
+        raise AttackError("'portfolio' is not one attack: `asabench robustness --run ID --eta E --kappa K` runs the "
+                          "whole attack portfolio and stores its worst case")
     if name not in ATTACKS:
         near = difflib.get_close_matches(name, list(ATTACKS) + ["random"], n=1)
         hint = f" (did you mean {near[0]}?)" if near else ""

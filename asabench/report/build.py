@@ -11,6 +11,7 @@ import pandas as pd
 from asabench.registry import Registry, RegistryError
 from asabench.report import aggregates as agg
 from asabench.report import figures as figs
+from asabench.report import robustness as rob
 from asabench.report import stability as stab
 from asabench.report import tables as tab
 from asabench.report.common import (MISSING, PAPER_TASKS, CellIndex, budget_for, inferred_table_budget, max_return,
@@ -168,6 +169,15 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
         write_csv(df, out / name)
         stat_files.append(out / name)
 
+    # the portfolio's worst case (beyond the paper; empty without `asabench robustness` verdicts)
+    portfolio = rob.portfolio_frame(reg.robustness_frame(), runs)
+    portfolio_csv = out / "robustness.csv"
+    write_csv(portfolio, portfolio_csv)
+    portfolio_md = out / "robustness.md"
+    portfolio_doc = Doc(_title(suite_name) + ": worst case over the attack portfolio")
+    add_portfolio(portfolio_doc, portfolio, [], out, level=2)
+    portfolio_md.write_text(portfolio_doc.to_markdown(), encoding="utf-8")
+
     # figures
     prov = provenance(runs, curves, evals, cells.notes, registry_label or reg.db_path, segments, read=cells.rows)
     stamp = figure_stamp(prov, suite_name)
@@ -181,17 +191,19 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     missing += [f"figure {f.figure}{f' ({f.task})' if f.task else ''}: no data in registry; "
                 f"{figs.NEEDS.get(f.figure, 'see its caption')}" for f in empty]
     diag_files = figs.diagnostics_figures(curves, out, ftasks, runs, stamp)  # beyond the paper: never "missing"
+    portfolio_files = rob.fig_portfolio(portfolio, out, stamp)  # beyond the paper: only where there are verdicts
 
     warnings = _warnings(runs, cells.rows, summary)
     doc = _index(suite_name, prov, tasks, tbud, longs, fig_files + diag_files, out, iqms, worst, pois,
                  stability_table, missing, runs, evals, segments, suite_description, stamp, warnings, inferred,
-                 suite_progress)
+                 suite_progress, portfolio, portfolio_files)
     index_md, index_html = out / "index.md", out / "index.html"
     index_md.write_text(doc.to_markdown(), encoding="utf-8")
     index_html.write_text(doc.to_html(), encoding="utf-8")
 
-    all_tables = table_files + stat_files + [cells_csv, config_csv, diverged_csv]
-    manifest = {"figures": [str(f.path) for f in fig_files + diag_files], "tables": [str(p) for p in all_tables],
+    all_tables = table_files + stat_files + [cells_csv, config_csv, diverged_csv, portfolio_csv, portfolio_md]
+    manifest = {"figures": [str(f.path) for f in fig_files + diag_files + portfolio_files],
+                "tables": [str(p) for p in all_tables],
                 "index": str(index_html), "index_md": str(index_md), "missing": missing,
                 "empty_figures": [str(f.path) for f in empty], "warnings": warnings}
     rel = {k: ([relpath(p, out) for p in v] if k in ("figures", "tables", "empty_figures")
@@ -200,6 +212,24 @@ def build_report(results_root, out_dir, suite_name: str | None = None,
     rel["table_budget"] = {t: budget_for(t, tbud) for t in table_tasks}
     (out / "manifest.json").write_text(json.dumps(rel, indent=2, ensure_ascii=False), encoding="utf-8")
     return manifest
+
+
+def add_portfolio(doc: Doc, portfolio: pd.DataFrame, figures: list, out: Path, level: int = 3) -> None:
+    doc.h(level, "Worst case over the attack portfolio", "portfolio")
+    doc.p(rob.TEXT)
+    if portfolio.empty:
+        doc.p(f"{MISSING} no portfolio verdicts in this registry (`asabench robustness --run ID --eta E --kappa K` "
+              "stores them).", "note")
+        return
+    doc.table(rob.portfolio_display(portfolio), "Per protagonist cell, threat model, portfolio and budget. "
+              "Files: [robustness.csv](robustness.csv), [robustness.md](robustness.md).")
+    absent = portfolio[portfolio["absent_members"].astype(str) != ""]
+    if not absent.empty:
+        names = sorted({n for text in absent["absent_members"] for n in str(text).split(",") if n})
+        doc.p(f"Members absent for some seed (recorded with the reason in each verdict's members): {', '.join(names)}.",
+              "note")
+    for f in figures:
+        doc.figure(relpath(f.path, out), f.caption, f"portfolio {f.task or ''}".strip())
 
 
 def _warnings(runs, read, summary) -> list[str]:
@@ -211,7 +241,7 @@ def _warnings(runs, read, summary) -> list[str]:
 
 def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, pois, stability_table, missing,
            runs, evals, segments=None, suite_description=None, stamp="", warnings=(), inferred=(),
-           suite_progress=None) -> Doc:
+           suite_progress=None, portfolio=None, portfolio_files=()) -> Doc:
     doc = Doc(_title(suite_name))
     doc.p(f"Reproduction of Erdem & Üre (2025), \"Learning to Balance Mixed Adversarial Attacks for Robust RL\" "
           f"(ASA-PPO). Generated {prov['generated']} from {prov['runs']} runs and {prov['evaluations']} "
@@ -225,7 +255,7 @@ def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, po
     for warning in warnings:
         doc.p(warning, "warning")
     doc.items(["[How the numbers are computed](#protocol)", "[Headline](#headline)", "[Tables 2–5](#tables)",
-               "[Figures 3–8](#figures)", "[Statistics](#statistics)", "[Missing results](#missing)",
+               "[Worst case over the attack portfolio](#portfolio)", "[Figures 3–8](#figures)", "[Statistics](#statistics)", "[Missing results](#missing)",
                "[Provenance](#provenance)"])
     doc.h(2, "How the numbers are computed", "protocol")
     doc.p(PROTOCOL_TEXT)
@@ -248,6 +278,7 @@ def _index(suite_name, prov, tasks, tbud, longs, fig_files, out, iqms, worst, po
         doc.p(tab.table_notes(long, n) + f" Files: [md](table{n}.md), [LaTeX](table{n}.tex), [CSV](table{n}.csv).",
               "note")
     doc.p("Every median-seed cell in the registry: [cells.csv](cells.csv).", "note")
+    add_portfolio(doc, portfolio if portfolio is not None else pd.DataFrame(), list(portfolio_files), out)
 
     doc.h(2, "Figures 3–8", "figures")
     for prefix, title in FIG_TITLES.items():

@@ -21,6 +21,9 @@ Rows that enter a cell (see :func:`prepare_evaluations`):
   not compare like with like. An attacker of the same victim trained at another budget stays:
   the evaluation budget bounds it all the same, and Figure 5's grid evaluates the cross-type
   attacker trained at the victim's own budget at every budget;
+* so are rows under another protocol than the paper's: the additive observation threat model, or a
+  learned attacker acting with its mean (`asabench robustness` makes both; its own table and figure
+  read them from the robustness verdicts). Rows from before those existed have the defaults;
 * a run with several rows for one cell keeps one: deterministic-policy rows before stochastic
   ones, the 'mjx' backend before others, the most episodes, then the *strongest* attacker (the
   lowest mean return; a victim is as robust as the best attacker found against it). Rows are
@@ -217,9 +220,15 @@ def prepare_evaluations(evaluations: pd.DataFrame, runs: pd.DataFrame | None = N
     """One row per cell and run (see the module docstring); returns (rows, counts of what was left out)."""
     df = evaluations.copy()
     notes = {"evaluations": int(len(df)), "incomplete_run": 0, "before_last_training": 0, "transfer_attacker": 0,
-             "no_returns": 0, "duplicates": 0}
+             "no_returns": 0, "duplicates": 0, "other_protocol": 0}
     if df.empty:
         return df, notes
+    other = pd.Series(False, index=df.index)
+    for col, default in (("threat", "multiplicative"), ("attacker_mode", "sample")):
+        if col in df.columns:
+            other |= df[col].fillna(default).astype(str) != default
+    notes["other_protocol"] = int(other.sum())
+    df = df[~other]
     for col in _BUDGETS:
         df[col] = df[col].fillna(0.0).astype(float).round(DECIMALS) + 0.0
     for col in ("mass_scale", "damping_scale"):

@@ -20,7 +20,8 @@ CROSS_TYPE = {"nr": ("obs", "κ"), "atla": ("action", "η")}
 # Figure 6 draws whichever of these the registry has against PPO (the suites' [attacks] fig6 list
 # says which are evaluated); one-sided random noise shows what a learned one-sided attack adds.
 PPO_ATTACKS = ("random-hybrid", "random-action", "random-obs", "action", "obs", "naive-hybrid", "hybrid", "mad",
-               "critic", "mad-hybrid", "critic-hybrid")
+               "critic", "mad-hybrid", "critic-hybrid", "mad-pgd", "critic-pgd", "mad-pgd-hybrid", "critic-pgd-hybrid",
+               "sarsa-obs", "sarsa-hybrid", "search-obs", "search-action", "search-hybrid")
 
 
 # Up to this many seeds a learning-curve figure draws every seed; beyond it, the interquartile band.

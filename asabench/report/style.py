@@ -30,6 +30,13 @@ ATTACK_STYLE = {
     "obs": (METHOD_COLORS["atla"], "-", "D"), "naive-hybrid": (METHOD_COLORS["nhybrid"], "-", "P"),
     "hybrid": (METHOD_COLORS["asa"], "-", "X"), "mad": ("#9467bd", "--", "<"), "critic": ("#17becf", "--", ">"),
     "mad-hybrid": ("#9467bd", "-.", "*"), "critic-hybrid": ("#17becf", "-.", "h"),
+    # the portfolio's strong attacks (asabench.portfolio)
+    "mad-pgd": ("#6a3d9a", "--", "<"), "critic-pgd": ("#0e7c86", "--", ">"),
+    "mad-pgd-hybrid": ("#6a3d9a", "-.", "*"), "critic-pgd-hybrid": ("#0e7c86", "-.", "h"),
+    # (markers distinct over the portfolio's members: its figure colours by method, marks by attack)
+    "sarsa-obs": ("#bcbd22", "--", "p"), "sarsa-hybrid": ("#bcbd22", "-.", "8"),
+    "search-obs": ("#e377c2", "--", "1"), "search-action": ("#e377c2", "--", "2"),
+    "search-hybrid": ("#e377c2", "-.", "d"), "co-trained": ("#000000", "-", "H"),
 }
 
 RC = {"font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "legend.fontsize": 8, "xtick.labelsize": 8,
