@@ -507,7 +507,8 @@ def evaluate_cells(registry, cells: list[EvalCell], *, force: bool = False, chun
         size = min(chunk, largest[key.reset()])
         plan += [(key, members[start:start + chunk], size) for start in range(0, len(members), chunk)]
     for level in dict.fromkeys(key.precision for key, _, _ in plan):  # the runs' precisions, usually one
-        with precision.scoped(level):
+        # A stop acts at the batch loop's checks, never inside JAX's tracing or compiling (interrupt.deferred).
+        with precision.scoped(level), interrupt.deferred():
             _run_plan(registry, [p for p in plan if p[0].precision == level], log, on_cells)
     return ids
 

@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 from asabench.cli import app
 
 runner = CliRunner()
-COMMANDS = ["train", "attack", "eval", "cross-evaluate", "ls", "show", "config", "tasks", "sweep", "report", "bench"]
+COMMANDS = ["train", "attack", "eval", "cross-evaluate", "ls", "show", "config", "tasks", "sweep", "report", "bench",
+            "robustness"]
 TINY = ["--set", "num_envs=8", "--set", "batch_size=8", "--set", "num_minibatches=2", "--set", "unroll_length=5",
         "--set", "num_updates_per_batch=2", "--set", "episode_length=40", "--set", "num_eval_envs=4",
         "--set", "num_evals=2", "--set", "policy_hidden_layer_sizes=16,16", "--set", "value_hidden_layer_sizes=16,16",
