@@ -283,7 +283,7 @@ def eval_cmd(
 
     from asabench import grids
     from asabench.attacks import ATTACKER_MODES, LEARNED, OPTIMISED, AttackError, check_budgets, get_attack
-    from asabench.evaluation import EvalCell, evaluate_cells
+    from asabench.evaluation import EvalCell, check_cell, evaluate_cells
     from asabench.perturbation import THREAT_MODELS
 
     kind = get_attack(attack, target)
@@ -333,6 +333,8 @@ def eval_cmd(
 
         if (mass_scale, damping_scale) != (1.0, 1.0) or backend != "mjx":
             raise AttackError(f"attack '{kind.name}' is optimised in the nominal mjx model; evaluate it there")
+        for c in cells:  # every other bad input is refused before minutes of optimising
+            check_cell(replace(c, artifact="pending"))
         book = portfolio_mod.Portfolio(scale)
         victims = {v.run_id: v for v in portfolio_mod.load_victims(reg, [c.run_id for c in cells])}
         cells = [replace(c, artifact=portfolio_mod.ensure_artifact(reg, victims[c.run_id], book, c.attack, c.eta,

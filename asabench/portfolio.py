@@ -542,8 +542,8 @@ def run_portfolio(registry, runs: list[str], eta: float, kappa: float, *, threat
     -> the stored robustness rows, in seed order. `force`: optimise and evaluate again rather than
     reuse stored artefacts and evaluations. `progress`: an object with stage(description, total)
     and advance(n) (the CLI's bar). `victims`: `load_victims(registry, runs)`, where the caller has them."""
-    from asabench import provenance
-    from asabench.evaluation import PolicyCache, evaluate_cells, require_completed
+    from asabench import interrupt, provenance
+    from asabench.evaluation import PolicyCache, check_cell, evaluate_cells, require_completed
 
     eta, kappa = float(eta), float(kappa)
     check_request(eta, kappa, threat, scale, episodes)
@@ -570,8 +570,12 @@ def run_portfolio(registry, runs: list[str], eta: float, kappa: float, *, threat
                            artifact_path(registry, v.run_id, portfolio.artifact_name(c.attack), c.attack, c.eta,
                                          c.kappa, c.threat)), (v, c))
     progress.stage("optimising attacks (Robust Sarsa, search)", len(needed))
+    for v, p, c in todo:  # every other bad input is refused before minutes of optimising
+        check_cell(replace(c, artifact="pending"))
     for v, c in needed.values():
-        ensure_artifact(registry, v, portfolio, c.attack, c.eta, c.kappa, c.threat, force=force, log=log)
+        # A stop acts between artefacts, never inside their tracing or compiling (interrupt.deferred).
+        with interrupt.deferred():
+            ensure_artifact(registry, v, portfolio, c.attack, c.eta, c.kappa, c.threat, force=force, log=log)
         progress.advance(1)
     for v, p, c in todo:
         p.cells[p.cells.index(c)] = replace(c, artifact=portfolio.artifact_name(c.attack))

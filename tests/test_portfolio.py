@@ -316,29 +316,36 @@ def test_check_cell_refuses_what_no_evaluation_can_run():
 
 @pytest.mark.skipif(not (REF / "registry.sqlite").is_file(), reason="no reference registry shipped")
 def test_the_default_protocol_leaves_every_stored_evaluation_id_unchanged(tmp_path):
+    # The shipped reference's rows from before schema 5 (threat, attacker mode and artefact at their
+    # defaults, NULL in the file) keep the ids they were stored under; its portfolio rows (stored at
+    # schema 5) carry their own fields in the id.
     shutil.copy(REF / "registry.sqlite", tmp_path / "registry.sqlite")  # never open the shipped file itself
     before = sqlite3.connect(f"file:{REF / 'registry.sqlite'}?mode=ro&immutable=1", uri=True)
     old = {r[0]: r[1:] for r in before.execute("select eval_id, returns_json, mean from evaluations")}
-    reg = Registry(tmp_path)  # migrates the copy to this schema
+    reg = Registry(tmp_path)  # migrates the copy to this schema, if it is older
     with sqlite3.connect(reg.db_path) as conn:
         from asabench.registry import SCHEMA_VERSION
 
         assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 5
     rows = reg.find_evaluations()
     assert len(rows) == len(old) > 200
+    legacy = 0
     for row in rows:
         cell = EvalCell(row["run_id"], row["attack"], row["eta"], row["kappa"], row["attacker"], row["mass_scale"],
-                        row["damping_scale"], row["episodes"], row["deterministic"], row["backend"])
-        assert cell.spec() == {k: getattr(cell, k) for k in cell.__dataclass_fields__
-                               if k not in ("threat", "attacker_mode", "artifact")}
+                        row["damping_scale"], row["episodes"], row["deterministic"], row["backend"],
+                        threat=row["threat"], attacker_mode=row["attacker_mode"], artifact=row["artifact"])
         assert make_eval_id(cell.spec()) == row["eval_id"]
         assert (json.dumps(row["returns"]), row["mean"]) == old[row["eval_id"]]
-        assert (row["threat"], row["attacker_mode"], row["artifact"]) == ("multiplicative", "sample", None)
+        if (row["threat"], row["attacker_mode"], row["artifact"]) != ("multiplicative", "sample", None):
+            continue
+        legacy += 1
+        assert cell.spec() == {k: getattr(cell, k) for k in cell.__dataclass_fields__
+                               if k not in ("threat", "attacker_mode", "artifact")}
         others = {make_eval_id(replace(cell, threat="additive").spec()),
                   make_eval_id(replace(cell, attacker_mode="mean").spec()),
                   make_eval_id(replace(cell, artifact="search-x").spec())}
         assert row["eval_id"] not in others and len(others) == 3
-    assert reg.find_robustness() == []
+    assert legacy >= 252  # every cell of the suite as shipped before the portfolio
 
 
 def test_evaluation_runs_at_the_runs_precision_whatever_the_callers(verdicts, monkeypatch):

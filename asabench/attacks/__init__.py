@@ -81,6 +81,10 @@ WHITEBOX_PGD = ("mad-pgd", "critic-pgd", "mad-pgd-hybrid", "critic-pgd-hybrid")
 ATTACKER_MODES = ("sample", "mean")
 
 LEARNED = tuple(a for a, k in ATTACKS.items() if k.family == "learned")
+# The attack portfolio's own members (issue 42): their rows join the portfolio's verdict, not the
+# paper-protocol statistics, where methods would otherwise differ in which attacks they were given.
+PORTFOLIO_ONLY = tuple(a for a, k in ATTACKS.items() if k.family in ("sarsa", "search") or a.endswith("-pgd")
+                       or a.endswith("-pgd-hybrid"))
 # An attacker run is stored under the method whose adversary architecture it uses.
 LEARNED_BY_METHOD = {k.method: a for a, k in ATTACKS.items() if k.family == "learned"}
 

@@ -167,6 +167,10 @@ class SearchConfig:
             raise ValueError(f"unknown search method {self.method!r}; valid methods: {', '.join(METHODS)}")
         if self.population < 3 or self.generations < 1 or self.episodes_per_candidate < 1:
             raise ValueError("a search needs population >= 3, generations >= 1 and episodes_per_candidate >= 1")
+        if self.method == "ars" and self.population % 2:
+            # ARS evaluates antithetic pairs (+eps, -eps): with an odd population the mirrors start one
+            # place later than r_minus is read, and every pair would be mismatched.
+            raise ValueError(f"an ARS search needs an even population (antithetic pairs; got {self.population})")
         if self.finalists < 2 or self.final_episodes < 1:
             raise ValueError("a search needs finalists >= 2 and final_episodes >= 1")
 

@@ -22,7 +22,7 @@ from typing import Mapping
 import numpy as np
 import pandas as pd
 
-from asabench.attacks import ATTACKS
+from asabench.attacks import ATTACKS, PORTFOLIO_ONLY
 from asabench.report.common import (MAX_RETURN, MISSING, CellIndex, attack_budget, budget_for, label,
                                     order_methods, train_budget)
 from asabench.stats import iqm, poi_with_ci, stratified_bootstrap_ci, worst_case
@@ -37,8 +37,9 @@ def seed_scores(cells: CellIndex, task: str, method: str, attack: str, tb: float
 
 
 def attack_kinds(cells: CellIndex, task: str, method: str, tb: float) -> list[str]:
-    """Attack kinds (in ATTACKS order) with results for the method at the table budget."""
-    return [a for a in ATTACKS if seed_scores(cells, task, method, a, tb)]
+    """Attack kinds (in ATTACKS order) with results for the method at the table budget; the
+    portfolio's own members are left to its table (report.robustness)."""
+    return [a for a in ATTACKS if a not in PORTFOLIO_ONLY and seed_scores(cells, task, method, a, tb)]
 
 
 def _matrix(per_task: list[dict[str, float]], scales: list[float] | None = None) -> np.ndarray:
