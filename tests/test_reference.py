@@ -149,7 +149,11 @@ def test_every_shipped_table_cell_is_the_median_seed_of_its_stored_episodes():
     # The report's protocol also drops unfinished runs and breaks ties between several rows of
     # one seed; this reference has neither, so the plain query below is the whole protocol.
     assert {r for r in con.execute("select distinct status from runs")} == {("completed",)}
-    assert con.execute("select count(*) from (select 1 from evaluations group by run_id, attack, "
+    # The paper's protocol: rows at the default threat model and attacker mode, with no optimised
+    # artefact (the attack portfolio's own rows, stored since schema 5, are its verdict's, not the tables').
+    paper = ("coalesce(threat, 'multiplicative') = 'multiplicative' and coalesce(attacker_mode, 'sample') = 'sample' "
+             "and artifact is null")
+    assert con.execute("select count(*) from (select 1 from evaluations where " + paper + " group by run_id, attack, "
                        "coalesce(eta, 0), coalesce(kappa, 0), mass_scale, damping_scale "
                        "having count(*) > 1)").fetchone()[0] == 0
     checked = 0
@@ -162,7 +166,9 @@ def test_every_shipped_table_cell_is_the_median_seed_of_its_stored_episodes():
                     "select e.returns_json, r.seed from evaluations e join runs r using (run_id) "
                     "where r.kind='train' and r.task=? and r.method=? and abs(coalesce(e.train_eta, 0)-?)<1e-9 "
                     "and abs(coalesce(e.train_kappa, 0)-?)<1e-9 and e.attack=? and abs(coalesce(e.eta, 0)-?)<1e-9 "
-                    "and abs(coalesce(e.kappa, 0)-?)<1e-9 and e.mass_scale=1 and e.damping_scale=1",
+                    "and abs(coalesce(e.kappa, 0)-?)<1e-9 and e.mass_scale=1 and e.damping_scale=1 and "
+                    + paper.replace("threat", "e.threat").replace("attacker_mode", "e.attacker_mode")
+                    .replace("artifact", "e.artifact"),
                     (row.task, row.method, row.train_eta, row.train_kappa, row.attack, row.eval_eta, row.eval_kappa)))
             assert row.n_seeds == len(per_seed), (n, row)
             if not per_seed:
