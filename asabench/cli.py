@@ -187,15 +187,18 @@ def train(
     seed_list = config_mod.parse_seeds(seeds)
     reg = registry_for(results)
     setup_jax()
-    console.print(f"training {cfg.env} / {cfg.method} for {cfg.num_iterations} iterations "
-                  f"({cfg.num_iterations * cfg.env_steps_per_iteration:,} env steps), seeds {seed_list}, registry {reg.root}")
-    if resume:  # a changed --set or --steps names another config: say so rather than start over silently
-        stored = {r["run_id"] for r in reg.find_runs(kind="train", task=cfg.env, method=cfg.method)}
+    stored = {r["run_id"] for r in reg.find_runs(kind="train", task=cfg.env, method=cfg.method)}
+
+    def announce():  # once the seeds are claimed: a refused claim (busy, stopped) stays one line (issue 44)
+        console.print(f"training {cfg.env} / {cfg.method} for {cfg.num_iterations} iterations "
+                      f"({cfg.num_iterations * cfg.env_steps_per_iteration:,} env steps), seeds {seed_list}, "
+                      f"registry {reg.root}")
         fresh = [r for r in runner.run_ids(cfg, seed_list) if r not in stored]
-        if fresh:
+        if resume and fresh:  # a changed --set or --steps names another config: say so, not start over silently
             console.print(f"--resume: nothing stored for {', '.join(fresh)} (this exact config), so it starts from step 0")
+
     ids = runner.train(cfg, seed_list, reg, resume=resume, force=force, progress=progress, log=console.print,
-                       time_limit_s=None if time_limit is None else 60 * time_limit)
+                       time_limit_s=None if time_limit is None else 60 * time_limit, on_claimed=announce)
     for run_id in ids:
         console.print(f"  {run_id}  ->  {reg.run_dir(run_id)}")
 

@@ -323,6 +323,9 @@ def require_completed(run: dict, role: str = "run", registry=None) -> None:
     be stored under the same evaluation identity as the final policy and outlive it."""
     if run["status"] != "completed":
         shown = registry.shown_status(run) if registry is not None else run["status"]  # as `ls` shows it
+        if shown == "running":  # a live process has it: --resume would be refused as busy (issue 44)
+            raise AttackError(f"{role} {run['run_id']} is being trained by pid {run.get('pid')} on host "
+                              f"{run.get('host')}; wait for it to finish, then run this again")
         raise AttackError(f"{role} {run['run_id']} is {shown}, not completed; finish it first "
                           f"(asabench train --resume; for an attacker, rerun asabench attack)")
 

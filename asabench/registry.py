@@ -470,11 +470,29 @@ class Registry:
             self.root.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise RegistryError(f"cannot create results directory {self.root}: {_one_line(exc)}") from None
+        self._refuse_an_emptied_index()
         self._init_db()  # first, so that a folder holding some other database gains nothing
         try:
             self.runs_root.mkdir(exist_ok=True)
         except OSError as exc:
             raise RegistryError(f"cannot create results directory {self.runs_root}: {_one_line(exc)}") from None
+
+    def _refuse_an_emptied_index(self) -> None:
+        """A zero-byte registry.sqlite beside run folders is a truncated index, not a new one: SQLite
+        would take it as an empty database and a fresh schema would hide every stored run (issue 44)."""
+        try:
+            empty = self.db_path.is_file() and self.db_path.stat().st_size == 0
+        except OSError:
+            return
+        if not empty:
+            return
+        runs = sorted(d.name for d in self.runs_root.iterdir() if (d / "description.json").is_file()) \
+            if self.runs_root.is_dir() else []
+        if runs:
+            raise RegistryError(f"registry {self.db_path} is empty (0 bytes) but {self.runs_root} holds {len(runs)} "
+                                "run folder(s): the index was truncated; restore it from a copy (the run folders "
+                                "keep their checkpoints and description.json, not their curves or evaluations), "
+                                "or move it aside to start a fresh index")
 
     def __repr__(self) -> str:
         return f"Registry({str(self.root)!r})"

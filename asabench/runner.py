@@ -217,8 +217,10 @@ def claim_seeds(registry: Registry, cfg: TrainConfig, seeds, *, resume: bool, fo
 
 def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, force: bool = False,
           progress: bool = True, victims: dict[int, str] | None = None, time_limit_s: float | None = None,
-          max_iterations: int | None = None, log=print) -> list[str]:
+          max_iterations: int | None = None, log=print, on_claimed=None) -> list[str]:
     """Train (or continue) one run per seed, all seeds in one vmapped program. Returns run ids.
+
+    `on_claimed()` is called once the seeds are claimed, before anything is trained (the CLI's banner).
 
     `victims` maps each seed to the run id of its frozen protagonist (attacker training; the
     config's `frozen_protagonist` then names the victims' config hash).
@@ -229,6 +231,8 @@ def train(cfg: TrainConfig, seeds, registry: Registry, *, resume: bool = False, 
         raise ValueError("victims and cfg.frozen_protagonist go together")
     busy: dict[int, str] = {}
     runs = claim_seeds(registry, cfg, seeds, resume=resume, force=force, victims=victims, busy=busy)
+    if on_claimed is not None:
+        on_claimed()
     for seed, why in busy.items():
         log(f"seed {seed} is left to the process that holds it: {why}")
     todo = [r for r in runs if r.claim != "completed"]

@@ -585,7 +585,12 @@ def test_resume_with_nothing_stored_says_it_starts_from_step_0(tmp_path, monkeyp
     from asabench import runner as runner_mod
 
     calls = []
-    monkeypatch.setattr(runner_mod, "train", lambda cfg, seeds, reg, **kw: calls.append((seeds, kw["resume"])) or [])
+    def train(cfg, seeds, reg, **kw):  # the banner comes once the seeds are claimed (runner.train calls it)
+        kw["on_claimed"]()
+        calls.append((seeds, kw["resume"]))
+        return []
+
+    monkeypatch.setattr(runner_mod, "train", train)
     result = runner.invoke(app, ["train", "--env", "CartpoleBalance", "--seeds", "0-1", "--resume", *TINY,
                                  "--results", str(tmp_path)], env={"COLUMNS": "300"})
     text = " ".join(result.output.split())
