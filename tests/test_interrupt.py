@@ -110,7 +110,9 @@ def test_a_stop_during_training_setup_is_held_until_a_loop_boundary(monkeypatch,
 def test_sigterm_during_a_cold_compile_exits_130_without_a_native_crash(tmp_path):
     # The reproduction: an empty compile cache, SIGTERM while the first programs trace and
     # compile. Before the fix 3 of 6 such trials (20-50 s in) died with a segmentation fault
-    # (rc 139) after the clean message; this CPU's cold compile of this command takes ~40-60 s.
+    # (rc 139) after the clean message. The signal goes right after the banner (printed once the
+    # seeds are claimed, just before the first trace) and 5 s later, both inside the cold compile
+    # (~30-60 s on this CPU), whatever the machine's load did to the start-up.
     import os
     import subprocess
     import sys
@@ -118,15 +120,16 @@ def test_sigterm_during_a_cold_compile_exits_130_without_a_native_crash(tmp_path
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    for delay in (12.0, 20.0):
+    for extra in (0.0, 5.0):
         proc = subprocess.Popen(
             [sys.executable, "-m", "asabench.cli", "train", "--config", str(root / "suites" / "smoke.toml"),
              "--env", "CartpoleBalance", "--method", "ppo", "--steps", "1000", "--results",
-             str(tmp_path / f"r{delay:g}"), "--no-progress"],
-            cwd=root, env={**env, "ASABENCH_JAX_CACHE": str(tmp_path / f"cache{delay:g}")},
+             str(tmp_path / f"r{extra:g}"), "--no-progress"],
+            cwd=root, env={**os.environ, "PYTHONUNBUFFERED": "1", "ASABENCH_JAX_CACHE": str(tmp_path / f"c{extra:g}")},
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(delay)
+        banner = proc.stdout.readline()  # blocks until the claim is done
+        assert banner.startswith("training CartpoleBalance"), banner
+        time.sleep(extra)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=300)
         assert proc.returncode == 130, (proc.returncode, err[-2000:])
