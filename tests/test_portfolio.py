@@ -260,7 +260,7 @@ def test_runs_the_portfolio_cannot_attack_are_refused(tmp_path, verdicts):
     _fake_run(reg, "pendulumswingup-asa-cccc-s0", kind="attack", parent="pendulumswingup-ppo-aaaa-s0")
     common = ["--eta", "0.1", "--kappa", "0.1", "--results", str(reg.root)]
     _refused(["robustness", "--run", "pendulumswingup-ppo-aaaa-s0", *common], "has no complete checkpoint", reg)
-    _refused(["robustness", "--run", "pendulumswingup-ppo-bbbb-s0", *common], "is running, not completed", reg)
+    _refused(["robustness", "--run", "pendulumswingup-ppo-bbbb-s0", *common], "is being trained by pid", reg)
     _refused(["robustness", "--run", "pendulumswingup-asa-cccc-s0", *common],
              "is an attacker; the portfolio attacks a protagonist", reg)
     # completed*: a completed run whose final checkpoint was removed (a copy of the fixture's run)
