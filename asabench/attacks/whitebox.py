@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asabench import networks
 from asabench.networks import Protagonist, _loc_scale
 from asabench.normalizer import normalize, std
 from asabench.perturbation import check_threat, perceived_observation
@@ -32,9 +33,7 @@ INITS = ("uniform", "mixed")
 
 def gaussian_kl(logits_p, logits_q):
     """KL(p || q) of diagonal Gaussians given as logits (loc, softplus scale)."""
-    mp, sp = _loc_scale(logits_p)
-    mq, sq = _loc_scale(logits_q)
-    return jnp.sum(jnp.log(sq / sp) + (sp**2 + (mp - mq) ** 2) / (2 * sq**2) - 0.5, axis=-1)
+    return networks.gaussian_kl(*_loc_scale(logits_p), *_loc_scale(logits_q))
 
 
 @dataclass(frozen=True)
